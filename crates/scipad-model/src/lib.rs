@@ -1,0 +1,14 @@
+//! The SCIPaD networks in burn: DepthNet, SCIPaD PoseNet, baseline PoseNet.
+//!
+//! Networks only: camera geometry and resizing live in `scipad-geometry`, losses in
+//! `scipad-objective`. Every network is a `#[derive(Module)]` struct built from a
+//! `#[derive(Config)]`, generic over the backend through burn's run-time device.
+
+pub mod resnet;
+pub mod depth_decoder;
+pub mod depth_net;
+pub mod pose_decoder;
+pub mod pose_baseline;
+pub mod pose_scipad;
+pub mod pretrained;
+pub mod params;

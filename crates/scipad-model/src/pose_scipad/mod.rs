@@ -1,0 +1,1 @@
+//! SCIPaD PoseNet (module being written)

@@ -1,0 +1,1 @@
+//! Renderer for a synthetic dataset in the KITTI Raw and Odometry layouts.
