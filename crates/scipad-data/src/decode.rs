@@ -12,9 +12,10 @@
 //!   the same way);
 //! - palette PNGs are expanded to RGB(A).
 //!
-//! Truncated or corrupt data is a [`DataError::Image`] naming the file: the JPEG decoder
-//! runs in strict mode, so a cut-off file is an error instead of a silently grey bottom
-//! half (Pillow also refuses truncated files unless `LOAD_TRUNCATED_IMAGES` is set).
+//! Truncated or corrupt data is a [`DataError::Image`] naming the file, never a silently
+//! grey bottom half (Pillow also refuses truncated files unless `LOAD_TRUNCATED_IMAGES` is
+//! set): a JPEG must end its last scan with an end-of-image marker, and the JPEG decoder
+//! runs in strict mode; the PNG decoder checks chunk CRCs and the zlib stream.
 //!
 //! # Layout
 //! [`Rgb8Image::data`] is row-major HWC: the byte of channel `c` of the pixel in column
@@ -183,9 +184,30 @@ fn decode_png(bytes: &[u8], name: &Path) -> Result<Rgb8Image> {
     })
 }
 
+/// `true` when an end-of-image marker (`FF D9`) follows the last start-of-scan marker
+/// (`FF DA`). Entropy-coded data cannot contain `FF D9` (an `FF` data byte is stuffed as
+/// `FF 00`), and an EXIF thumbnail's own EOI comes before the main scan, so a file cut
+/// anywhere after its header fails this check.
+fn jpeg_has_final_eoi(bytes: &[u8]) -> bool {
+    let last = |marker: u8| bytes.windows(2).rposition(|w| w[0] == 0xFF && w[1] == marker);
+    match (last(0xDA), last(0xD9)) {
+        (Some(sos), Some(eoi)) => eoi > sos,
+        _ => false,
+    }
+}
+
 fn decode_jpeg(bytes: &[u8], name: &Path) -> Result<Rgb8Image> {
-    // Strict mode: a truncated or corrupt entropy-coded segment is an error, not a
-    // partially grey frame.
+    // zune-jpeg pads a cut-off scan with grey even in strict mode; refuse it up front.
+    if !jpeg_has_final_eoi(bytes) {
+        return Err(DataError::image(
+            name,
+            format!(
+                "JPEG: truncated ({} bytes, no end-of-image marker after the last scan)",
+                bytes.len()
+            ),
+        ));
+    }
+    // Strict mode: corrupt entropy-coded data is an error.
     let options = DecoderOptions::default()
         .set_strict_mode(true)
         .jpeg_set_out_colorspace(ColorSpace::RGB);

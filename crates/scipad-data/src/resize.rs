@@ -15,10 +15,11 @@
 //! - the weights of one output pixel are normalised to sum to 1, then applied in fixed
 //!   point to 8-bit values, with the result rounded and clipped to 0..=255 after each pass.
 //!
-//! Both libraries keep an 8-bit intermediate between the passes; Pillow runs the
-//! horizontal pass first, `fast_image_resize` the vertical one, and their fixed-point
-//! precisions differ (22 vs. up to 15 bits), so single values can differ by one grey
-//! level. `tests/pipeline_resize.rs` checks the result against an independent f64
+//! Pillow runs the horizontal pass first and keeps an 8-bit (rounded, clipped)
+//! intermediate; we run the two passes as two single-axis `fast_image_resize` calls in the
+//! same order, because the order matters where Lanczos ringing is clipped. The fixed-point
+//! precisions differ (Pillow 22 bits, `fast_image_resize` up to 15), so single values can
+//! still differ by one grey level. `tests/pipeline_resize.rs` checks the result against an independent f64
 //! implementation of Pillow's algorithm within that one level.
 
 use fast_image_resize::images::{Image, ImageRef};
@@ -60,6 +61,24 @@ impl LanczosResizer {
         if (src.width, src.height) == (width, height) {
             return Ok(src.clone());
         }
+        // Horizontal pass first, then vertical, each to an 8-bit image, as Pillow does.
+        // (fast_image_resize alone would run the vertical pass first for u8 images; with
+        // the lobes of Lanczos clipped at 0 and 255 in between, the order changes results
+        // by up to ~28 levels on high-contrast edges.)
+        let wide = if width != src.width {
+            self.pass(src, width, src.height)?
+        } else {
+            src.clone()
+        };
+        if height != src.height {
+            self.pass(&wide, width, height)
+        } else {
+            Ok(wide)
+        }
+    }
+
+    /// One fast_image_resize call (a single-axis resize when only one size changes).
+    fn pass(&mut self, src: &Rgb8Image, width: u32, height: u32) -> Result<Rgb8Image> {
         let src_view = ImageRef::new(src.width, src.height, &src.data, PixelType::U8x3)
             .map_err(|e| DataError::Invalid(format!("resize source: {e}")))?;
         let mut dst = Image::new(width, height, PixelType::U8x3);

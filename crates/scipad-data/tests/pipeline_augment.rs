@@ -375,12 +375,19 @@ for i, arg in enumerate(sys.argv[4:]):
     open(src + '.%d' % i, 'wb').write(out.tobytes())
 "#;
     let mut cmd = std::process::Command::new("python3");
-    cmd.arg("-c").arg(script).arg(w.to_string()).arg(h.to_string()).arg(&raw);
+    cmd.arg("-c")
+        .arg(script)
+        .arg(w.to_string())
+        .arg(h.to_string())
+        .arg(&raw);
     for (op, f) in &cases {
         cmd.arg(format!("{op}={f}"));
     }
     let status = cmd.status().expect("python3 runs");
-    assert!(status.success(), "the Pillow script failed (is Pillow installed?)");
+    assert!(
+        status.success(),
+        "the Pillow script failed (is Pillow installed?)"
+    );
     for (i, (op, f)) in cases.iter().enumerate() {
         let expected = std::fs::read(raw.with_extension(format!("rgb.{i}"))).unwrap();
         let mut ours = img.clone();

@@ -26,7 +26,7 @@ fn frame_image(n: u32) -> Rgb8Image {
     let mut data = Vec::new();
     for y in 0..H0 {
         for x in 0..W0 {
-            let hash = ((x * 31 + y * 17 + n * 101) * 2_654_435_761u32) >> 24;
+            let hash = (x * 31 + y * 17 + n * 101).wrapping_mul(2_654_435_761u32) >> 24;
             data.extend_from_slice(&[(x * 255 / W0) as u8, hash as u8, (y * 6 + n * 20) as u8]);
         }
     }
