@@ -177,7 +177,7 @@ fn seaweedfs_s3_round_trip() {
     // parallel test runs on one machine do not collide.
     let base = 20000 + (std::process::id() % 2000) as u16 * 4;
     let port = base + 3;
-    let mut child = std::process::Command::new(weed)
+    let child = std::process::Command::new(weed)
         .args([
             "mini",
             &format!("-dir={}", data.path().join("d").display()),
@@ -197,6 +197,15 @@ fn seaweedfs_s3_round_trip() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
+    // Stops the server however the test ends (pass or panic).
+    struct Kill(std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let _server = Kill(child);
     let endpoint = format!("http://127.0.0.1:{port}");
     let store = object_store::aws::AmazonS3Builder::new()
         .with_endpoint(&endpoint)
@@ -222,26 +231,19 @@ fn seaweedfs_s3_round_trip() {
         }
         std::thread::sleep(std::time::Duration::from_millis(250));
     }
-    let result = std::panic::catch_unwind(|| {
-        assert!(ok, "SeaweedFS did not accept a put within 15 s");
-        let cache = tempfile::tempdir().unwrap();
-        let src = ObjectSource::new(
-            Arc::new(store),
-            "s3://scipad/kitti",
-            "kitti",
-            Some(cache.path()),
-        )
-        .unwrap();
-        let a = src.read("2011_09_26/calib_cam_to_cam.txt").unwrap();
-        let b = src.read("2011_09_26/calib_cam_to_cam.txt").unwrap();
-        assert_eq!(a, b);
-        assert!(a.starts_with(b"R_rect_00"));
-        assert_eq!(src.cache_stats().hits, 1);
-        assert_eq!(src.list_dir("").unwrap().dirs, ["2011_09_26"]);
-    });
-    let _ = child.kill();
-    let _ = child.wait();
-    if let Err(e) = result {
-        std::panic::resume_unwind(e);
-    }
+    assert!(ok, "SeaweedFS did not accept a put within 15 s");
+    let cache = tempfile::tempdir().unwrap();
+    let src = ObjectSource::new(
+        Arc::new(store),
+        "s3://scipad/kitti",
+        "kitti",
+        Some(cache.path()),
+    )
+    .unwrap();
+    let a = src.read("2011_09_26/calib_cam_to_cam.txt").unwrap();
+    let b = src.read("2011_09_26/calib_cam_to_cam.txt").unwrap();
+    assert_eq!(a, b);
+    assert!(a.starts_with(b"R_rect_00"));
+    assert_eq!(src.cache_stats().hits, 1);
+    assert_eq!(src.list_dir("").unwrap().dirs, ["2011_09_26"]);
 }
