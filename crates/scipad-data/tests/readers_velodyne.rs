@@ -13,6 +13,8 @@ use scipad_data::velodyne::{
 };
 use scipad_data::DataError;
 
+mod readers_common;
+
 const W: usize = 20;
 const H: usize = 10;
 
@@ -199,4 +201,123 @@ fn lidar_size_not_multiple_of_16_names_file_and_size() {
         parse_velodyne("x.bin", &[]).unwrap(),
         Vec::<[f32; 4]>::new()
     );
+}
+
+/// A NumPy transcription of Monodepth2's `kitti_utils.generate_depth_map` (vel_depth=False),
+/// written from its published steps; used only by the cross-check below.
+const NUMPY_REFERENCE: &str = r#"
+import sys
+from collections import Counter
+import numpy as np
+
+calib_dir, scan, cam, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+
+def read_calib(path):
+    data = {}
+    for line in open(path):
+        key, value = line.split(':', 1)
+        value = value.strip()
+        try:
+            data[key] = np.array([float(t) for t in value.split(' ')])
+        except ValueError:
+            data[key] = value
+    return data
+
+c2c = read_calib(calib_dir + '/calib_cam_to_cam.txt')
+v2c = read_calib(calib_dir + '/calib_velo_to_cam.txt')
+velo2cam = np.vstack((np.hstack((v2c['R'].reshape(3, 3), v2c['T'][..., np.newaxis])), np.array([0, 0, 0, 1.0])))
+im_shape = c2c['S_rect_02'][::-1].astype(np.int32)
+r_cam2rect = np.eye(4)
+r_cam2rect[:3, :3] = c2c['R_rect_00'].reshape(3, 3)
+p_rect = c2c['P_rect_0' + str(cam)].reshape(3, 4)
+p_velo2im = np.dot(np.dot(p_rect, r_cam2rect), velo2cam)
+velo = np.fromfile(scan, dtype=np.float32).reshape(-1, 4)
+velo[:, 3] = 1.0
+velo = velo[velo[:, 0] >= 0, :]
+pts = np.dot(p_velo2im, velo.T).T
+pts[:, :2] = pts[:, :2] / pts[:, 2][..., np.newaxis]
+pts[:, 0] = np.round(pts[:, 0]) - 1
+pts[:, 1] = np.round(pts[:, 1]) - 1
+keep = (pts[:, 0] >= 0) & (pts[:, 1] >= 0) & (pts[:, 0] < im_shape[1]) & (pts[:, 1] < im_shape[0])
+pts = pts[keep, :]
+depth = np.zeros(im_shape[:2])
+depth[pts[:, 1].astype(int), pts[:, 0].astype(int)] = pts[:, 2]
+inds = pts[:, 1] * (depth.shape[1] - 1) + pts[:, 0] - 1
+for dd in [i for i, n in Counter(inds).items() if n > 1]:
+    sel = np.where(inds == dd)[0]
+    depth[int(pts[sel[0], 1]), int(pts[sel[0], 0])] = pts[sel, 2].min()
+depth[depth < 0] = 0
+depth.astype(np.float32).tofile(out)
+"#;
+
+/// Bit-for-bit agreement with NumPy on a 120k-point synthetic scan and the real
+/// 2011_09_26 calibration, for cameras 2 and 3.
+#[test]
+#[ignore = "needs python3 with numpy (not in CI); run with --ignored to cross-check against NumPy"]
+fn matches_numpy_reference_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("calib_cam_to_cam.txt"),
+        readers_common::CAM_TO_CAM,
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("calib_velo_to_cam.txt"),
+        readers_common::VELO_TO_CAM,
+    )
+    .unwrap();
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u32 << 24) as f32
+    };
+    // A rough driving scene: points out to 80 m all around, ground to 1.5 m above the sensor.
+    let points: Vec<[f32; 4]> = (0..120_000)
+        .map(|_| {
+            [
+                -80.0 + 160.0 * next(),
+                -40.0 + 80.0 * next(),
+                -2.5 + 4.0 * next(),
+                next(),
+            ]
+        })
+        .collect();
+    let scan = dir.path().join("0000000000.bin");
+    write_velodyne(&scan, &points).unwrap();
+    for cam in [2usize, 3] {
+        let out = dir.path().join(format!("numpy_{cam}.f32"));
+        let status = std::process::Command::new("python3")
+            .args(["-c", NUMPY_REFERENCE])
+            .arg(dir.path())
+            .arg(&scan)
+            .arg(cam.to_string())
+            .arg(&out)
+            .status()
+            .expect("python3 runs");
+        assert!(
+            status.success(),
+            "the NumPy reference failed (is numpy installed?)"
+        );
+        let bytes = std::fs::read(&out).unwrap();
+        let reference: Vec<f32> = bytes
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        let map = generate_depth_map(dir.path(), &scan, cam).unwrap();
+        assert_eq!((map.width, map.height), (1242, 375));
+        assert!(map.valid_count() > 5_000, "{}", map.valid_count());
+        let differing = map
+            .data
+            .iter()
+            .zip(&reference)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        println!(
+            "camera {cam}: {} valid pixels, {differing} differ from NumPy",
+            map.valid_count()
+        );
+        assert_eq!(differing, 0);
+    }
 }
