@@ -128,7 +128,8 @@ pub fn project_to_depth_map(
     }
     // im_shape = S_rect_02[::-1].astype(np.int32): (height, width), truncated.
     let [sw, sh] = cam2cam.cameras[2].s_rect;
-    if !(sw >= 1.0 && sh >= 1.0 && sw < 1e6 && sh < 1e6) {
+    // Bounded so that a corrupt calibration cannot ask for a huge allocation.
+    if !(sw >= 1.0 && sh >= 1.0 && sw < 65536.0 && sh < 65536.0 && sw * sh < (1u64 << 28) as f64) {
         return Err(DataError::Invalid(format!(
             "S_rect_02 = {sw} {sh} is not an image size"
         )));

@@ -201,6 +201,17 @@ fn lidar_size_not_multiple_of_16_names_file_and_size() {
         parse_velodyne("x.bin", &[]).unwrap(),
         Vec::<[f32; 4]>::new()
     );
+    let (c, v) = calib();
+    assert!(
+        project_to_depth_map(&c, &v, &[], 4).is_err(),
+        "camera 4 does not exist"
+    );
+    let mut huge = c.clone();
+    huge.cameras[2].s_rect = [1e9, 1e9];
+    assert!(
+        project_to_depth_map(&huge, &v, &[], 2).is_err(),
+        "a corrupt size is refused, not allocated"
+    );
 }
 
 /// A NumPy transcription of Monodepth2's `kitti_utils.generate_depth_map` (vel_depth=False),
