@@ -211,8 +211,16 @@ impl SynthOptions {
         }
     }
 
+    /// `(width, height)` of the rendered images: the override, else the preset's.
     pub fn image_size(&self) -> (usize, usize) {
         self.size.unwrap_or(self.preset.size())
+    }
+}
+
+impl Default for SynthOptions {
+    /// [`SynthOptions::new`] writing to `./synth`.
+    fn default() -> Self {
+        SynthOptions::new("synth")
     }
 }
 

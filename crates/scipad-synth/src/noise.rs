@@ -39,11 +39,14 @@ pub fn value2(seed: u64, x: f64, y: f64) -> f64 {
     ab + (cd - ab) * ty
 }
 
-/// Band-limited fractal noise, zero mean, roughly in [-1, 1].
+/// Band-limited fractal noise, zero mean, mostly in [-1, 1].
 ///
 /// `base_wavelength` (metres) is the coarsest octave; each next octave halves the
 /// wavelength and multiplies the amplitude by `gain`. `footprint` is the size of one pixel
-/// on the surface (metres): an octave fades out between wavelengths of 4 and 2 footprints.
+/// on the surface (metres): an octave fades out between wavelengths of 6 and 3 footprints,
+/// so what is left is smooth enough at pixel scale for bilinear sampling to reproduce it.
+/// The sum is normalised by the first four octaves only, so fine detail keeps its contrast
+/// (what photometric matching needs) instead of being diluted by octaves that are gone.
 pub fn fbm(
     seed: u64,
     x: f64,
@@ -54,11 +57,14 @@ pub fn fbm(
     footprint: f64,
 ) -> f64 {
     let mut sum = 0.0;
-    let mut norm = 0.0;
+    let norm = (0..octaves.min(4))
+        .map(|k| gain.powi(k as i32))
+        .sum::<f64>()
+        .max(1e-12);
     let mut amp = 1.0;
     let mut wl = base_wavelength;
     for k in 0..octaves {
-        let fade = smoothstep(2.0, 4.0, wl / footprint.max(1e-9));
+        let fade = smoothstep(3.0, 6.0, wl / footprint.max(1e-9));
         if fade > 0.0 {
             let s = seed.wrapping_add(0x51_7cc1_b727_220a_u64.wrapping_mul(k as u64 + 1));
             // Rotate each octave a little so lattice axes do not line up across octaves.
@@ -66,7 +72,6 @@ pub fn fbm(
             let (u, v) = (cs * x - sn * y, sn * x + cs * y);
             sum += amp * fade * (2.0 * value2(s, u / wl, v / wl) - 1.0);
         }
-        norm += amp;
         amp *= gain;
         wl *= 0.5;
     }

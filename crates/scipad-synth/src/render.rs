@@ -67,8 +67,11 @@ pub fn render_camera(
                     match scene.trace(&visible, cam.t, d, f64::INFINITY) {
                         Some(hit) => {
                             let dist = hit.t * d.norm();
-                            let cos = (hit.normal.dot(d) / d.norm()).abs().max(0.1);
-                            let footprint = dist * pixel_angle / cos;
+                            // Footprint: the geometric mean of the pixel's extent across
+                            // (dist * angle) and along (/ cos) the view direction, so grazing
+                            // surfaces keep detail across; the 3x3 rays take care of the rest.
+                            let cos = (hit.normal.dot(d) / d.norm()).abs().max(0.05);
+                            let footprint = dist * pixel_angle / cos.sqrt();
                             let s = scene.shade(boxes, &hit, footprint);
                             for c in 0..3 {
                                 acc[c] += s.rgb[c];

@@ -593,9 +593,9 @@ impl Scene {
         match l {
             Some(l) if (ROAD_LEFT..=ROAD_RIGHT).contains(&l) => {
                 let s = sl.map(|x| x.0).unwrap_or(0.0);
-                let n = fbm(seed ^ 0xa5, a, b, 3.0, 9, 0.72, fp);
+                let n = fbm(seed ^ 0xa5, a, b, 3.0, 10, 0.8, fp);
                 let patch = fbm(seed ^ 0xa6, a, b, 12.0, 2, 0.5, fp);
-                let g = 0.30 + 0.20 * n + 0.05 * patch;
+                let g = (0.32 + 0.55 * n + 0.05 * patch).clamp(0.03, 0.9);
                 let asphalt = [g, g, g * 1.04];
                 // Marking coverage, anti-aliased over one footprint.
                 let line = |centre: f64, half: f64| {
@@ -629,14 +629,14 @@ impl Scene {
                     smoothstep(-fp / 2.0, fp / 2.0, d - 0.27)
                 };
                 let j = joint(s).max(joint(l));
-                let n = fbm(seed ^ 0xb1, a, b, 2.0, 8, 0.7, fp);
-                let g = 0.56 + 0.16 * n - 0.18 * j;
+                let n = fbm(seed ^ 0xb1, a, b, 2.0, 9, 0.8, fp);
+                let g = (0.56 + 0.5 * n - 0.18 * j).clamp(0.03, 0.97);
                 ([g * 1.02, g, g * 0.96], Class::Sidewalk)
             }
             _ => {
-                let n = fbm(seed ^ 0xc3, a, b, 4.0, 9, 0.7, fp);
+                let n = fbm(seed ^ 0xc3, a, b, 4.0, 10, 0.8, fp);
                 let m = fbm(seed ^ 0xc4, a, b, 15.0, 2, 0.5, fp);
-                let k = 1.0 + 0.6 * n;
+                let k = (1.0 + 1.0 * n).clamp(0.1, 2.5);
                 ([(0.30 + 0.1 * m) * k, 0.36 * k, 0.16 * k], Class::Terrain)
             }
         }
@@ -665,8 +665,8 @@ fn box_albedo(b: &Obb, axis: usize, p: Vec3, fp: f64) -> ([f64; 3], Class) {
     };
     match b.material {
         Material::Building { albedo, seed } => {
-            let n = fbm(seed, h, y + 7.0 * axis as f64, 2.5, 9, 0.72, fp);
-            let wall = albedo.map(|a| a * (1.0 + 0.45 * n));
+            let n = fbm(seed, h, y + 7.0 * axis as f64, 2.5, 10, 0.8, fp);
+            let wall = albedo.map(|a| (a * (1.0 + 1.0 * n)).clamp(0.03, 0.97));
             if axis == 1 {
                 let g = 0.35 + 0.15 * n;
                 return ([g, g, g], Class::Building);
@@ -698,10 +698,10 @@ fn box_albedo(b: &Obb, axis: usize, p: Vec3, fp: f64) -> ([f64; 3], Class) {
             (rgb.map(|x| x.clamp(0.0, 1.0)), Class::Building)
         }
         Material::CarBody { albedo, seed } => {
-            let n = fbm(seed, h, y + 3.0 * axis as f64, 1.2, 7, 0.7, fp);
+            let n = fbm(seed, h, y + 3.0 * axis as f64, 1.2, 8, 0.8, fp);
             // Dark band along the bottom (bumpers, wheels).
             let band = smoothstep(-fp / 2.0, fp / 2.0, 0.22 - y);
-            let body = albedo.map(|a| a * (1.0 + 0.35 * n));
+            let body = albedo.map(|a| a * (1.0 + 0.7 * n));
             let dark = 0.08 + 0.04 * n;
             (
                 body.map(|x| lerp(x, dark, band).clamp(0.0, 1.0)),
