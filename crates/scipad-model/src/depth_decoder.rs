@@ -34,7 +34,9 @@ pub struct ReflectConv3x3 {
 impl ReflectConv3x3 {
     /// Builds a `in_channels → out_channels` layer.
     pub fn new(in_channels: usize, out_channels: usize, device: &Device) -> Self {
-        Self { conv: Conv2dConfig::new([in_channels, out_channels], [3, 3]).init(device) }
+        Self {
+            conv: Conv2dConfig::new([in_channels, out_channels], [3, 3]).init(device),
+        }
     }
 
     /// # Shapes
@@ -56,7 +58,9 @@ pub struct ConvBlock {
 impl ConvBlock {
     /// Builds a `in_channels → out_channels` block.
     pub fn new(in_channels: usize, out_channels: usize, device: &Device) -> Self {
-        Self { conv: ReflectConv3x3::new(in_channels, out_channels, device) }
+        Self {
+            conv: ReflectConv3x3::new(in_channels, out_channels, device),
+        }
     }
 
     /// # Shapes
@@ -109,14 +113,23 @@ impl DepthDecoderConfig {
             .collect();
         let upconv_1 = (0..5)
             .map(|i| {
-                let skip = if self.use_skips && i > 0 { enc[i - 1] } else { 0 };
+                let skip = if self.use_skips && i > 0 {
+                    enc[i - 1]
+                } else {
+                    0
+                };
                 ConvBlock::new(dec[i] + skip, dec[i], device)
             })
             .collect();
         let dispconv = (0..NUM_SCALES)
             .map(|s| ReflectConv3x3::new(dec[s], 1, device))
             .collect();
-        DepthDecoder { upconv_0, upconv_1, dispconv, use_skips: self.use_skips }
+        DepthDecoder {
+            upconv_0,
+            upconv_1,
+            dispconv,
+            use_skips: self.use_skips,
+        }
     }
 }
 
@@ -143,7 +156,11 @@ impl DepthDecoder {
     /// # Panics
     /// If `features` does not hold five stages; [`crate::depth_net::DepthNet`] guarantees it.
     pub fn forward(&self, features: &[Tensor<4>]) -> [Tensor<4>; NUM_SCALES] {
-        assert_eq!(features.len(), 5, "DepthDecoder needs the five ResNet stages");
+        assert_eq!(
+            features.len(),
+            5,
+            "DepthDecoder needs the five ResNet stages"
+        );
         let mut x = features[4].clone(); // [b, enc4, H/32, W/32]
         let mut disps: [Option<Tensor<4>>; NUM_SCALES] = Default::default();
         for i in (0..5).rev() {

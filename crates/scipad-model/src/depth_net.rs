@@ -88,7 +88,9 @@ impl DepthNet {
     /// [`InputSizeError`] for a size that is not a multiple of 32 or a wrong channel count.
     pub fn forward(&self, image: Tensor<4>) -> Result<DepthOutput, InputSizeError> {
         let features = self.encoder.forward(image)?; // 5 stages, H/2 .. H/32
-        Ok(DepthOutput { disp: self.decoder.forward(&features) })
+        Ok(DepthOutput {
+            disp: self.decoder.forward(&features),
+        })
     }
 
     /// Converts a disparity with this network's depth range; see [`disp_to_depth`].

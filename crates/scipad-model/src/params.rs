@@ -11,6 +11,7 @@ use burn::tensor::{Device, Gradients, Tensor};
 
 use crate::depth_net::DepthNetConfig;
 use crate::pose_baseline::BaselinePoseNetConfig;
+use crate::pose_scipad::ScipadPoseNetConfig;
 use crate::resnet::ModelSize;
 
 /// Number of scalar parameters of a module.
@@ -32,7 +33,10 @@ impl ParamCount {
 impl core::ops::Add for ParamCount {
     type Output = ParamCount;
     fn add(self, rhs: ParamCount) -> ParamCount {
-        ParamCount { trainable: self.trainable + rhs.trainable, frozen: self.frozen + rhs.frozen }
+        ParamCount {
+            trainable: self.trainable + rhs.trainable,
+            frozen: self.frozen + rhs.frozen,
+        }
     }
 }
 
@@ -158,17 +162,13 @@ impl ModuleVisitor for CoverageVisitor<'_> {
 /// `module` must be the autodiff module the loss was computed with. Reads every gradient back
 /// to the host, so it is meant for tests and diagnostics on small networks.
 pub fn gradient_coverage<M: Module>(module: &M, grads: &Gradients) -> GradientCoverage {
-    let mut visitor = CoverageVisitor { grads, path: Vec::new(), coverage: Default::default() };
+    let mut visitor = CoverageVisitor {
+        grads,
+        path: Vec::new(),
+        coverage: Default::default(),
+    };
     module.visit(&mut visitor);
     visitor.coverage
-}
-
-/// Reference sizes of the paper's architecture (full size, ResNet-18), in parameters.
-pub mod reference {
-    /// Monodepth2 DepthNet (ResNet-18 encoder without fc + decoder).
-    pub const DEPTH_NET: usize = 14_300_000;
-    /// Monodepth2 "separate_resnet" PoseNet.
-    pub const BASELINE_POSE_NET: usize = 12_500_000;
 }
 
 fn millions(n: usize) -> String {
@@ -178,42 +178,56 @@ fn millions(n: usize) -> String {
 /// The parameter table for the networks built at `size`, printed by `scipad params`.
 ///
 /// Columns: network, trainable, frozen, total, and the reference size of the paper's
-/// architecture (full size only). The networks are built on the flex CPU device.
-///
-/// SCIPaD's PoseNet is not listed yet: its module (`crate::pose_scipad`) is being written
-/// separately and will add its row.
+/// architecture (full size only). The networks are built on the flex CPU device. SCIPaD's
+/// PoseNet comes from [`crate::pose_scipad`] with its default (paper) configuration, whose
+/// frozen ResNet-50 stops after layer3 (8.5 M frozen instead of the full 23.5 M).
 pub fn parameter_report(size: ModelSize) -> String {
     let device = Device::flex();
-    let rows: Vec<(&str, ParamCount, Option<usize>)> = vec![
+    let mut rows: Vec<(&str, Result<ParamCount, String>, &str)> = vec![
         (
             "DepthNet (ResNet-18)",
-            count_parameters(&DepthNetConfig::new().with_size(size).init(&device)),
-            Some(reference::DEPTH_NET),
+            Ok(count_parameters(
+                &DepthNetConfig::new().with_size(size).init(&device),
+            )),
+            "~14.3 M",
         ),
         (
             "Baseline PoseNet (ResNet-18, 6-ch)",
-            count_parameters(&BaselinePoseNetConfig::new().with_size(size).init(&device)),
-            Some(reference::BASELINE_POSE_NET),
+            Ok(count_parameters(
+                &BaselinePoseNetConfig::new().with_size(size).init(&device),
+            )),
+            "~12.5 M",
         ),
     ];
+    let scipad = ScipadPoseNetConfig::new()
+        .with_size(size)
+        .init(&device)
+        .map(|net| count_parameters(&net))
+        .map_err(|e| e.to_string());
+    rows.push(("SCIPaD PoseNet", scipad, "~13.0 M + 8.5 M frozen"));
+
     let mut out = format!("Parameters, model size `{size}`\n");
     out.push_str(&format!(
-        "{:<36} {:>12} {:>12} {:>12} {:>12}\n",
-        "network", "trainable", "frozen", "total", "reference"
+        "{:<36} {:>12} {:>12} {:>12}   {}\n",
+        "network", "trainable", "frozen", "total", "reference (paper architecture)"
     ));
     for (name, count, reference) in rows {
-        let reference = match (size, reference) {
-            (ModelSize::Full, Some(r)) => format!("~{:.1} M", r as f64 / 1e6),
-            _ => "-".to_string(),
-        };
-        out.push_str(&format!(
-            "{:<36} {:>12} {:>12} {:>12} {:>12}\n",
-            name,
-            millions(count.trainable),
-            millions(count.frozen),
-            millions(count.total()),
+        let reference = if size == ModelSize::Full {
             reference
-        ));
+        } else {
+            "-"
+        };
+        match count {
+            Ok(count) => out.push_str(&format!(
+                "{:<36} {:>12} {:>12} {:>12}   {}\n",
+                name,
+                millions(count.trainable),
+                millions(count.frozen),
+                millions(count.total()),
+                reference
+            )),
+            Err(e) => out.push_str(&format!("{name:<36} cannot be built: {e}\n")),
+        }
     }
     out
 }

@@ -50,8 +50,7 @@ impl PoseDecoderConfig {
             squeeze: Conv2dConfig::new([self.encoder_channels, h], [1, 1]).init(device),
             pose_0: conv3(self.num_input_features * h),
             pose_1: conv3(h),
-            pose_2: Conv2dConfig::new([h, 6 * self.num_frames_to_predict_for], [1, 1])
-                .init(device),
+            pose_2: Conv2dConfig::new([h, 6 * self.num_frames_to_predict_for], [1, 1]).init(device),
             num_input_features: self.num_input_features,
             num_frames_to_predict_for: self.num_frames_to_predict_for,
         }

@@ -35,10 +35,17 @@ pub enum WeightFormat {
 impl WeightFormat {
     /// Format of `path` by its extension.
     pub fn from_path(path: &Path) -> Result<Self, PretrainedError> {
-        match path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
+        match path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase)
+            .as_deref()
+        {
             Some("pth" | "pt" | "bin") => Ok(WeightFormat::Pytorch),
             Some("safetensors") => Ok(WeightFormat::Safetensors),
-            _ => Err(PretrainedError::UnknownFormat { file: path.to_path_buf() }),
+            _ => Err(PretrainedError::UnknownFormat {
+                file: path.to_path_buf(),
+            }),
         }
     }
 }
@@ -168,18 +175,27 @@ pub fn torchvision_name(target: &str) -> String {
 
 /// Reads every tensor of a weight file, as name → data.
 fn read_all(path: &Path) -> Result<BTreeMap<String, TensorData>, PretrainedError> {
-    let read_err = |message: String| PretrainedError::Read { file: path.to_path_buf(), message };
+    let read_err = |message: String| PretrainedError::Read {
+        file: path.to_path_buf(),
+        message,
+    };
     if !path.is_file() {
         return Err(read_err("no such file".to_string()));
     }
     let tensors = match WeightFormat::from_path(path)? {
         WeightFormat::Pytorch => {
             let mut store = PytorchStore::from_file(path);
-            store.get_all_tensors().map_err(|e| read_err(e.to_string()))?.clone()
+            store
+                .get_all_tensors()
+                .map_err(|e| read_err(e.to_string()))?
+                .clone()
         }
         WeightFormat::Safetensors => {
             let mut store = SafetensorsStore::from_file(path);
-            store.get_all_tensors().map_err(|e| read_err(e.to_string()))?.clone()
+            store
+                .get_all_tensors()
+                .map_err(|e| read_err(e.to_string()))?
+                .clone()
         }
     };
     tensors
@@ -197,11 +213,12 @@ fn read_all(path: &Path) -> Result<BTreeMap<String, TensorData>, PretrainedError
 
 /// Converts `data` to f32 values (from f16/bf16/f32/f64).
 fn to_f32(data: TensorData, file: &Path, tensor: &str) -> Result<Vec<f32>, PretrainedError> {
-    data.try_into_vec_as::<f32>().map_err(|e| PretrainedError::Data {
-        file: file.to_path_buf(),
-        tensor: tensor.to_string(),
-        message: format!("cannot read as 32-bit floats: {e:?}"),
-    })
+    data.try_into_vec_as::<f32>()
+        .map_err(|e| PretrainedError::Data {
+            file: file.to_path_buf(),
+            tensor: tensor.to_string(),
+            message: format!("cannot read as 32-bit floats: {e:?}"),
+        })
 }
 
 /// Repeats a conv kernel `[out, 3, kh, kw]` `k` times along its input channels and divides
@@ -244,11 +261,13 @@ pub fn load_resnet_weights(
         let target_name = target.name.clone();
         let expected: Vec<usize> = target.shape.iter().copied().collect();
         let source_name = torchvision_name(&target_name);
-        let data = source.remove(&source_name).ok_or_else(|| PretrainedError::Missing {
-            file: path.to_path_buf(),
-            tensor: source_name.clone(),
-            target: target_name.clone(),
-        })?;
+        let data = source
+            .remove(&source_name)
+            .ok_or_else(|| PretrainedError::Missing {
+                file: path.to_path_buf(),
+                tensor: source_name.clone(),
+                target: target_name.clone(),
+            })?;
         let found: Vec<usize> = data.shape().iter().copied().collect();
         let wrong_shape = || PretrainedError::WrongShape {
             file: path.to_path_buf(),
@@ -274,19 +293,33 @@ pub fn load_resnet_weights(
         };
         let mut data = TensorData::new(values, expected.clone());
         if target.dtype != DType::F32 {
-            data = data.try_cast(target.dtype).map_err(|e| PretrainedError::Data {
-                file: path.to_path_buf(),
-                tensor: source_name.clone(),
-                message: format!("cannot convert to {:?}: {e:?}", target.dtype),
-            })?;
+            data = data
+                .try_cast(target.dtype)
+                .map_err(|e| PretrainedError::Data {
+                    file: path.to_path_buf(),
+                    tensor: source_name.clone(),
+                    message: format!("cannot convert to {:?}: {e:?}", target.dtype),
+                })?;
         }
         prepared.push(bridge::from_data(data, target_name.clone(), None));
-        loaded.push(LoadedTensor { source: source_name, target: target_name, shape: expected, repeated });
+        loaded.push(LoadedTensor {
+            source: source_name,
+            target: target_name,
+            shape: expected,
+            repeated,
+        });
     }
 
     let result = encoder.apply(prepared, None, None, false);
     if !result.errors.is_empty() || !result.missing.is_empty() {
-        return Err(PretrainedError::Apply { file: path.to_path_buf(), message: result.to_string() });
+        return Err(PretrainedError::Apply {
+            file: path.to_path_buf(),
+            message: result.to_string(),
+        });
     }
-    Ok(LoadReport { file: path.to_path_buf(), loaded, ignored: source.into_keys().collect() })
+    Ok(LoadReport {
+        file: path.to_path_buf(),
+        loaded,
+        ignored: source.into_keys().collect(),
+    })
 }

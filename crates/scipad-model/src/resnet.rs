@@ -59,7 +59,9 @@ impl ModelSize {
         match text.to_ascii_lowercase().as_str() {
             "full" => Ok(ModelSize::Full),
             "tiny" => Ok(ModelSize::Tiny),
-            other => Err(format!("unknown model size `{other}`: expected `full` or `tiny`")),
+            other => Err(format!(
+                "unknown model size `{other}`: expected `full` or `tiny`"
+            )),
         }
     }
 }
@@ -155,11 +157,21 @@ pub fn check_input_size(
     multiple: usize,
 ) -> Result<(), InputSizeError> {
     if height % multiple != 0 || width % multiple != 0 || height == 0 || width == 0 {
-        return Err(InputSizeError::NotMultiple { network, height, width, multiple });
+        return Err(InputSizeError::NotMultiple {
+            network,
+            height,
+            width,
+            multiple,
+        });
     }
     let minimum = 2 * multiple;
     if height < minimum || width < minimum {
-        return Err(InputSizeError::TooSmall { network, height, width, minimum });
+        return Err(InputSizeError::TooSmall {
+            network,
+            height,
+            width,
+            minimum,
+        });
     }
     Ok(())
 }
@@ -268,7 +280,10 @@ impl ResnetEncoderConfig {
 
 /// torchvision's `kaiming_normal_(mode="fan_out", nonlinearity="relu")`.
 fn kaiming_fan_out() -> Initializer {
-    Initializer::KaimingNormal { gain: core::f64::consts::SQRT_2, fan_out_only: true }
+    Initializer::KaimingNormal {
+        gain: core::f64::consts::SQRT_2,
+        fan_out_only: true,
+    }
 }
 
 fn conv(in_c: usize, out_c: usize, kernel: usize, stride: usize, device: &Device) -> Conv2d {

@@ -34,7 +34,10 @@ fn full_size_shapes_at_every_level() {
             assert_eq!(d.dims(), [1, 1, h >> s, w >> s], "scale {s} at {h}x{w}");
             let min: f32 = d.clone().min().into_scalar();
             let max: f32 = d.clone().max().into_scalar();
-            assert!(min > 0.0 && max < 1.0, "sigmoid range at scale {s}: {min}..{max}");
+            assert!(
+                min > 0.0 && max < 1.0,
+                "sigmoid range at scale {s}: {min}..{max}"
+            );
         }
     }
 }
@@ -42,10 +45,26 @@ fn full_size_shapes_at_every_level() {
 #[test]
 fn forward_rejects_bad_sizes_with_an_error() {
     let device = Device::flex();
-    let net = DepthNetConfig::new().with_size(ModelSize::Tiny).init(&device);
-    let err = net.forward(Tensor::zeros([1, 3, 100, 640], &device)).unwrap_err();
-    assert!(matches!(err, InputSizeError::NotMultiple { height: 100, width: 640, .. }), "{err}");
-    let err = net.forward(Tensor::zeros([1, 3, 192, 650], &device)).unwrap_err();
+    let net = DepthNetConfig::new()
+        .with_size(ModelSize::Tiny)
+        .init(&device);
+    let err = net
+        .forward(Tensor::zeros([1, 3, 100, 640], &device))
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            InputSizeError::NotMultiple {
+                height: 100,
+                width: 640,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let err = net
+        .forward(Tensor::zeros([1, 3, 192, 650], &device))
+        .unwrap_err();
     assert!(err.to_string().contains("192x650"), "{err}");
     assert!(net.forward(Tensor::zeros([1, 3, 64, 96], &device)).is_ok());
 }
@@ -53,15 +72,26 @@ fn forward_rejects_bad_sizes_with_an_error() {
 #[test]
 fn disp_to_depth_maps_onto_the_depth_range() {
     let device = Device::flex();
-    let disp = Tensor::<4>::from_data(TensorData::new(vec![0.0f32, 1.0, 0.5], [1, 1, 1, 3]), &device);
+    let disp = Tensor::<4>::from_data(
+        TensorData::new(vec![0.0f32, 1.0, 0.5], [1, 1, 1, 3]),
+        &device,
+    );
     let out = disp_to_depth(disp.clone(), 0.1, 100.0);
     // 1/100 + (10 - 1/100) * 0.5 = 5.005
     let expected = TensorData::new(vec![100.0f32, 0.1, 1.0 / 5.005], [1, 1, 1, 3]);
-    out.depth.to_data().assert_approx_eq::<f32>(&expected, Tolerance::rel_abs(1e-5, 1e-6));
+    out.depth
+        .to_data()
+        .assert_approx_eq::<f32>(&expected, Tolerance::rel_abs(1e-5, 1e-6));
     let expected = TensorData::new(vec![0.01f32, 10.0, 5.005], [1, 1, 1, 3]);
-    out.scaled_disp.to_data().assert_approx_eq::<f32>(&expected, Tolerance::rel_abs(1e-5, 1e-6));
+    out.scaled_disp
+        .to_data()
+        .assert_approx_eq::<f32>(&expected, Tolerance::rel_abs(1e-5, 1e-6));
     // SCIPaD's release uses 80 m.
-    let out = DepthNetConfig::new().with_max_depth(80.0).with_size(ModelSize::Tiny).init(&device).depth(disp);
+    let out = DepthNetConfig::new()
+        .with_max_depth(80.0)
+        .with_size(ModelSize::Tiny)
+        .init(&device)
+        .depth(disp);
     let max: f32 = out.depth.max().into_scalar();
     assert!((max - 80.0).abs() < 1e-3, "{max}");
 }
@@ -69,7 +99,10 @@ fn disp_to_depth_maps_onto_the_depth_range() {
 #[test]
 fn nearest_upsampling_copies_each_pixel_into_a_2x2_block() {
     let device = Device::flex();
-    let x = Tensor::<4>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0], [1, 1, 2, 3]), &device);
+    let x = Tensor::<4>::from_data(
+        TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0], [1, 1, 2, 3]),
+        &device,
+    );
     let y = upsample_nearest_x2(x);
     let expected = TensorData::new(
         vec![
@@ -87,7 +120,9 @@ fn nearest_upsampling_copies_each_pixel_into_a_2x2_block() {
 fn gradients_reach_every_parameter(device: Device) {
     let device = device.autodiff();
     device.seed(3);
-    let net = DepthNetConfig::new().with_size(ModelSize::Tiny).init(&device);
+    let net = DepthNetConfig::new()
+        .with_size(ModelSize::Tiny)
+        .init(&device);
     let out = net.forward(image(&device, [2, 3, 64, 96])).unwrap();
     // Random weights so batch norm's mean subtraction cannot cancel the gradient.
     let loss = out
@@ -98,7 +133,11 @@ fn gradients_reach_every_parameter(device: Device) {
         .unwrap();
     let grads = loss.backward();
     let coverage = gradient_coverage(&net, &grads);
-    assert!(coverage.trainable > 80, "only {} parameters checked", coverage.trainable);
+    assert!(
+        coverage.trainable > 80,
+        "only {} parameters checked",
+        coverage.trainable
+    );
     assert_eq!(coverage.frozen, 0);
     assert!(coverage.is_complete(), "{coverage:#?}");
 }
@@ -117,12 +156,17 @@ fn gradients_reach_every_parameter_on_ndarray() {
 fn frozen_encoder_gets_no_gradient() {
     use burn::module::Module;
     let device = Device::flex().autodiff();
-    let mut net = DepthNetConfig::new().with_size(ModelSize::Tiny).init(&device);
+    let mut net = DepthNetConfig::new()
+        .with_size(ModelSize::Tiny)
+        .init(&device);
     net.encoder = net.encoder.no_grad();
     let out = net.forward(image(&device, [2, 3, 64, 64])).unwrap();
     let grads = out.disp[0].clone().mean().backward();
     let coverage = gradient_coverage(&net, &grads);
     assert!(coverage.frozen > 0);
     assert!(coverage.frozen_with_grad.is_empty(), "{coverage:#?}");
-    assert!(coverage.trainable_without_grad.iter().all(|p| !p.starts_with("encoder")));
+    assert!(coverage
+        .trainable_without_grad
+        .iter()
+        .all(|p| !p.starts_with("encoder")));
 }

@@ -31,8 +31,16 @@ const POSE_DECODER: usize = 131_328 + 2 * 590_080 + 1_542;
 fn resnet_encoders_match_torchvision() {
     let device = Device::flex();
     let r18 = ResnetEncoderConfig::new().init(&device);
-    assert_eq!(count_parameters(&r18), ParamCount { trainable: RESNET18_NO_FC, frozen: 0 });
-    let r50 = ResnetEncoderConfig::new().with_depth(ResnetDepth::Resnet50).init(&device);
+    assert_eq!(
+        count_parameters(&r18),
+        ParamCount {
+            trainable: RESNET18_NO_FC,
+            frozen: 0
+        }
+    );
+    let r50 = ResnetEncoderConfig::new()
+        .with_depth(ResnetDepth::Resnet50)
+        .init(&device);
     assert_eq!(count_parameters(&r50).trainable, RESNET50_NO_FC);
     // The frozen branch without layer4: about 8.5 M.
     let r50_3 = ResnetEncoderConfig::new()
@@ -41,7 +49,13 @@ fn resnet_encoders_match_torchvision() {
         .init(&device)
         .no_grad();
     let count = count_parameters(&r50_3);
-    assert_eq!(count, ParamCount { trainable: 0, frozen: RESNET50_NO_FC - RESNET50_LAYER4 });
+    assert_eq!(
+        count,
+        ParamCount {
+            trainable: 0,
+            frozen: RESNET50_NO_FC - RESNET50_LAYER4
+        }
+    );
     assert_eq!(count.frozen, 8_543_296);
 }
 
@@ -57,7 +71,9 @@ fn networks_match_the_reference_sizes() {
 #[test]
 fn frozen_parameters_are_counted_separately_on_any_device() {
     for device in [Device::flex(), Device::flex().autodiff()] {
-        let mut net = DepthNetConfig::new().with_size(ModelSize::Tiny).init(&device);
+        let mut net = DepthNetConfig::new()
+            .with_size(ModelSize::Tiny)
+            .init(&device);
         let all = count_parameters(&net);
         let encoder = count_parameters(&net.encoder);
         net.encoder = net.encoder.no_grad();
@@ -72,10 +88,30 @@ fn frozen_parameters_are_counted_separately_on_any_device() {
 fn report_lists_networks_with_reference_numbers() {
     let report = parameter_report(ModelSize::Full);
     println!("{report}");
-    let depth = report.lines().find(|l| l.starts_with("DepthNet")).expect("DepthNet row");
-    assert!(depth.contains("14.33 M") && depth.contains("~14.3 M"), "{depth}");
-    let pose = report.lines().find(|l| l.starts_with("Baseline PoseNet")).expect("PoseNet row");
-    assert!(pose.contains("12.50 M") && pose.contains("~12.5 M"), "{pose}");
+    let depth = report
+        .lines()
+        .find(|l| l.starts_with("DepthNet"))
+        .expect("DepthNet row");
+    assert!(
+        depth.contains("14.33 M") && depth.contains("~14.3 M"),
+        "{depth}"
+    );
+    let pose = report
+        .lines()
+        .find(|l| l.starts_with("Baseline PoseNet"))
+        .expect("PoseNet row");
+    assert!(
+        pose.contains("12.50 M") && pose.contains("~12.5 M"),
+        "{pose}"
+    );
+    let scipad = report
+        .lines()
+        .find(|l| l.starts_with("SCIPaD PoseNet"))
+        .expect("SCIPaD row");
+    assert!(scipad.contains("~13.0 M + 8.5 M frozen"), "{scipad}");
     let tiny = parameter_report(ModelSize::Tiny);
-    assert!(tiny.contains("`tiny`") && !tiny.contains("14.33 M"), "{tiny}");
+    assert!(
+        tiny.contains("`tiny`") && !tiny.contains("14.33 M"),
+        "{tiny}"
+    );
 }

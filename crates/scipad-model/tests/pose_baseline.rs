@@ -39,15 +39,26 @@ fn full_size_shapes_at_every_level() {
 #[test]
 fn forward_pair_concatenates_in_the_given_order() {
     let device = Device::flex();
-    let net = BaselinePoseNetConfig::new().with_size(ModelSize::Tiny).init(&device);
+    let net = BaselinePoseNetConfig::new()
+        .with_size(ModelSize::Tiny)
+        .init(&device);
     let a = image(&device, [2, 3, 64, 96]);
     let b = image(&device, [2, 3, 64, 96]);
-    let direct = net.forward(Tensor::cat(vec![a.clone(), b.clone()], 1)).unwrap();
+    let direct = net
+        .forward(Tensor::cat(vec![a.clone(), b.clone()], 1))
+        .unwrap();
     let pair = net.forward_pair(a.clone(), b.clone()).unwrap();
     let swapped = net.forward_pair(b, a).unwrap();
-    pair.axisangle.to_data().assert_approx_eq::<f32>(&direct.axisangle.to_data(), Tolerance::absolute(1e-7));
-    pair.translation.to_data().assert_approx_eq::<f32>(&direct.translation.to_data(), Tolerance::absolute(1e-7));
-    let diff: f32 = (pair.translation - swapped.translation).abs().max().into_scalar();
+    pair.axisangle
+        .to_data()
+        .assert_approx_eq::<f32>(&direct.axisangle.to_data(), Tolerance::absolute(1e-7));
+    pair.translation
+        .to_data()
+        .assert_approx_eq::<f32>(&direct.translation.to_data(), Tolerance::absolute(1e-7));
+    let diff: f32 = (pair.translation - swapped.translation)
+        .abs()
+        .max()
+        .into_scalar();
     assert!(diff > 0.0, "swapping the frames must change the prediction");
 }
 
@@ -56,8 +67,13 @@ fn forward_pair_concatenates_in_the_given_order() {
 #[test]
 fn decoder_output_is_the_scaled_mean_of_pose_2() {
     let device = Device::flex();
-    let net = BaselinePoseNetConfig::new().with_size(ModelSize::Tiny).init(&device);
-    let features = net.encoder.forward(image(&device, [2, 6, 64, 128])).unwrap();
+    let net = BaselinePoseNetConfig::new()
+        .with_size(ModelSize::Tiny)
+        .init(&device);
+    let features = net
+        .encoder
+        .forward(image(&device, [2, 6, 64, 128]))
+        .unwrap();
     let deepest = features[4].clone();
     let pose = net.decoder.forward(&[deepest.clone()]);
     let d = &net.decoder;
@@ -65,33 +81,71 @@ fn decoder_output_is_the_scaled_mean_of_pose_2() {
     let x = relu(d.pose_0.forward(x));
     let x = relu(d.pose_1.forward(x));
     let x = d.pose_2.forward(x); // [2, 6, 2, 4]
-    let mean = x.mean_dim(3).mean_dim(2).reshape([2, 1, 6]).mul_scalar(0.01);
+    let mean = x
+        .mean_dim(3)
+        .mean_dim(2)
+        .reshape([2, 1, 6])
+        .mul_scalar(0.01);
     let expected_rot = mean.clone().slice([0..2, 0..1, 0..3]);
     let expected_trans = mean.slice([0..2, 0..1, 3..6]);
-    pose.axisangle.to_data().assert_approx_eq::<f32>(&expected_rot.to_data(), Tolerance::absolute(1e-7));
-    pose.translation.to_data().assert_approx_eq::<f32>(&expected_trans.to_data(), Tolerance::absolute(1e-7));
+    pose.axisangle
+        .to_data()
+        .assert_approx_eq::<f32>(&expected_rot.to_data(), Tolerance::absolute(1e-7));
+    pose.translation
+        .to_data()
+        .assert_approx_eq::<f32>(&expected_trans.to_data(), Tolerance::absolute(1e-7));
 }
 
 #[test]
 fn forward_rejects_bad_sizes_with_an_error() {
     let device = Device::flex();
-    let net = BaselinePoseNetConfig::new().with_size(ModelSize::Tiny).init(&device);
-    let err = net.forward(Tensor::zeros([1, 6, 192, 630], &device)).unwrap_err();
-    assert!(matches!(err, InputSizeError::NotMultiple { multiple: 32, .. }), "{err}");
-    let err = net.forward(Tensor::zeros([1, 3, 192, 640], &device)).unwrap_err();
-    assert!(matches!(err, InputSizeError::Channels { expected: 6, got: 3, .. }), "{err}");
+    let net = BaselinePoseNetConfig::new()
+        .with_size(ModelSize::Tiny)
+        .init(&device);
+    let err = net
+        .forward(Tensor::zeros([1, 6, 192, 630], &device))
+        .unwrap_err();
+    assert!(
+        matches!(err, InputSizeError::NotMultiple { multiple: 32, .. }),
+        "{err}"
+    );
+    let err = net
+        .forward(Tensor::zeros([1, 3, 192, 640], &device))
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            InputSizeError::Channels {
+                expected: 6,
+                got: 3,
+                ..
+            }
+        ),
+        "{err}"
+    );
 }
 
 fn gradients_reach_every_parameter(device: Device) {
     let device = device.autodiff();
     device.seed(5);
-    let net = BaselinePoseNetConfig::new().with_size(ModelSize::Tiny).init(&device);
-    let pose = net.forward_pair(image(&device, [2, 3, 64, 96]), image(&device, [2, 3, 64, 96])).unwrap();
+    let net = BaselinePoseNetConfig::new()
+        .with_size(ModelSize::Tiny)
+        .init(&device);
+    let pose = net
+        .forward_pair(
+            image(&device, [2, 3, 64, 96]),
+            image(&device, [2, 3, 64, 96]),
+        )
+        .unwrap();
     let w = Tensor::<3>::random([2, 1, 3], Distribution::Normal(0.0, 1.0), &device);
     let loss = (pose.axisangle * w.clone()).sum() + (pose.translation * w).sum();
     let grads = loss.backward();
     let coverage = gradient_coverage(&net, &grads);
-    assert!(coverage.trainable > 60, "only {} parameters checked", coverage.trainable);
+    assert!(
+        coverage.trainable > 60,
+        "only {} parameters checked",
+        coverage.trainable
+    );
     assert!(coverage.is_complete(), "{coverage:#?}");
 }
 

@@ -58,7 +58,10 @@ fn torchvision_state_dict(depth: ResnetDepth, w: usize) -> BTreeMap<String, Entr
                 }
             }
             if b == 0 && (l > 0 || inplanes != planes * expansion) {
-                names.push((format!("{p}.downsample.0.weight"), vec![planes * expansion, inplanes, 1, 1]));
+                names.push((
+                    format!("{p}.downsample.0.weight"),
+                    vec![planes * expansion, inplanes, 1, 1],
+                ));
                 bn(&mut names, &format!("{p}.downsample.1"), planes * expansion);
             }
             inplanes = planes * expansion;
@@ -79,7 +82,11 @@ fn torchvision_state_dict(depth: ResnetDepth, w: usize) -> BTreeMap<String, Entr
             let values = (0..n)
                 .map(|i| {
                     let v = ((k * 7919 + i * 104_729) as f32 * 0.001).sin();
-                    if positive { v.abs() + 0.5 } else { v }
+                    if positive {
+                        v.abs() + 0.5
+                    } else {
+                        v
+                    }
                 })
                 .collect();
             (name, Entry::F32(shape, values))
@@ -124,7 +131,11 @@ fn crc32(bytes: &[u8]) -> u32 {
     for &b in bytes {
         crc ^= b as u32;
         for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
         }
     }
     !crc
@@ -214,9 +225,11 @@ fn write_pth(path: &Path, tensors: &BTreeMap<String, Entry>) {
     let mut storages = Vec::new();
     for (k, (name, entry)) in tensors.iter().enumerate() {
         let (storage, shape, bytes): (&str, Vec<usize>, Vec<u8>) = match entry {
-            Entry::F32(shape, values) => {
-                ("FloatStorage", shape.clone(), values.iter().flat_map(|v| v.to_le_bytes()).collect())
-            }
+            Entry::F32(shape, values) => (
+                "FloatStorage",
+                shape.clone(),
+                values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ),
             Entry::I64(v) => ("LongStorage", vec![], v.to_le_bytes().to_vec()),
         };
         let numel: usize = shape.iter().product();
@@ -259,11 +272,17 @@ fn write_pth(path: &Path, tensors: &BTreeMap<String, Entry>) {
 
 /// torchvision name of an encoder path (independent of the loader's own mapping).
 fn source_of(target: &str) -> String {
-    target.replace(".gamma", ".weight").replace(".beta", ".bias")
+    target
+        .replace(".gamma", ".weight")
+        .replace(".beta", ".bias")
 }
 
 /// Checks every encoder tensor against the file: equal values, conv1 repeated and divided.
-fn assert_every_tensor_arrived(encoder: &ResnetEncoder, file: &BTreeMap<String, Entry>, repeat: usize) {
+fn assert_every_tensor_arrived(
+    encoder: &ResnetEncoder,
+    file: &BTreeMap<String, Entry>,
+    repeat: usize,
+) {
     let tensors = encoder.collect(None, None, false);
     assert!(!tensors.is_empty());
     for tensor in &tensors {
@@ -271,12 +290,19 @@ fn assert_every_tensor_arrived(encoder: &ResnetEncoder, file: &BTreeMap<String, 
         let Some(Entry::F32(shape, values)) = file.get(&name) else {
             panic!("encoder tensor {} has no f32 source {name}", tensor.name);
         };
-        let got: Vec<f32> = bridge::to_data(tensor).unwrap().try_into_vec_as::<f32>().unwrap();
+        let got: Vec<f32> = bridge::to_data(tensor)
+            .unwrap()
+            .try_into_vec_as::<f32>()
+            .unwrap();
         let expected: Vec<f32> = if name == "conv1.weight" && repeat > 1 {
             let per_out = values.len() / shape[0];
             values
                 .chunks(per_out)
-                .flat_map(|k| std::iter::repeat_n(k, repeat).flatten().map(|v| v / repeat as f32))
+                .flat_map(|k| {
+                    std::iter::repeat_n(k, repeat)
+                        .flatten()
+                        .map(|v| v / repeat as f32)
+                })
                 .collect()
         } else {
             values.clone()
@@ -302,15 +328,27 @@ fn safetensors_resnet18_loads_every_tensor() {
     let report = load_resnet_weights(&mut encoder, &path).unwrap();
     assert_every_tensor_arrived(&encoder, &file, 1);
     // 20 conv/bn modules x their tensors: every f32 tensor but fc is used.
-    let f32_tensors = file.values().filter(|e| matches!(e, Entry::F32(..))).count();
+    let f32_tensors = file
+        .values()
+        .filter(|e| matches!(e, Entry::F32(..)))
+        .count();
     assert_eq!(report.loaded.len(), f32_tensors - 2);
     assert!(report.ignored.contains(&"fc.weight".to_string()));
     assert!(report.ignored.contains(&"fc.bias".to_string()));
-    assert!(report.ignored.iter().any(|n| n.ends_with("num_batches_tracked")));
-    assert!(report.to_string().contains("layer4.1.bn2.gamma <- layer4.1.bn2.weight"));
+    assert!(report
+        .ignored
+        .iter()
+        .any(|n| n.ends_with("num_batches_tracked")));
+    assert!(report
+        .to_string()
+        .contains("layer4.1.bn2.gamma <- layer4.1.bn2.weight"));
 
     // The loaded network runs and uses the loaded statistics (inference mode).
-    let x = Tensor::<4>::random([1, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &Device::flex());
+    let x = Tensor::<4>::random(
+        [1, 3, 64, 64],
+        Distribution::Uniform(0.0, 1.0),
+        &Device::flex(),
+    );
     let out = encoder.forward(x).unwrap();
     let v: f32 = out[4].clone().abs().mean().into_scalar();
     assert!(v.is_finite());
@@ -338,7 +376,10 @@ fn pth_resnet50_loads_every_tensor() {
     let mut encoder = tiny_encoder(ResnetDepth::Resnet50, 3, 4);
     let report = load_resnet_weights(&mut encoder, &path).unwrap();
     assert_every_tensor_arrived(&encoder, &file, 1);
-    assert_eq!(report.loaded.len(), encoder.collect(None, None, false).len());
+    assert_eq!(
+        report.loaded.len(),
+        encoder.collect(None, None, false).len()
+    );
 }
 
 #[test]
@@ -351,16 +392,30 @@ fn six_channel_conv1_is_the_rgb_kernel_duplicated_and_halved() {
     let mut encoder = tiny_encoder(ResnetDepth::Resnet18, 6, 4);
     let report = load_resnet_weights(&mut encoder, &path).unwrap();
     assert_every_tensor_arrived(&encoder, &file, 2);
-    let conv1 = report.loaded.iter().find(|t| t.target == "conv1.weight").unwrap();
-    assert_eq!((conv1.repeated, conv1.shape.clone()), (2, vec![16, 6, 7, 7]));
+    let conv1 = report
+        .loaded
+        .iter()
+        .find(|t| t.target == "conv1.weight")
+        .unwrap();
+    assert_eq!(
+        (conv1.repeated, conv1.shape.clone()),
+        (2, vec![16, 6, 7, 7])
+    );
 
     // A pair of identical frames then gives the 3-channel network's stem response.
     let mut rgb = tiny_encoder(ResnetDepth::Resnet18, 3, 4);
     load_resnet_weights(&mut rgb, &path).unwrap();
-    let x = Tensor::<4>::random([1, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &Device::flex());
+    let x = Tensor::<4>::random(
+        [1, 3, 64, 64],
+        Distribution::Uniform(0.0, 1.0),
+        &Device::flex(),
+    );
     let a = rgb.forward(x.clone()).unwrap();
     let b = encoder.forward(Tensor::cat(vec![x.clone(), x], 1)).unwrap();
-    a[0].to_data().assert_approx_eq::<f32>(&b[0].to_data(), burn::tensor::Tolerance::rel_abs(1e-4, 1e-5));
+    a[0].to_data().assert_approx_eq::<f32>(
+        &b[0].to_data(),
+        burn::tensor::Tolerance::rel_abs(1e-4, 1e-5),
+    );
 }
 
 #[test]
@@ -373,9 +428,17 @@ fn resnet50_without_layer4_ignores_layer4() {
     let mut encoder = tiny_encoder(ResnetDepth::Resnet50, 3, 3);
     let report = load_resnet_weights(&mut encoder, &path).unwrap();
     assert_every_tensor_arrived(&encoder, &file, 1);
-    assert!(report.loaded.iter().all(|t| !t.target.starts_with("layer4")));
-    assert!(report.ignored.contains(&"layer4.2.conv3.weight".to_string()));
-    assert!(report.loaded.iter().any(|t| t.target == "layer3.0.downsample.1.running_var"));
+    assert!(report
+        .loaded
+        .iter()
+        .all(|t| !t.target.starts_with("layer4")));
+    assert!(report
+        .ignored
+        .contains(&"layer4.2.conv3.weight".to_string()));
+    assert!(report
+        .loaded
+        .iter()
+        .any(|t| t.target == "layer3.0.downsample.1.running_var"));
 }
 
 #[test]
@@ -390,10 +453,16 @@ fn missing_and_wrong_shape_tensors_are_named_with_the_file() {
     let err = load_resnet_weights(&mut encoder, &path).unwrap_err();
     let message = err.to_string();
     assert!(matches!(err, PretrainedError::Missing { .. }), "{message}");
-    assert!(message.contains("layer2.0.downsample.1.running_var"), "{message}");
+    assert!(
+        message.contains("layer2.0.downsample.1.running_var"),
+        "{message}"
+    );
     assert!(message.contains("missing.safetensors"), "{message}");
     // Nothing was written.
-    assert_eq!(before, bridge::to_data(&encoder.collect(None, None, false)[0]).unwrap());
+    assert_eq!(
+        before,
+        bridge::to_data(&encoder.collect(None, None, false)[0]).unwrap()
+    );
 
     // Full-width ResNet-18 file into a tiny encoder: the first shape mismatch is reported.
     let file = torchvision_state_dict(ResnetDepth::Resnet18, 32);
@@ -401,12 +470,21 @@ fn missing_and_wrong_shape_tensors_are_named_with_the_file() {
     write_safetensors(&path, &file);
     let err = load_resnet_weights(&mut encoder, &path).unwrap_err();
     let message = err.to_string();
-    assert!(matches!(err, PretrainedError::WrongShape { .. }), "{message}");
-    assert!(message.contains("wide.safetensors") && message.contains("[32, 3, 7, 7]"), "{message}");
+    assert!(
+        matches!(err, PretrainedError::WrongShape { .. }),
+        "{message}"
+    );
+    assert!(
+        message.contains("wide.safetensors") && message.contains("[32, 3, 7, 7]"),
+        "{message}"
+    );
 
     // Wrong architecture: a ResNet-18 file into a ResNet-50 encoder.
-    let err = load_resnet_weights(&mut tiny_encoder(ResnetDepth::Resnet50, 3, 4), &dir.path().join("missing.safetensors"))
-        .unwrap_err();
+    let err = load_resnet_weights(
+        &mut tiny_encoder(ResnetDepth::Resnet50, 3, 4),
+        &dir.path().join("missing.safetensors"),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("layer1.0"), "{err}");
 }
 
@@ -415,20 +493,33 @@ fn unreadable_files_give_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let mut encoder = tiny_encoder(ResnetDepth::Resnet18, 3, 4);
     let err = load_resnet_weights(&mut encoder, &dir.path().join("absent.pth")).unwrap_err();
-    assert!(err.to_string().contains("absent.pth") && err.to_string().contains("no such file"), "{err}");
+    assert!(
+        err.to_string().contains("absent.pth") && err.to_string().contains("no such file"),
+        "{err}"
+    );
 
     let path = dir.path().join("weights.npz");
     std::fs::write(&path, b"x").unwrap();
     let err = load_resnet_weights(&mut encoder, &path).unwrap_err();
-    assert!(matches!(err, PretrainedError::UnknownFormat { .. }), "{err}");
+    assert!(
+        matches!(err, PretrainedError::UnknownFormat { .. }),
+        "{err}"
+    );
 
     let path = dir.path().join("garbage.safetensors");
     std::fs::write(&path, b"not a safetensors file").unwrap();
     let err = load_resnet_weights(&mut encoder, &path).unwrap_err();
-    assert!(matches!(err, PretrainedError::Read { .. }) && err.to_string().contains("garbage.safetensors"), "{err}");
+    assert!(
+        matches!(err, PretrainedError::Read { .. })
+            && err.to_string().contains("garbage.safetensors"),
+        "{err}"
+    );
 
     let path = dir.path().join("garbage.pth");
     std::fs::write(&path, b"not a pickle").unwrap();
     let err = load_resnet_weights(&mut encoder, &path).unwrap_err();
-    assert!(matches!(err, PretrainedError::Read { .. }) && err.to_string().contains("garbage.pth"), "{err}");
+    assert!(
+        matches!(err, PretrainedError::Read { .. }) && err.to_string().contains("garbage.pth"),
+        "{err}"
+    );
 }

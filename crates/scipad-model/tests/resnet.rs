@@ -21,7 +21,13 @@ fn tiny_resnet18_stage_shapes() {
     let dims: Vec<[usize; 4]> = features.iter().map(|f| f.dims()).collect();
     assert_eq!(
         dims,
-        vec![[2, 16, 32, 64], [2, 16, 16, 32], [2, 32, 8, 16], [2, 64, 4, 8], [2, 128, 2, 4]]
+        vec![
+            [2, 16, 32, 64],
+            [2, 16, 16, 32],
+            [2, 32, 8, 16],
+            [2, 64, 4, 8],
+            [2, 128, 2, 4]
+        ]
     );
 }
 
@@ -36,15 +42,21 @@ fn tiny_resnet50_stage_shapes_and_six_channel_input() {
     let dims: Vec<[usize; 4]> = features.iter().map(|f| f.dims()).collect();
     assert_eq!(
         dims,
-        vec![[1, 16, 32, 32], [1, 64, 16, 16], [1, 128, 8, 8], [1, 256, 4, 4], [1, 512, 2, 2]]
+        vec![
+            [1, 16, 32, 32],
+            [1, 64, 16, 16],
+            [1, 128, 8, 8],
+            [1, 256, 4, 4],
+            [1, 512, 2, 2]
+        ]
     );
 }
 
 #[test]
 fn stopping_after_layer3_skips_layer4() {
     let device = Device::flex();
-    let config = ResnetEncoderConfig::preset(ResnetDepth::Resnet50, ModelSize::Tiny, 3)
-        .with_num_layers(3);
+    let config =
+        ResnetEncoderConfig::preset(ResnetDepth::Resnet50, ModelSize::Tiny, 3).with_num_layers(3);
     let encoder = config.init(&device);
     assert!(encoder.layer4.is_none());
     assert!(encoder.layer3.is_some());
@@ -59,25 +71,48 @@ fn stopping_after_layer3_skips_layer4() {
 #[test]
 fn sizes_not_multiple_of_32_are_rejected() {
     let device = Device::flex();
-    let encoder = ResnetEncoderConfig::preset(ResnetDepth::Resnet18, ModelSize::Tiny, 3).init(&device);
-    let err = encoder.forward(Tensor::zeros([1, 3, 190, 640], &device)).unwrap_err();
+    let encoder =
+        ResnetEncoderConfig::preset(ResnetDepth::Resnet18, ModelSize::Tiny, 3).init(&device);
+    let err = encoder
+        .forward(Tensor::zeros([1, 3, 190, 640], &device))
+        .unwrap_err();
     assert_eq!(
         err,
-        InputSizeError::NotMultiple { network: "ResnetEncoder", height: 190, width: 640, multiple: 32 }
+        InputSizeError::NotMultiple {
+            network: "ResnetEncoder",
+            height: 190,
+            width: 640,
+            multiple: 32
+        }
     );
     assert!(err.to_string().contains("multiples of 32"), "{err}");
 
-    let err = encoder.forward(Tensor::zeros([1, 3, 32, 64], &device)).unwrap_err();
-    assert!(matches!(err, InputSizeError::TooSmall { minimum: 64, .. }), "{err}");
+    let err = encoder
+        .forward(Tensor::zeros([1, 3, 32, 64], &device))
+        .unwrap_err();
+    assert!(
+        matches!(err, InputSizeError::TooSmall { minimum: 64, .. }),
+        "{err}"
+    );
 
-    let err = encoder.forward(Tensor::zeros([1, 6, 64, 64], &device)).unwrap_err();
-    assert_eq!(err, InputSizeError::Channels { network: "ResnetEncoder", expected: 3, got: 6 });
+    let err = encoder
+        .forward(Tensor::zeros([1, 6, 64, 64], &device))
+        .unwrap_err();
+    assert_eq!(
+        err,
+        InputSizeError::Channels {
+            network: "ResnetEncoder",
+            expected: 3,
+            got: 6
+        }
+    );
 }
 
 #[test]
 fn input_is_normalised_inside_the_encoder() {
     let device = Device::flex();
-    let encoder = ResnetEncoderConfig::preset(ResnetDepth::Resnet18, ModelSize::Tiny, 3).init(&device);
+    let encoder =
+        ResnetEncoderConfig::preset(ResnetDepth::Resnet18, ModelSize::Tiny, 3).init(&device);
     let mut raw = encoder.clone();
     raw.normalize_input = false;
     let x = image(&device, [1, 3, 64, 64]);
@@ -85,7 +120,8 @@ fn input_is_normalised_inside_the_encoder() {
     let a = encoder.forward(x).unwrap();
     let b = raw.forward(normalised.clone()).unwrap();
     let c = raw.forward(normalised.mul_scalar(2.0)).unwrap();
-    a[4].to_data().assert_approx_eq::<f32>(&b[4].to_data(), Default::default());
+    a[4].to_data()
+        .assert_approx_eq::<f32>(&b[4].to_data(), Default::default());
     // ...and the comparison can fail: another input gives another output.
     let diff: f32 = (a[4].clone() - c[4].clone()).abs().max().into_scalar();
     assert!(diff > 1e-3);
@@ -105,8 +141,12 @@ fn last_block_relu_switch() {
         let min_a: f32 = a[k].clone().min().into_scalar();
         let min_b: f32 = b[k].clone().min().into_scalar();
         assert!(min_a >= 0.0, "stage {k} after ReLU has {min_a}");
-        assert!(min_b < 0.0, "stage {k} without the final ReLU should have negative values");
+        assert!(
+            min_b < 0.0,
+            "stage {k} without the final ReLU should have negative values"
+        );
     }
     // The stem is unaffected.
-    a[0].to_data().assert_approx_eq::<f32>(&b[0].to_data(), Default::default());
+    a[0].to_data()
+        .assert_approx_eq::<f32>(&b[0].to_data(), Default::default());
 }
