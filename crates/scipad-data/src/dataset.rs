@@ -393,6 +393,7 @@ pub(crate) fn frames_by_number(files: &[String]) -> std::collections::HashMap<i6
 /// Builds the frames of a snippet around target `frame` in a folder whose files are
 /// `frames` (by number); `name` formats the file name of a missing frame (with the
 /// target's extension) for the error message.
+#[allow(clippy::too_many_arguments)] // one call site per KITTI kind; a struct would only rename them
 pub(crate) fn kitti_candidate(
     id: String,
     dir: &str,

@@ -61,6 +61,7 @@ pub fn read_depth_png(path: impl AsRef<Path>) -> Result<DepthMap> {
 /// Depth (metres) to KITTI's uint16 code: `round(d * 256)` half away from zero, saturated to
 /// `0..=65535`; non-positive and non-finite depths give 0 (invalid). Depths below 1/512 m also
 /// become 0, as in KITTI's devkit.
+#[allow(clippy::neg_cmp_op_on_partial_ord)] // `!(d > 0.0)` is deliberately true for NaN
 pub fn depth_to_u16(d: f32) -> u16 {
     if !(d > 0.0) {
         return 0;

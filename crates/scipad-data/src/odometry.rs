@@ -11,6 +11,7 @@
 //! `calib.txt` has no image size, so [`IntrinsicsChoice::Calibration`] reads the size from
 //! the header of the sequence's first frame.
 
+use std::collections::hash_map::Entry;
 use std::collections::HashMap;
 use std::io::Cursor;
 use std::path::Path;
@@ -168,9 +169,9 @@ pub fn open(source: Arc<dyn Source>, options: &DatasetOptions) -> Result<Indexed
     let mut candidates: Vec<Candidate> = Vec::with_capacity(lines.len());
     for line in &lines {
         let key = (line.sequence, line.side);
-        if !listings.contains_key(&key) {
+        if let Entry::Vacant(slot) = listings.entry(key) {
             let files = source.list_dir(&image_dir(line.sequence, line.side))?.files;
-            listings.insert(key, frames_by_number(&files));
+            slot.insert(frames_by_number(&files));
         }
         let frames = &listings[&key];
         let dir = image_dir(line.sequence, line.side);

@@ -12,6 +12,7 @@
 //! uses whichever exists (PNG when both do). Calibration is read per date folder, and only
 //! when [`IntrinsicsChoice::Calibration`] asks for it.
 
+use std::collections::hash_map::Entry;
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -135,9 +136,9 @@ pub fn open(source: Arc<dyn Source>, options: &DatasetOptions) -> Result<Indexed
     let mut candidates: Vec<Candidate> = Vec::with_capacity(lines.len());
     for line in &lines {
         let key = (line.folder.clone(), line.side);
-        if !listings.contains_key(&key) {
+        if let Entry::Vacant(slot) = listings.entry(key.clone()) {
             let files = source.list_dir(&image_dir(&line.folder, line.side))?.files;
-            listings.insert(key.clone(), frames_by_number(&files));
+            slot.insert(frames_by_number(&files));
         }
         let frames = &listings[&key];
         let k = match options.intrinsics {
@@ -184,14 +185,18 @@ pub fn open(source: Arc<dyn Source>, options: &DatasetOptions) -> Result<Indexed
 pub fn read_velo_to_cam(source: &dyn Source, date: &str) -> Result<crate::calib::VeloToCam> {
     let key = velo_to_cam_key(date);
     let bytes = source.read(&key)?;
-    let text = String::from_utf8(bytes)
-        .map_err(|_| DataError::format(source.location(&key), "calibration file is not UTF-8 text"))?;
+    let text = String::from_utf8(bytes).map_err(|_| {
+        DataError::format(source.location(&key), "calibration file is not UTF-8 text")
+    })?;
     crate::calib::VeloToCam::parse(source.location(&key), &text)
 }
 
 /// The sparse ground truth of a split line, projected from its Velodyne scan onto the
 /// line's camera exactly as Monodepth2's `generate_depth_map` (see [`crate::velodyne`]).
-pub fn velodyne_depth(source: &dyn Source, line: &RawSplitLine) -> Result<crate::velodyne::DepthMap> {
+pub fn velodyne_depth(
+    source: &dyn Source,
+    line: &RawSplitLine,
+) -> Result<crate::velodyne::DepthMap> {
     let cam2cam = read_cam_to_cam(source, line.date())?;
     let velo2cam = read_velo_to_cam(source, line.date())?;
     let key = velodyne_key(&line.folder, line.frame);
@@ -200,7 +205,10 @@ pub fn velodyne_depth(source: &dyn Source, line: &RawSplitLine) -> Result<crate:
 }
 
 /// The improved ground truth (`proj_depth/groundtruth/image_02`) of a split line's frame.
-pub fn improved_groundtruth(source: &dyn Source, line: &RawSplitLine) -> Result<crate::velodyne::DepthMap> {
+pub fn improved_groundtruth(
+    source: &dyn Source,
+    line: &RawSplitLine,
+) -> Result<crate::velodyne::DepthMap> {
     let key = groundtruth_key(&line.folder, line.frame);
     crate::depth_png::decode_depth_png(source.location(&key), &source.read(&key)?)
 }

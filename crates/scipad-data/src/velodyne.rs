@@ -115,6 +115,7 @@ pub fn velo_to_image(cam2cam: &CamToCam, velo2cam: &VeloToCam, cam: usize) -> Ma
 /// Projects a scan to a depth map of camera `cam` (0..=3; 2 = image_02), as Monodepth2's
 /// `generate_depth_map(calib_dir, velo_filename, cam)` (see the module doc for each step).
 /// Fails only for a `cam` out of range or an `S_rect_02` that is not a positive size.
+#[allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x >= 0.0)` is deliberately true for NaN
 pub fn project_to_depth_map(
     cam2cam: &CamToCam,
     velo2cam: &VeloToCam,
