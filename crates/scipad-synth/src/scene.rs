@@ -508,26 +508,31 @@ impl Scene {
     }
 
     /// Boxes that can be seen from `origin` looking along `forward` (`None`: all around),
-    /// within `range` metres.
+    /// within `range` metres, sorted by a lower bound of their distance from `origin`
+    /// (the third field), so that [`Scene::trace`] can stop at the first box farther than
+    /// its nearest hit.
     pub fn cull<'a>(
         boxes: &'a [Obb],
         origin: Vec3,
         forward: Option<Vec3>,
         range: f64,
-    ) -> Vec<(usize, &'a Obb)> {
-        boxes
+    ) -> Vec<(usize, &'a Obb, f64)> {
+        let mut v: Vec<(usize, &'a Obb, f64)> = boxes
             .iter()
             .enumerate()
-            .filter(|(_, b)| {
+            .filter_map(|(i, b)| {
                 let rel = b.centre - origin;
                 let r = b.radius();
-                rel.norm() - r < range && forward.is_none_or(|f| rel.dot(f) > -r)
+                let near = (rel.norm() - r).max(0.0);
+                (near < range && forward.is_none_or(|f| rel.dot(f) > -r)).then_some((i, b, near))
             })
-            .collect()
+            .collect();
+        v.sort_by(|a, b| a.2.total_cmp(&b.2).then(a.0.cmp(&b.0)));
+        v
     }
 
     /// Nearest hit along `o + t d`, `t` in units of `|d|`; `None` is the sky.
-    pub fn trace(&self, boxes: &[(usize, &Obb)], o: Vec3, d: Vec3, t_max: f64) -> Option<Hit> {
+    pub fn trace(&self, boxes: &[(usize, &Obb, f64)], o: Vec3, d: Vec3, t_max: f64) -> Option<Hit> {
         let mut best: Option<Hit> = None;
         let mut t_best = t_max;
         let dn = self.down.dot(d);
@@ -543,7 +548,11 @@ impl Scene {
                 });
             }
         }
-        for &(index, b) in boxes {
+        let inv_len = 1.0 / d.norm();
+        for &(index, b, near) in boxes {
+            if near * inv_len > t_best {
+                break; // every remaining box is farther than the current hit
+            }
             if let Some((t, axis, normal)) = b.intersect(o, d, t_best) {
                 if t < t_best {
                     t_best = t;

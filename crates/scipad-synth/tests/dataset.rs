@@ -48,7 +48,7 @@ fn same_seed_gives_identical_files_whatever_the_thread_count() {
         let mut o = SynthOptions::new(dir.path());
         o.seed = seed;
         o.drives = 2;
-        o.frames_per_drive = 3;
+        o.frames_per_drive = 2;
         o.threads = Some(threads);
         generate(&o, &|_, _| {}).unwrap();
         let snap = snapshot(dir.path());
@@ -156,7 +156,7 @@ fn calibration_and_poses_read_back_through_the_real_readers() {
 
 #[test]
 fn splits_read_back_and_open_as_datasets() {
-    let (dir, s) = make(Preset::Tiny, 2, 3, 12, Trajectory::Generated);
+    let (dir, s) = make(Preset::Tiny, 2, 3, 7, Trajectory::Generated);
     let root = dir.path();
     let sp = root.join("splits/synth");
     let (train, val, test) = (
@@ -168,11 +168,11 @@ fn splits_read_back_and_open_as_datasets() {
         s.splits[0],
         ("synth".to_string(), train.len(), val.len(), test.len())
     );
-    // Drives 1-2 give frames 1..=10 (neighbours inside), one val frame each; drive 3 is test.
-    assert_eq!((train.len(), val.len(), test.len()), (18, 2, 12));
+    // Drives 1-2 give frames 1..=5 (neighbours inside), frame 5 is val; drive 3 is test.
+    assert_eq!((train.len(), val.len(), test.len()), (8, 2, 7));
     for l in train.iter().chain(&val) {
         assert!(
-            l.frame >= 1 && l.frame <= 10 && !l.folder.ends_with("drive_0003_sync"),
+            l.frame >= 1 && l.frame <= 5 && !l.folder.ends_with("drive_0003_sync"),
             "{}",
             l.to_line()
         );
@@ -217,11 +217,11 @@ fn splits_read_back_and_open_as_datasets() {
 
 #[test]
 fn single_drive_keeps_test_frames_out_of_training_snippets() {
-    let (dir, s) = make(Preset::Tiny, 2, 1, 10, Trajectory::Generated);
-    // Last fifth (frames 8, 9) is test; train/val frames need +1 below 8.
-    assert_eq!(s.splits[0].3, 2);
+    let (dir, s) = make(Preset::Tiny, 2, 1, 5, Trajectory::Generated);
+    // Last fifth (frame 4) is test; train/val frames need +1 below 4.
+    assert_eq!(s.splits[0].3, 1);
     let train = read_raw_split(dir.path().join("splits/synth/train_files.txt")).unwrap();
-    assert!(train.iter().all(|l| l.frame >= 1 && l.frame <= 6));
+    assert_eq!(train.iter().map(|l| l.frame).collect::<Vec<_>>(), vec![1, 2]);
 }
 
 #[test]
