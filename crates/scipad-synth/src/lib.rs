@@ -46,9 +46,15 @@
 //! # Limits
 //! - Geometry is a plane and boxes: no curbs, trees, pedestrians, shadows, reflections,
 //!   motion blur, noise, exposure changes or lens distortion (`D_0x` = 0).
-//! - Textures drop octaves finer than two pixel footprints (analytic anti-aliasing), and
-//!   colour is the mean of 3x3 rays per pixel: the same point seen from farther is a little
-//!   smoother. Edges are anti-aliased in colour but depth/class/pixel come from the centre ray.
+//! - Textures fade out octaves whose wavelength is below 6 pixel footprints (gone below 3):
+//!   an analytic anti-aliasing that keeps them smooth enough for bilinear warping; colour
+//!   is the mean of 3x3 rays per pixel. So the same point seen from farther is a little
+//!   smoother, and edges are anti-aliased in colour while depth, class and moving mask use
+//!   the centre ray (the mask: any of the 9 rays).
+//! - Measured on the Tiny preset (tests/geometry.rs): warping frame +1 into frame 0 with
+//!   the ground truth leaves a mean absolute error of about 1.2/255 on judgeable pixels; a
+//!   half-pixel sampling error gives 3.8/255, fx + 1 px in the source view 3.0/255, mixed
+//!   align-corners 2.4/255, cx + 1 px 5.4/255, the inverted pose 14.9/255.
 //! - The ground is one plane per drive (fitted 1.65 m below the mean camera position along
 //!   the mean camera down axis): real trajectories with hills leave the camera higher or
 //!   lower than 1.65 m above it.

@@ -85,7 +85,17 @@ impl fmt::Display for SynthSummary {
                 note
             )?;
         }
-        writeln!(f, "    total {}", human(self.files.total_bytes()))?;
+        let linked = if self.odometry_hard_links {
+            self.files.get(Kind::OdometryImage).1
+        } else {
+            0
+        };
+        writeln!(
+            f,
+            "    total {} ({} on disk, hard links counted once)",
+            human(self.files.total_bytes()),
+            human(self.files.total_bytes() - linked)
+        )?;
         writeln!(
             f,
             "  velodyne points: {} ({:.0} per scan)",
