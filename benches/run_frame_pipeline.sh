@@ -5,6 +5,7 @@
 #
 # <bench-binary>: the release build of crates/scipad-data/benches/frame_pipeline.rs, e.g.
 #   cargo bench -p scipad-data --bench frame_pipeline --no-run   # prints its path
+# Optional: FRAME_PHOTO=<jpg/png> picks the photo the inputs are made from.
 # Writes <outdir>/frames/{png,jpg}/ (375x1242 inputs), <outdir>/rust.json,
 # <outdir>/python.json and <outdir>/table.md, and prints the table.
 # The Python side needs python3 with torch, torchvision and Pillow; nothing else.
@@ -22,7 +23,11 @@ HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 export RAYON_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 
 mkdir -p "$OUT"
-"$BIN" write "$OUT/frames" --frames 20
+# The inputs come from the real photo ../shared/data/images/monodepth2_test_image.jpg when the
+# binary finds it (or FRAME_PHOTO=path), else from a procedural street scene.
+PHOTO_ARGS=()
+if [ -n "${FRAME_PHOTO:-}" ]; then PHOTO_ARGS=(--photo "$FRAME_PHOTO"); fi
+"$BIN" write "$OUT/frames" --frames 20 "${PHOTO_ARGS[@]}"
 "$BIN" run "$OUT/frames" --passes "$PASSES" --json "$OUT/rust.json"
 python3 "$HERE/python/frame_pipeline.py" "$OUT/frames" --passes "$PASSES" --json "$OUT/python.json"
 
