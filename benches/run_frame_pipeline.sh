@@ -27,7 +27,7 @@ mkdir -p "$OUT"
 # binary finds it (or FRAME_PHOTO=path), else from a procedural street scene.
 PHOTO_ARGS=()
 if [ -n "${FRAME_PHOTO:-}" ]; then PHOTO_ARGS=(--photo "$FRAME_PHOTO"); fi
-"$BIN" write "$OUT/frames" --frames 20 "${PHOTO_ARGS[@]}"
+"$BIN" write "$OUT/frames" --frames 20 ${PHOTO_ARGS[@]+"${PHOTO_ARGS[@]}"}
 "$BIN" run "$OUT/frames" --passes "$PASSES" --json "$OUT/rust.json"
 python3 "$HERE/python/frame_pipeline.py" "$OUT/frames" --passes "$PASSES" --json "$OUT/python.json"
 
