@@ -154,7 +154,9 @@ fn gradients_reach_every_parameter_on_flex() {
     gradients_reach_every_parameter(Device::flex());
 }
 
+/// ndarray is deprecated upstream in favour of flex, but users asked for it: keep it working.
 #[test]
+#[allow(deprecated)]
 fn gradients_reach_every_parameter_on_ndarray() {
     gradients_reach_every_parameter(Device::ndarray());
 }

@@ -24,7 +24,7 @@ enum Entry {
 /// `fc` included, with distinct deterministic values in every tensor.
 fn torchvision_state_dict(depth: ResnetDepth, w: usize) -> BTreeMap<String, Entry> {
     let mut names: Vec<(String, Vec<usize>)> = Vec::new();
-    let mut bn = |names: &mut Vec<(String, Vec<usize>)>, p: &str, c: usize| {
+    let bn = |names: &mut Vec<(String, Vec<usize>)>, p: &str, c: usize| {
         for field in ["weight", "bias", "running_mean", "running_var"] {
             names.push((format!("{p}.{field}"), vec![c]));
         }
