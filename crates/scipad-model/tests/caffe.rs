@@ -130,6 +130,7 @@ fn caffe_equals_direct_evaluation_on_flex() {
 
 #[test]
 fn caffe_equals_direct_evaluation_on_ndarray() {
+    #[allow(deprecated)] // ndarray is deprecated upstream but still a supported backend here
     check_against_direct(&Device::ndarray());
 }
 

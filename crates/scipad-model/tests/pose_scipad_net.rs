@@ -235,7 +235,7 @@ impl ModuleVisitor for Snapshot {
                 .val()
                 .into_data()
                 .convert::<f32>()
-                .into_vec::<f32>()
+                .try_into_vec::<f32>()
                 .unwrap(),
         );
     }
@@ -268,7 +268,7 @@ fn frozen_branch_is_the_same_in_training_and_evaluation_and_keeps_its_statistics
         .frozen
         .as_ref()
         .unwrap()
-        .forward(image.inner())
+        .forward(image.clone().inner())
         .unwrap();
     for i in 0..3 {
         assert!(
@@ -399,7 +399,7 @@ fn ablations_change_the_architecture_they_name() {
             .val()
             .into_data()
             .convert::<f32>()
-            .into_vec::<f32>()
+            .try_into_vec::<f32>()
             .unwrap(),
         vec![0.0; 3]
     );
@@ -487,5 +487,6 @@ fn forward_backward_on_flex() {
 
 #[test]
 fn forward_backward_on_ndarray() {
+    #[allow(deprecated)] // ndarray is deprecated upstream but still a supported backend here
     forward_backward(Device::ndarray());
 }

@@ -4,6 +4,7 @@
 mod pose_scipad_common;
 
 use burn::module::Param;
+use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 use pose_scipad_common::{randn4, tensor4, values, Rng};
 use scipad_geometry::camera::inverse_intrinsics_matrix;
@@ -163,7 +164,6 @@ fn hpei_gates_start_closed_and_open_the_positional_path() {
         [1.0, 0.0, 0.0],
         &device,
     )));
-    let relu = burn::tensor::activation::relu;
     let f1 = hpei.down.forward(relu(
         hpei.convs[0].forward(hpei.reduce[0].forward(pos_a[0].clone())),
     ));
@@ -222,15 +222,12 @@ fn decoder_scales_by_one_hundredth_and_splits_rotation_and_translation() {
     assert_eq!(out.axisangle.dims(), [3, 1, 3]);
     assert_eq!(out.translation.dims(), [3, 1, 3]);
     // By hand: relu(conv1x1) -> mean -> fc1 -> relu -> fc2 -> x0.01.
-    let relu = burn::tensor::activation::relu;
-    let pooled = relu(decoder.squeeze.forward(x))
+    let pooled: Tensor<2> = relu(decoder.squeeze.forward(x))
         .mean_dim(3)
         .mean_dim(2)
         .reshape([3, 6]);
-    let raw = decoder
-        .fc2
-        .forward(relu(decoder.fc1.forward(pooled)))
-        .mul_scalar(0.01);
+    let hidden: Tensor<2> = relu(decoder.fc1.forward(pooled));
+    let raw: Tensor<2> = decoder.fc2.forward(hidden).mul_scalar(0.01);
     let raw = values(raw);
     let (aa, tr) = (values(out.axisangle), values(out.translation));
     for b in 0..3 {

@@ -474,6 +474,15 @@ impl ScipadPoseNet {
             });
         }
         check_input_size("ScipadPoseNet", h, w, SIZE_MULTIPLE)?;
+        let points_used =
+            self.frozen.is_some() && self.settings.use_points && !self.settings.zero_points;
+        if points_used && depth0.dims() != [b, 1, h, w] {
+            return Err(ScipadPoseError::BadShape {
+                name: "depth0",
+                shape: depth0.dims().to_vec(),
+                expected: format!("[{b}, 1, {h}, {w}] (frame0's batch and size)"),
+            });
+        }
         let previous = source_frame == SourceFrame::Previous;
 
         // Semantic branch on the pair in temporal order.

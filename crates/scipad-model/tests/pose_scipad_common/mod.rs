@@ -52,6 +52,6 @@ pub fn randn4(rng: &mut Rng, shape: [usize; 4], device: &Device) -> Tensor<4> {
 pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data()
         .convert::<f32>()
-        .into_vec::<f32>()
+        .try_into_vec::<f32>()
         .expect("f32 tensor data")
 }
