@@ -240,9 +240,10 @@ impl ModuleVisitor for Snapshot {
         );
     }
 }
+/// `valid()` first: it syncs BatchNorm's running statistics (updated lazily per thread).
 fn snapshot<M: Module>(m: &M) -> Vec<Vec<f32>> {
     let mut s = Snapshot::default();
-    m.visit(&mut s);
+    m.valid().visit(&mut s);
     s.0
 }
 
