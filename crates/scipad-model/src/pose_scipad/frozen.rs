@@ -106,15 +106,14 @@ impl FrozenFeatureBranch {
         self.encoder.check_input(image.dims())?;
         match self.mode {
             FrozenMode::Frozen => {
-                let on_autodiff = image.is_autodiff();
+                // Lifted back with the caller's checkpointing strategy (mixing strategies in
+                // one operation panics in burn).
+                let strategy = image.gradient_checkpointing_strategy();
                 let encoder = self.encoder.valid(); // inner backend, inference BatchNorm
                 let features = self.run(&encoder, image.inner());
-                Ok(features.map(|f| {
-                    if on_autodiff {
-                        Tensor::from_inner(f)
-                    } else {
-                        f
-                    }
+                Ok(features.map(|f| match strategy {
+                    Some(s) => Tensor::from_inner(f).with_gradient_checkpointing_strategy(s),
+                    None => f,
                 }))
             }
             FrozenMode::ReleasedTrainingBatchNorm => {

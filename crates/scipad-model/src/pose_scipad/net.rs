@@ -418,13 +418,19 @@ impl ScipadPoseNet {
         window: usize,
     ) -> Result<FeatureFlow, ScipadPoseError> {
         let options = &self.settings.caffe;
-        if !query.is_autodiff() || query.is_tracked() || reference.is_tracked() {
+        let Some(strategy) = query.gradient_checkpointing_strategy() else {
+            return caffe_with(query, reference, window, options); // not on autodiff
+        };
+        if query.is_tracked() || reference.is_tracked() {
             return caffe_with(query, reference, window, options);
         }
         let flow = caffe_with(query.inner(), reference.inner(), window, options)?;
+        // Same checkpointing strategy as the inputs: burn panics on mixed strategies.
+        let lift =
+            |t: Tensor<4>| Tensor::from_inner(t).with_gradient_checkpointing_strategy(strategy);
         Ok(FeatureFlow {
-            flow: Tensor::from_inner(flow.flow),
-            confidence: Tensor::from_inner(flow.confidence),
+            flow: lift(flow.flow),
+            confidence: lift(flow.confidence),
         })
     }
 
