@@ -322,7 +322,10 @@ pub fn rgb_to_hsv(r: u8, g: u8, b: u8) -> [u8; 3] {
     } else {
         (4.0f64 + gc as f64 - rc as f64) as f32
     };
-    let h = ((h as f64 / 6.0 + 1.0) % 1.0) as f32; // C fmod: same sign as the dividend
+    // C `fmod(h / 6.0 + 1.0, 1.0)`. The argument lies in [5/6, 2) (h in [-1, 5]), where
+    // `x - 1.0` is exact (Sterbenz), so this equals fmod without the libm call.
+    let x = h as f64 / 6.0 + 1.0;
+    let h = (if x >= 1.0 { x - 1.0 } else { x }) as f32;
     let uh = clip8((h as f64 * 255.0) as i32);
     let us = clip8((s as f64 * 255.0) as i32);
     [uh, us, maxc]
