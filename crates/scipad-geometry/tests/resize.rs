@@ -21,7 +21,7 @@ fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
 
 /// A 1-row image `[1, 1, 1, n]` holding `0, 1, …, n−1`.
 fn ramp(n: usize, device: &Device) -> Tensor<4> {
-    Tensor::<1>::arange(0..n as i64, device).float().reshape([1, 1, 1, n])
+    Tensor::<1, Int>::arange(0..n as i64, device).float().reshape([1, 1, 1, n])
 }
 
 /// Values of `torch.nn.functional.interpolate(torch.arange(n).view(1,1,1,n).float(),

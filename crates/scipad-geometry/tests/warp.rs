@@ -124,11 +124,11 @@ fn gradients_reach_image_depth_and_translation() {
     .unwrap();
     let grads = (warped - target).abs().mean().backward();
     for (name, g) in [
-        ("image", image.grad(&grads)),
-        ("depth", depth.grad(&grads)),
-        ("translation", translation.grad(&grads)),
+        ("image", image.grad(&grads).map(values)),
+        ("depth", depth.grad(&grads).map(values)),
+        ("translation", translation.grad(&grads).map(values)),
     ] {
-        let g = values(g.unwrap_or_else(|| panic!("no gradient reached the {name}")));
+        let g = g.unwrap_or_else(|| panic!("no gradient reached the {name}"));
         assert!(g.iter().all(|v| v.is_finite()), "{name}: non-finite gradient");
         assert!(g.iter().any(|v| v.abs() > 1e-6), "{name}: zero gradient");
     }
