@@ -141,7 +141,10 @@ impl BackprojectDepth {
         )?;
         let n = self.height * self.width;
         let device = depth.device();
-        let grid = self.pixel_grid(&device).unsqueeze_dim::<3>(0).repeat_dim(0, b); // [B, 3, HW]
+        let grid = self
+            .pixel_grid(&device)
+            .unsqueeze_dim::<3>(0)
+            .repeat_dim(0, b); // [B, 3, HW]
         let rays = inv_k.slice([0..b, 0..3, 0..3]).matmul(grid); // [B, 3, HW]
         let points = depth.reshape([b, 1, n]) * rays; // [B, 3, HW]
         let ones = Tensor::<3>::ones([b, 1, n], &device);
@@ -198,10 +201,17 @@ impl Project3D {
         let xy = cam.clone().slice([0..b, 0..2, 0..h * w]); // [B, 2, HW]
         let z = cam.slice([0..b, 2..3, 0..h * w]).add_scalar(self.eps); // [B, 1, HW]
         let pix = (xy / z).reshape([b, 2, h, w]).permute([0, 2, 3, 1]); // [B, H, W, 2]
-        // Per-axis 1 / (size − 1); a size of 1 has no extent, so map it to the centre.
-        let inv = |size: usize| if size > 1 { 1.0 / (size as f32 - 1.0) } else { 0.0 };
-        let scale = Tensor::<1>::from_data(TensorData::new(vec![inv(w), inv(h)], [2]), &pix.device())
-            .reshape([1, 1, 1, 2]);
+                                                                        // Per-axis 1 / (size − 1); a size of 1 has no extent, so map it to the centre.
+        let inv = |size: usize| {
+            if size > 1 {
+                1.0 / (size as f32 - 1.0)
+            } else {
+                0.0
+            }
+        };
+        let scale =
+            Tensor::<1>::from_data(TensorData::new(vec![inv(w), inv(h)], [2]), &pix.device())
+                .reshape([1, 1, 1, 2]);
         Ok((pix * scale).sub_scalar(0.5).mul_scalar(2.0))
     }
 }
@@ -236,13 +246,7 @@ pub fn intrinsics_matrix(fx: f32, fy: f32, cx: f32, cy: f32, device: &Device) ->
 }
 
 /// The inverse of [`intrinsics_matrix`] (zero skew), computed in closed form, `[1, 4, 4]`.
-pub fn inverse_intrinsics_matrix(
-    fx: f32,
-    fy: f32,
-    cx: f32,
-    cy: f32,
-    device: &Device,
-) -> Tensor<3> {
+pub fn inverse_intrinsics_matrix(fx: f32, fy: f32, cx: f32, cy: f32, device: &Device) -> Tensor<3> {
     #[rustfmt::skip]
     let m = vec![
         1.0 / fx, 0.0, -cx / fx, 0.0,

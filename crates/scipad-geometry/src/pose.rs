@@ -44,7 +44,11 @@ pub fn rot_from_axisangle(vec: Tensor<2>) -> Tensor<3> {
     let y = axis.clone().slice([0..b, 1..2]);
     let z = axis.slice([0..b, 2..3]);
 
-    let (xs, ys, zs) = (x.clone() * sa.clone(), y.clone() * sa.clone(), z.clone() * sa);
+    let (xs, ys, zs) = (
+        x.clone() * sa.clone(),
+        y.clone() * sa.clone(),
+        z.clone() * sa,
+    );
     let (x_c, y_c, z_c) = (x.clone() * c.clone(), y.clone() * c.clone(), z.clone() * c);
     let xy_c = x.clone() * y_c.clone();
     let yz_c = y.clone() * z_c.clone();

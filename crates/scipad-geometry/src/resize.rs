@@ -197,7 +197,10 @@ mod tests {
                 for d in 0..o {
                     let row = &m[d * i..(d + 1) * i];
                     let sum: f32 = row.iter().sum();
-                    assert!((sum - 1.0).abs() < 1e-6, "{i}->{o} align {align} row {d}: {sum}");
+                    assert!(
+                        (sum - 1.0).abs() < 1e-6,
+                        "{i}->{o} align {align} row {d}: {sum}"
+                    );
                     assert!(row.iter().filter(|w| **w != 0.0).count() <= 2);
                 }
             }

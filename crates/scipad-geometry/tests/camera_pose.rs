@@ -5,18 +5,23 @@
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use scipad_geometry::camera::{
-    inverse_intrinsics_matrix, intrinsics_matrix, scale_intrinsics, BackprojectDepth, Project3D,
+    intrinsics_matrix, inverse_intrinsics_matrix, scale_intrinsics, BackprojectDepth, Project3D,
 };
-use scipad_geometry::pose::{rot_from_axisangle, transformation_from_parameters, translation_matrix};
+use scipad_geometry::pose::{
+    rot_from_axisangle, transformation_from_parameters, translation_matrix,
+};
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().to_vec::<f32>().unwrap()
+    t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 fn assert_close(a: &[f32], b: &[f64], tol: f64, what: &str) {
     assert_eq!(a.len(), b.len(), "{what}: lengths differ");
     for (i, (x, y)) in a.iter().zip(b).enumerate() {
-        assert!((*x as f64 - y).abs() <= tol, "{what}: element {i}: {x} vs {y}");
+        assert!(
+            (*x as f64 - y).abs() <= tol,
+            "{what}: element {i}: {x} vs {y}"
+        );
     }
 }
 
@@ -115,7 +120,11 @@ fn shape_errors_name_the_argument() {
     assert_eq!(err.what, "BackprojectDepth inv_k");
     let points = Tensor::<3>::ones([1, 4, 12], &device);
     let err = Project3D::new(3, 4)
-        .forward(points, Tensor::ones([1, 3, 3], &device), Tensor::ones([1, 4, 4], &device))
+        .forward(
+            points,
+            Tensor::ones([1, 3, 3], &device),
+            Tensor::ones([1, 4, 4], &device),
+        )
         .unwrap_err();
     assert_eq!(err.what, "Project3D k");
 }
@@ -133,7 +142,12 @@ fn scaled_intrinsics_halve_focal_lengths_and_principal_point_per_scale() {
             0.0, 0.0, 1.0, 0.0,
             0.0, 0.0, 0.0, 1.0,
         ];
-        assert_close(&values(scale_intrinsics(k.clone(), scale)), &expected, 1e-5, "K");
+        assert_close(
+            &values(scale_intrinsics(k.clone(), scale)),
+            &expected,
+            1e-5,
+            "K",
+        );
     }
 }
 
@@ -161,7 +175,10 @@ fn rotation_matches_rodrigues_in_f64() {
         [0.0, 0.0, std::f64::consts::FRAC_PI_2],
     ];
     let flat: Vec<f32> = vecs.iter().flatten().map(|v| *v as f32).collect();
-    let rot = rot_from_axisangle(Tensor::<2>::from_data(TensorData::new(flat, [4, 3]), &device));
+    let rot = rot_from_axisangle(Tensor::<2>::from_data(
+        TensorData::new(flat, [4, 3]),
+        &device,
+    ));
     assert_eq!(rot.dims(), [4, 4, 4]);
     let mut expected = Vec::new();
     for v in &vecs {
@@ -181,7 +198,12 @@ fn rotation_matches_rodrigues_in_f64() {
     assert_close(&values(rot.clone()), &expected, 1e-5, "rotation");
     // A quarter turn about z sends x to y.
     let r = values(rot.slice([3..4, 0..3, 0..3]));
-    assert_close(&r, &[0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0], 1e-5, "quarter turn");
+    assert_close(
+        &r,
+        &[0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        1e-5,
+        "quarter turn",
+    );
 }
 
 #[test]
@@ -212,7 +234,9 @@ fn check_pose_gradient(device: Device) {
         let a = Tensor::<2>::from_data(TensorData::new(p[..3].to_vec(), [1, 3]), &device);
         let t = Tensor::<2>::from_data(TensorData::new(p[3..].to_vec(), [1, 3]), &device);
         let w = Tensor::<3>::from_data(TensorData::new(weights.clone(), [1, 4, 4]), &device);
-        let s: f32 = (transformation_from_parameters(a, t, invert) * w).sum().into_scalar();
+        let s: f32 = (transformation_from_parameters(a, t, invert) * w)
+            .sum()
+            .into_scalar();
         s as f64
     };
     for invert in [false, true] {

@@ -9,7 +9,7 @@ use burn::tensor::Distribution;
 use scipad_geometry::resize::{interpolation_matrix, resize_bilinear, ResizeError};
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().to_vec::<f32>().unwrap()
+    t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
@@ -21,7 +21,9 @@ fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
 
 /// A 1-row image `[1, 1, 1, n]` holding `0, 1, …, n−1`.
 fn ramp(n: usize, device: &Device) -> Tensor<4> {
-    Tensor::<1, Int>::arange(0..n as i64, device).float().reshape([1, 1, 1, n])
+    Tensor::<1, Int>::arange(0..n as i64, device)
+        .float()
+        .reshape([1, 1, 1, n])
 }
 
 /// Values of `torch.nn.functional.interpolate(torch.arange(n).view(1,1,1,n).float(),
@@ -32,7 +34,12 @@ fn matches_pytorch_values_for_both_conventions() {
     let device = Device::flex();
     let cases: Vec<(usize, usize, bool, Vec<f32>)> = vec![
         // Upsampling ×2, half-pixel centres: the first sample clamps to 0, the last to 3.
-        (4, 8, false, vec![0.0, 0.25, 0.75, 1.25, 1.75, 2.25, 2.75, 3.0]),
+        (
+            4,
+            8,
+            false,
+            vec![0.0, 0.25, 0.75, 1.25, 1.75, 2.25, 2.75, 3.0],
+        ),
         // Corner-aligned: src = d · 3/6.
         (4, 7, true, vec![0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]),
         // Downsampling ×0.5 without antialias: src = 2d + 0.5, the mean of two neighbours.
@@ -48,11 +55,21 @@ fn matches_pytorch_values_for_both_conventions() {
     for (n, m, align, expected) in cases {
         let out = resize_bilinear(ramp(n, &device), [1, m], align).unwrap();
         assert_eq!(out.dims(), [1, 1, 1, m]);
-        assert_close(&values(out), &expected, 1e-6, &format!("{n}->{m} align {align}"));
+        assert_close(
+            &values(out),
+            &expected,
+            1e-6,
+            &format!("{n}->{m} align {align}"),
+        );
         // The same along the height axis.
         let col = ramp(n, &device).reshape([1, 1, n, 1]);
         let out = resize_bilinear(col, [m, 1], align).unwrap();
-        assert_close(&values(out), &expected, 1e-6, &format!("rows {n}->{m} align {align}"));
+        assert_close(
+            &values(out),
+            &expected,
+            1e-6,
+            &format!("rows {n}->{m} align {align}"),
+        );
     }
 }
 
@@ -60,10 +77,8 @@ fn matches_pytorch_values_for_both_conventions() {
 fn half_size_without_alignment_is_two_by_two_average_pooling() {
     let device = Device::flex();
     let x = Tensor::<4>::random([2, 3, 6, 8], Distribution::Default, &device);
-    let pooled = burn::tensor::module::avg_pool2d(
-        x.clone(),
-        burn::tensor::ops::AvgPoolOptions::new([2, 2]),
-    );
+    let pooled =
+        burn::tensor::module::avg_pool2d(x.clone(), burn::tensor::ops::AvgPoolOptions::new([2, 2]));
     let resized = resize_bilinear(x, [3, 4], false).unwrap();
     assert_close(&values(resized), &values(pooled), 1e-6, "x0.5 vs avg pool");
 }
@@ -96,12 +111,19 @@ fn matches_burn_interpolate_forward() {
 
 #[test]
 fn same_result_on_ndarray_and_flex() {
-    let data: Vec<f32> = (0..2 * 5 * 7).map(|i| ((i * 37) % 11) as f32 / 11.0).collect();
+    let data: Vec<f32> = (0..2 * 5 * 7)
+        .map(|i| ((i * 37) % 11) as f32 / 11.0)
+        .collect();
     let on = |device: Device| {
         let x = Tensor::<4>::from_data(TensorData::new(data.clone(), [1, 2, 5, 7]), &device);
         values(resize_bilinear(x, [8, 3], false).unwrap())
     };
-    assert_close(&on(Device::flex()), &on(Device::ndarray()), 1e-6, "flex vs ndarray");
+    assert_close(
+        &on(Device::flex()),
+        &on(Device::ndarray()),
+        1e-6,
+        "flex vs ndarray",
+    );
 }
 
 /// The gradient of `sum(resize(x) · w)` with respect to `x`, against central differences.
@@ -110,7 +132,9 @@ fn check_gradient(device: Device) {
     let ad = device.clone().autodiff();
     let (h, w, oh, ow) = (4usize, 5usize, 7usize, 3usize);
     for align in [false, true] {
-        let x0: Vec<f32> = (0..2 * h * w).map(|i| ((i * 13) % 7) as f32 / 7.0).collect();
+        let x0: Vec<f32> = (0..2 * h * w)
+            .map(|i| ((i * 13) % 7) as f32 / 7.0)
+            .collect();
         let weights = Tensor::<4>::random([1, 2, oh, ow], Distribution::Default, &ad);
         let weights_host = values(weights.clone());
         let objective = |x: Vec<f32>| -> f64 {
@@ -119,14 +143,20 @@ fn check_gradient(device: Device) {
                 TensorData::new(weights_host.clone(), [1, 2, oh, ow]),
                 &device,
             );
-            let s: f32 = (resize_bilinear(x, [oh, ow], align).unwrap() * wt).sum().into_scalar();
+            let s: f32 = (resize_bilinear(x, [oh, ow], align).unwrap() * wt)
+                .sum()
+                .into_scalar();
             s as f64
         };
 
-        let x = Tensor::<4>::from_data(TensorData::new(x0.clone(), [1, 2, h, w]), &ad).require_grad();
+        let x =
+            Tensor::<4>::from_data(TensorData::new(x0.clone(), [1, 2, h, w]), &ad).require_grad();
         let loss = (resize_bilinear(x.clone(), [oh, ow], align).unwrap() * weights).sum();
         let grads = loss.backward();
-        let analytic = values(x.grad(&grads).expect("resize must carry a gradient to its input"));
+        let analytic = values(
+            x.grad(&grads)
+                .expect("resize must carry a gradient to its input"),
+        );
 
         let eps = 1e-2f32;
         for i in 0..x0.len() {

@@ -4,7 +4,7 @@
 
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use scipad_geometry::camera::{inverse_intrinsics_matrix, intrinsics_matrix};
+use scipad_geometry::camera::{intrinsics_matrix, inverse_intrinsics_matrix};
 use scipad_geometry::pose::translation_matrix;
 use scipad_geometry::warp::{reproject, MONODEPTH2_ALIGN_CORNERS};
 
@@ -13,18 +13,29 @@ const W: usize = 12;
 const F: f32 = 10.0;
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().to_vec::<f32>().unwrap()
+    t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 /// Warps `image` with a constant depth and a pure translation, corner-aligned.
 fn warp_translated(image: Tensor<4>, depth: f32, t: [f32; 3], align_corners: bool) -> Tensor<4> {
     let device = image.device();
     let [b, _, h, w] = image.dims();
-    let k = intrinsics_matrix(F, F, (w as f32 - 1.0) / 2.0, (h as f32 - 1.0) / 2.0, &device)
-        .repeat_dim(0, b);
-    let inv_k =
-        inverse_intrinsics_matrix(F, F, (w as f32 - 1.0) / 2.0, (h as f32 - 1.0) / 2.0, &device)
-            .repeat_dim(0, b);
+    let k = intrinsics_matrix(
+        F,
+        F,
+        (w as f32 - 1.0) / 2.0,
+        (h as f32 - 1.0) / 2.0,
+        &device,
+    )
+    .repeat_dim(0, b);
+    let inv_k = inverse_intrinsics_matrix(
+        F,
+        F,
+        (w as f32 - 1.0) / 2.0,
+        (h as f32 - 1.0) / 2.0,
+        &device,
+    )
+    .repeat_dim(0, b);
     let t = translation_matrix(Tensor::<2>::from_data([t], &device).repeat_dim(0, b));
     let depth = Tensor::<4>::full([b, 1, h, w], depth, &device);
     reproject(image, depth, inv_k, k, t, align_corners).unwrap()
@@ -34,7 +45,11 @@ fn check_identity(device: Device) {
     let image = Tensor::<4>::random([2, 3, H, W], Distribution::Default, &device);
     let warped = warp_translated(image.clone(), 5.0, [0.0; 3], MONODEPTH2_ALIGN_CORNERS);
     let (a, b) = (values(warped), values(image));
-    let max = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    let max = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
     assert!(max < 1e-5, "identity warp changed the image by {max}");
 }
 
@@ -56,7 +71,11 @@ fn half_pixel_sampling_of_corner_normalised_coordinates_moves_the_image() {
     let image = Tensor::<4>::random([1, 1, H, W], Distribution::Default, &device);
     let warped = warp_translated(image.clone(), 5.0, [0.0; 3], false);
     let (a, b) = (values(warped), values(image));
-    let max = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    let max = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
     assert!(max > 0.01, "expected a visible shift, got at most {max}");
 }
 
@@ -76,7 +95,10 @@ fn translation_shifts_by_focal_times_baseline_over_depth() {
             for x in 0..W {
                 let expected = at(c, y, (x + 2).min(W - 1));
                 let got = warped[(c * H + y) * W + x];
-                assert!((got - expected).abs() < 1e-5, "x shift at ({c},{y},{x}): {got} vs {expected}");
+                assert!(
+                    (got - expected).abs() < 1e-5,
+                    "x shift at ({c},{y},{x}): {got} vs {expected}"
+                );
             }
         }
     }
@@ -88,7 +110,10 @@ fn translation_shifts_by_focal_times_baseline_over_depth() {
             for x in 0..W {
                 let expected = at(c, y.saturating_sub(1), x);
                 let got = warped[(c * H + y) * W + x];
-                assert!((got - expected).abs() < 1e-5, "y shift at ({c},{y},{x}): {got} vs {expected}");
+                assert!(
+                    (got - expected).abs() < 1e-5,
+                    "y shift at ({c},{y},{x}): {got} vs {expected}"
+                );
             }
         }
     }
@@ -99,7 +124,10 @@ fn translation_shifts_by_focal_times_baseline_over_depth() {
         for x in 0..W - 1 {
             let expected = 0.5 * (at(0, y, x) + at(0, y, x + 1));
             let got = warped[y * W + x];
-            assert!((got - expected).abs() < 1e-5, "half shift at ({y},{x}): {got} vs {expected}");
+            assert!(
+                (got - expected).abs() < 1e-5,
+                "half shift at ({y},{x}): {got} vs {expected}"
+            );
         }
     }
 }
@@ -129,7 +157,10 @@ fn gradients_reach_image_depth_and_translation() {
         ("translation", translation.grad(&grads).map(values)),
     ] {
         let g = g.unwrap_or_else(|| panic!("no gradient reached the {name}"));
-        assert!(g.iter().all(|v| v.is_finite()), "{name}: non-finite gradient");
+        assert!(
+            g.iter().all(|v| v.is_finite()),
+            "{name}: non-finite gradient"
+        );
         assert!(g.iter().any(|v| v.abs() > 1e-6), "{name}: zero gradient");
     }
 }

@@ -121,7 +121,9 @@ pub struct LossOutput {
 pub fn disp_to_depth<const D: usize>(disp: Tensor<D>, min_depth: f64, max_depth: f64) -> Tensor<D> {
     let min_disp = 1.0 / max_depth;
     let max_disp = 1.0 / min_depth;
-    disp.mul_scalar(max_disp - min_disp).add_scalar(min_disp).recip()
+    disp.mul_scalar(max_disp - min_disp)
+        .add_scalar(min_disp)
+        .recip()
 }
 
 impl MonodepthLossConfig {
@@ -319,7 +321,11 @@ fn check_inputs(
                 field: "LossInputs.target_pyramid".into(),
                 message: format!("has {} levels, need {num_scales}", pyramid.len()),
             })?;
-            expect_shape(format!("LossInputs.target_pyramid[{i}]"), &[b, c, dh, dw], &p.dims())?;
+            expect_shape(
+                format!("LossInputs.target_pyramid[{i}]"),
+                &[b, c, dh, dw],
+                &p.dims(),
+            )?;
         }
     }
     expect_shape("LossInputs.k", &[b, 4, 4], &k.dims())?;

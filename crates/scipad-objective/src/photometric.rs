@@ -111,9 +111,17 @@ pub fn min_reprojection(
         });
     };
     let dims = first.dims();
-    expect_shape("min_reprojection warped_errors[0]", &[dims[0], 1, dims[2], dims[3]], &dims)?;
+    expect_shape(
+        "min_reprojection warped_errors[0]",
+        &[dims[0], 1, dims[2], dims[3]],
+        &dims,
+    )?;
     for (i, e) in warped_errors.iter().enumerate() {
-        expect_shape(format!("min_reprojection warped_errors[{i}]"), &dims, &e.dims())?;
+        expect_shape(
+            format!("min_reprojection warped_errors[{i}]"),
+            &dims,
+            &e.dims(),
+        )?;
     }
     if options.automask && identity_errors.len() != warped_errors.len() {
         return Err(ObjectiveError::Invalid {
@@ -146,7 +154,11 @@ pub fn min_reprojection(
     }
 
     for (i, e) in identity_errors.iter().enumerate() {
-        expect_shape(format!("min_reprojection identity_errors[{i}]"), &dims, &e.dims())?;
+        expect_shape(
+            format!("min_reprojection identity_errors[{i}]"),
+            &dims,
+            &e.dims(),
+        )?;
     }
     let identity = reduce(identity_errors);
     let n_identity = identity.dims()[1];

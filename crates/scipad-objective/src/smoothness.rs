@@ -33,7 +33,10 @@ pub fn mean_normalise(disp: Tensor<4>) -> Tensor<4> {
 /// # Errors
 /// [`ObjectiveError::Shape`] if the sizes differ, `disp` has more than one channel, or the
 /// image is smaller than 2×2.
-pub fn edge_aware_smoothness(disp: Tensor<4>, image: Tensor<4>) -> Result<Tensor<1>, ObjectiveError> {
+pub fn edge_aware_smoothness(
+    disp: Tensor<4>,
+    image: Tensor<4>,
+) -> Result<Tensor<1>, ObjectiveError> {
     let [b, _, h, w] = image.dims();
     expect_shape("edge_aware_smoothness disp", &[b, 1, h, w], &disp.dims())?;
     if h < 2 || w < 2 {
@@ -45,11 +48,13 @@ pub fn edge_aware_smoothness(disp: Tensor<4>, image: Tensor<4>) -> Result<Tensor
     }
     let dx = |t: Tensor<4>| {
         let [b, c, h, w] = t.dims();
-        t.clone().slice([0..b, 0..c, 0..h, 0..w - 1]) - t.slice([0..b, 0..c, 0..h, 1..w]) // [B, C, H, W-1]
+        t.clone().slice([0..b, 0..c, 0..h, 0..w - 1]) - t.slice([0..b, 0..c, 0..h, 1..w])
+        // [B, C, H, W-1]
     };
     let dy = |t: Tensor<4>| {
         let [b, c, h, w] = t.dims();
-        t.clone().slice([0..b, 0..c, 0..h - 1, 0..w]) - t.slice([0..b, 0..c, 1..h, 0..w]) // [B, C, H-1, W]
+        t.clone().slice([0..b, 0..c, 0..h - 1, 0..w]) - t.slice([0..b, 0..c, 1..h, 0..w])
+        // [B, C, H-1, W]
     };
     let grad_disp_x = dx(disp.clone()).abs();
     let grad_disp_y = dy(disp).abs();

@@ -48,7 +48,9 @@ pub fn ssim_loss(x: Tensor<4>, y: Tensor<4>) -> Result<Tensor<4>, ObjectiveError
     let sigma_y = local_mean(y.clone().powi_scalar(2)) - mu_y.clone().powi_scalar(2);
     let sigma_xy = local_mean(x * y) - mu_x.clone() * mu_y.clone();
 
-    let numerator = (mu_x.clone() * mu_y.clone()).mul_scalar(2.0).add_scalar(SSIM_C1)
+    let numerator = (mu_x.clone() * mu_y.clone())
+        .mul_scalar(2.0)
+        .add_scalar(SSIM_C1)
         * sigma_xy.mul_scalar(2.0).add_scalar(SSIM_C2);
     let denominator = (mu_x.powi_scalar(2) + mu_y.powi_scalar(2)).add_scalar(SSIM_C1)
         * (sigma_x + sigma_y).add_scalar(SSIM_C2);

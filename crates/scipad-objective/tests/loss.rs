@@ -4,7 +4,7 @@
 
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use scipad_geometry::camera::{inverse_intrinsics_matrix, intrinsics_matrix};
+use scipad_geometry::camera::{intrinsics_matrix, inverse_intrinsics_matrix};
 use scipad_geometry::pose::transformation_from_parameters;
 use scipad_objective::loss::{disp_to_depth, LossInputs, MonodepthLossConfig};
 use scipad_objective::ObjectiveError;
@@ -14,7 +14,7 @@ const W: usize = 32;
 const F: f32 = 10.0;
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().to_vec::<f32>().unwrap()
+    t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 fn scalar(t: Tensor<1>) -> f32 {
@@ -55,7 +55,11 @@ fn render(shift: f32, device: &Device) -> Tensor<4> {
 }
 
 /// Sigmoid-space disparities at 4 scales whose depth is `depth` everywhere.
-fn constant_disparities(depth: f64, config: &MonodepthLossConfig, device: &Device) -> Vec<Tensor<4>> {
+fn constant_disparities(
+    depth: f64,
+    config: &MonodepthLossConfig,
+    device: &Device,
+) -> Vec<Tensor<4>> {
     let (min_disp, max_disp) = (1.0 / config.max_depth, 1.0 / config.min_depth);
     let disp = ((1.0 / depth - min_disp) / (max_disp - min_disp)) as f32;
     (0..4)
@@ -66,7 +70,11 @@ fn constant_disparities(depth: f64, config: &MonodepthLossConfig, device: &Devic
 #[test]
 fn disp_to_depth_spans_min_to_max_depth() {
     let device = Device::flex();
-    let d = values(disp_to_depth(Tensor::<1>::from_data([0.0f32, 1.0, 0.5], &device), 0.1, 100.0));
+    let d = values(disp_to_depth(
+        Tensor::<1>::from_data([0.0f32, 1.0, 0.5], &device),
+        0.1,
+        100.0,
+    ));
     assert!((d[0] - 100.0).abs() < 1e-3 && (d[1] - 0.1).abs() < 1e-6);
     let expected = 1.0 / (0.01 + 0.5 * (10.0 - 0.01));
     assert!((d[2] as f64 - expected).abs() < 1e-6);
@@ -104,7 +112,10 @@ fn correct_depth_and_pose_give_near_zero_photometric_loss() {
     };
     let (right, masked) = photometric(1.0, true);
     assert!(right < 2e-3, "photometric loss with the true pose: {right}");
-    assert!(masked < 0.15, "{masked} of the pixels masked although the warp is right");
+    assert!(
+        masked < 0.15,
+        "{masked} of the pixels masked although the warp is right"
+    );
     for wrong in [0.0f32, 0.5, 1.5, -1.0] {
         for automask in [false, true] {
             let (loss, _) = photometric(wrong, automask);
@@ -149,12 +160,18 @@ fn forward_backward(device: Device) {
         .collect();
     let disparities: Vec<Tensor<4>> = (0..4)
         .map(|s| {
-            Tensor::<4>::random([b, 1, H >> s, W >> s], Distribution::Uniform(0.05, 0.5), &ad)
-                .require_grad()
+            Tensor::<4>::random(
+                [b, 1, H >> s, W >> s],
+                Distribution::Uniform(0.05, 0.5),
+                &ad,
+            )
+            .require_grad()
         })
         .collect();
     let axisangles: Vec<Tensor<2>> = (0..2)
-        .map(|_| Tensor::<2>::random([b, 3], Distribution::Uniform(-0.05, 0.05), &ad).require_grad())
+        .map(|_| {
+            Tensor::<2>::random([b, 3], Distribution::Uniform(-0.05, 0.05), &ad).require_grad()
+        })
         .collect();
     let translations: Vec<Tensor<2>> = (0..2)
         .map(|_| Tensor::<2>::random([b, 3], Distribution::Uniform(-0.3, 0.3), &ad).require_grad())
@@ -188,11 +205,17 @@ fn forward_backward(device: Device) {
     let grads = out.total.backward();
     let check = |name: String, g: Option<Tensor<2>>| {
         let g = values(g.unwrap_or_else(|| panic!("no gradient reached {name}")));
-        assert!(g.iter().all(|v| v.is_finite()), "{name}: non-finite gradient");
+        assert!(
+            g.iter().all(|v| v.is_finite()),
+            "{name}: non-finite gradient"
+        );
         assert!(g.iter().any(|v| v.abs() > 0.0), "{name}: zero gradient");
     };
     for (s, d) in disparities.iter().enumerate() {
-        check(format!("disparity scale {s}"), d.grad(&grads).map(|g| g.reshape([b, (H >> s) * (W >> s)])));
+        check(
+            format!("disparity scale {s}"),
+            d.grad(&grads).map(|g| g.reshape([b, (H >> s) * (W >> s)])),
+        );
     }
     for i in 0..2 {
         check(format!("axis-angle {i}"), axisangles[i].grad(&grads));
@@ -257,7 +280,10 @@ fn bad_inputs_name_the_field() {
     let mut three_scales = good.clone();
     three_scales.disparities.pop();
     let err = config.compute(three_scales).unwrap_err();
-    assert!(err.to_string().starts_with("LossInputs.disparities:"), "{err}");
+    assert!(
+        err.to_string().starts_with("LossInputs.disparities:"),
+        "{err}"
+    );
 
     let mut no_transform = good.clone();
     no_transform.transforms.clear();
@@ -272,10 +298,20 @@ fn bad_inputs_name_the_field() {
         "{err}"
     );
 
-    let err = config.clone().with_max_depth(0.05).compute(good.clone()).unwrap_err();
-    assert!(err.to_string().contains("MonodepthLossConfig.max_depth"), "{err}");
+    let err = config
+        .clone()
+        .with_max_depth(0.05)
+        .compute(good.clone())
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("MonodepthLossConfig.max_depth"),
+        "{err}"
+    );
     let err = config.with_num_scales(0).compute(good).unwrap_err();
-    assert!(err.to_string().contains("MonodepthLossConfig.num_scales"), "{err}");
+    assert!(
+        err.to_string().contains("MonodepthLossConfig.num_scales"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -10,7 +10,7 @@ use scipad_objective::ssim::{ssim_loss, SSIM_C1, SSIM_C2};
 use scipad_objective::ObjectiveError;
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().to_vec::<f32>().unwrap()
+    t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 /// A `[B, C, H, W]` image as f64, row-major.
@@ -151,18 +151,27 @@ fn smoothness_matches_direct_f64_evaluation() {
         for y in 0..h {
             for x in 0..w {
                 if x + 1 < w {
-                    let gi: f64 = (0..3).map(|c| (px(c, y, x) - px(c, y, x + 1)).abs()).sum::<f64>() / 3.0;
+                    let gi: f64 = (0..3)
+                        .map(|c| (px(c, y, x) - px(c, y, x + 1)).abs())
+                        .sum::<f64>()
+                        / 3.0;
                     sx += (nd(y, x) - nd(y, x + 1)).abs() * (-gi).exp();
                 }
                 if y + 1 < h {
-                    let gi: f64 = (0..3).map(|c| (px(c, y, x) - px(c, y + 1, x)).abs()).sum::<f64>() / 3.0;
+                    let gi: f64 = (0..3)
+                        .map(|c| (px(c, y, x) - px(c, y + 1, x)).abs())
+                        .sum::<f64>()
+                        / 3.0;
                     sy += (nd(y, x) - nd(y + 1, x)).abs() * (-gi).exp();
                 }
             }
         }
     }
     let expected = sx / (2 * h * (w - 1)) as f64 + sy / (2 * (h - 1) * w) as f64;
-    assert!(((got as f64) - expected).abs() < 1e-5, "{got} vs {expected}");
+    assert!(
+        ((got as f64) - expected).abs() < 1e-5,
+        "{got} vs {expected}"
+    );
 
     // Smoothness is invariant to the disparity's overall scale, thanks to the normalisation.
     let scaled: f32 = edge_aware_smoothness(mean_normalise(disp.mul_scalar(3.0)), image)
@@ -179,21 +188,31 @@ fn automask_picks_identity_where_warping_is_worse() {
     let (h, w) = (3usize, 4usize);
     // Two sources. Warped errors: 0.2 on the left half, 0.8 on the right half.
     let halves = |left: f32, right: f32| {
-        let data: Vec<f32> = (0..h * w).map(|i| if i % w < w / 2 { left } else { right }).collect();
+        let data: Vec<f32> = (0..h * w)
+            .map(|i| if i % w < w / 2 { left } else { right })
+            .collect();
         Tensor::<4>::from_data(TensorData::new(data, [1, 1, h, w]), &device)
     };
     let warped = vec![halves(0.2, 0.8), halves(0.3, 0.9)];
     // Identity errors: 0.5 everywhere for one source, 0.6 for the other.
     let identity = vec![halves(0.5, 0.5), halves(0.6, 0.6)];
-    let out = min_reprojection(warped.clone(), identity.clone(), MinReprojectionOptions::default())
-        .unwrap();
+    let out = min_reprojection(
+        warped.clone(),
+        identity.clone(),
+        MinReprojectionOptions::default(),
+    )
+    .unwrap();
     let error = values(out.error);
     let selected = values(out.identity_selected);
     for i in 0..h * w {
         let left = i % w < w / 2;
         assert_eq!(selected[i], if left { 0.0 } else { 1.0 }, "pixel {i}");
         let expected = if left { 0.2 } else { 0.5 };
-        assert!((error[i] - expected).abs() < 1e-4, "pixel {i}: {}", error[i]);
+        assert!(
+            (error[i] - expected).abs() < 1e-4,
+            "pixel {i}: {}",
+            error[i]
+        );
     }
 
     // Without auto-masking: the minimum over the warped errors only, nothing masked.
@@ -217,7 +236,11 @@ fn automask_picks_identity_where_warping_is_worse() {
     let error = values(min_reprojection(warped, identity, options).unwrap().error);
     for i in 0..h * w {
         let expected = if i % w < w / 2 { 0.25 } else { 0.55 };
-        assert!((error[i] - expected).abs() < 1e-4, "pixel {i}: {}", error[i]);
+        assert!(
+            (error[i] - expected).abs() < 1e-4,
+            "pixel {i}: {}",
+            error[i]
+        );
     }
 }
 
@@ -233,7 +256,11 @@ fn bad_inputs_are_clear_errors() {
     let err = min_reprojection(vec![], vec![], MinReprojectionOptions::default()).unwrap_err();
     assert!(err.to_string().contains("at least one source"), "{err}");
     let e = Tensor::<4>::zeros([1, 1, 4, 4], &device);
-    let err = min_reprojection(vec![e.clone(), e.clone()], vec![e], MinReprojectionOptions::default())
-        .unwrap_err();
+    let err = min_reprojection(
+        vec![e.clone(), e.clone()],
+        vec![e],
+        MinReprojectionOptions::default(),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("2 warped, 1 identity"), "{err}");
 }
