@@ -299,12 +299,24 @@ fn frozen_branch_is_the_same_in_training_and_evaluation_and_keeps_its_statistics
 }
 
 fn check_gradients(config: ScipadPoseNetConfig, device: &Device, name: &str) {
+    check_gradients_except(config, device, name, &[]);
+}
+
+/// As [`check_gradients`], but `exempt` parameters may legitimately get a zero gradient
+/// (e.g. the first point-embedding conv's weight when the released code feeds zero points:
+/// d(loss)/dW = input × upstream = 0 there, while its bias still learns).
+fn check_gradients_except(config: ScipadPoseNetConfig, device: &Device, name: &str, exempt: &[&str]) {
     let net = open_gates(config.init(device).unwrap(), device);
     let mut inp = input(8, 2, SourceFrame::Previous, device);
     inp.depth0 = inp.depth0.require_grad();
     let depth = inp.depth0.clone();
     let grads = pose_loss(&net, inp).backward();
-    let coverage = gradient_coverage(&net, &grads);
+    let mut coverage = gradient_coverage(&net, &grads);
+    for e in exempt {
+        let before = coverage.trainable_without_grad.len();
+        coverage.trainable_without_grad.retain(|p| p != e);
+        assert_eq!(before, coverage.trainable_without_grad.len() + 1, "{name}: `{e}` was expected to get no gradient");
+    }
     assert!(coverage.is_complete(), "{name}: {coverage:?}");
     assert!(coverage.trainable > 0, "{name}");
     // Depth points are detached by default: no gradient from the PoseNet into the DepthNet.
@@ -437,7 +449,11 @@ fn released_switches_build_and_run() {
         ),
     ];
     for (name, config) in configs {
-        check_gradients(config, &device, name);
+        if name == "zero points" {
+            check_gradients_except(config, &device, name, &["pca.points.conv1.weight"]);
+        } else {
+            check_gradients(config, &device, name);
+        }
     }
     // Stripping the last-block ReLUs lets CAFFE see negative feature values.
     let net = ScipadPoseNetConfig::tiny()
