@@ -88,6 +88,23 @@ impl FrozenFeatureBranch {
         })
     }
 
+    /// Loads torchvision ResNet-50 weights into the encoder
+    /// ([`crate::pretrained::load_resnet_weights`]) and freezes it again as `mode` says
+    /// (loading replaces the parameters, and with them their gradient flags).
+    ///
+    /// # Errors
+    /// [`crate::pretrained::PretrainedError`] naming the file and tensor.
+    pub fn with_resnet_weights(
+        self,
+        path: &std::path::Path,
+    ) -> Result<(Self, crate::pretrained::LoadReport), crate::pretrained::PretrainedError> {
+        let mut encoder = self.encoder;
+        let report = crate::pretrained::load_resnet_weights(&mut encoder, path)?;
+        let branch = Self::new(encoder, self.mode, self.strip_last_block_relus)
+            .expect("loading keeps the encoder's layout");
+        Ok((branch, report))
+    }
+
     /// The mode this branch was built with.
     pub fn mode(&self) -> FrozenMode {
         self.mode

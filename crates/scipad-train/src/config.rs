@@ -1,0 +1,389 @@
+//! The run configuration: one TOML file holds every hyperparameter.
+//!
+//! [`DEFAULT_CONFIG_TOML`] is the embedded default, with the source of each value in its
+//! comments. A user file only needs the keys it changes; `--set section.key=value`
+//! overrides (applied in order, after the file) win over the file. Unknown sections and keys
+//! are errors that name the key and, for files, the line. The effective configuration is
+//! logged at start and saved next to every checkpoint ([`TrainConfig::to_toml`]).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// The embedded default configuration (every key, documented).
+pub const DEFAULT_CONFIG_TOML: &str = include_str!("../default.toml");
+
+/// Every setting of a training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub data: DataConfig,
+    pub model: ModelConfig,
+    pub loss: LossConfig,
+    pub optim: OptimConfig,
+    pub run: RunConfig,
+}
+
+/// `[data]`: where the snippets come from and how they are prepared.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Dataset location (folder, `file://`, `s3://`, `memory://`). Empty: must come from
+    /// `--data`.
+    pub path: String,
+    /// `auto`, `raw`, `odometry` or `frames`.
+    pub kind: DatasetKindConfig,
+    /// Split file (e.g. Monodepth2's `splits/eigen_zhou/train_files.txt`). Empty: every
+    /// frame whose neighbours exist.
+    pub split: String,
+    /// Training height and width (Monodepth2 / SCIPaD: 192 × 640).
+    pub height: u32,
+    pub width: u32,
+    /// Random horizontal flip and colour jitter (Monodepth2's training augmentation).
+    pub augment: bool,
+    /// `monodepth2` (the fixed KITTI K every Monodepth2-family method trains with) or
+    /// `calibration` (each drive's own P_rect).
+    pub intrinsics: IntrinsicsConfig,
+    /// Loader threads; 0 = the cores available.
+    pub loader_threads: usize,
+    /// Batches prepared ahead of the trainer.
+    pub prefetch_batches: usize,
+}
+
+/// `[model]`: the networks.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// `scipad` (the paper's PoseNet) or `baseline` (Monodepth2's separate ResNet-18).
+    pub pose_net: PoseNetKind,
+    /// `full` (the paper) or `tiny` (every width / 4: tests and demos).
+    pub size: SizeConfig,
+    /// Table V ablation of the SCIPaD PoseNet, by name (`none` = the full model); see
+    /// `scipad_model::pose_scipad::TableVAblation`.
+    pub ablation: String,
+    /// Train the feature-flow ResNet-50 instead of freezing it (Table V "unfrozen
+    /// backbone"; worth trying when no ImageNet weights are supplied, since the frozen
+    /// branch then holds random features).
+    pub unfrozen_flow_backbone: bool,
+    /// Depth range of the sigmoid disparity (Monodepth2: 0.1 to 100 m).
+    pub min_depth: f64,
+    pub max_depth: f64,
+    /// torchvision ImageNet weights for ResNet-18 (`.pth` or `.safetensors`), loaded into
+    /// the depth encoder and the pose encoder. Empty: random initialisation.
+    pub resnet18_weights: String,
+    /// torchvision ImageNet weights for ResNet-50, for SCIPaD's feature-flow branch.
+    pub resnet50_weights: String,
+}
+
+/// `[loss]`: the Monodepth2 objective (defaults are Monodepth2's).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossConfig {
+    pub ssim_weight: f64,
+    pub l1_weight: f64,
+    pub smoothness_weight: f64,
+    pub num_scales: usize,
+    pub automask: bool,
+    pub automask_noise: f64,
+    pub avg_reprojection: bool,
+    pub warp_align_corners: bool,
+}
+
+/// `[optim]`: Adam and the learning-rate schedule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    pub learning_rate: f64,
+    pub epochs: u32,
+    /// Epochs (0-based) at whose start the rate is multiplied by `lr_gamma`.
+    pub lr_milestones: Vec<u32>,
+    pub lr_gamma: f64,
+    /// Snippets per step (per replica in data-parallel runs).
+    pub batch_size: usize,
+    pub beta_1: f64,
+    pub beta_2: f64,
+    pub epsilon: f64,
+    pub weight_decay: f64,
+}
+
+/// `[run]`: what runs, for how long, and where it writes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// `flex` (fast CPU, the default), `ndarray`, `wgpu` or `cuda`.
+    pub backend: BackendKind,
+    /// Stop after this many optimiser steps; 0 = run all `optim.epochs`.
+    pub max_steps: u64,
+    /// Seed of the weight initialisation, the data order and the augmentation.
+    pub seed: u64,
+    /// Where checkpoints go: a local folder (or `file://` URL).
+    pub store: String,
+    /// Run name (the folder under `runs/`); empty = `run-<seed>`.
+    pub name: String,
+    /// Log a line every this many steps.
+    pub log_every: u64,
+    /// Also checkpoint every this many steps (0 = only at epoch ends and at the end).
+    pub checkpoint_every: u64,
+}
+
+/// Which dataset reader (`auto` detects it from the folder).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DatasetKindConfig {
+    Auto,
+    Raw,
+    Odometry,
+    Frames,
+}
+
+/// Which intrinsics the loader uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum IntrinsicsConfig {
+    Monodepth2,
+    Calibration,
+}
+
+/// Which PoseNet is trained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PoseNetKind {
+    Scipad,
+    Baseline,
+}
+
+/// Network size preset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SizeConfig {
+    Full,
+    Tiny,
+}
+
+/// The burn backend the step runs on, chosen at run time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendKind {
+    Flex,
+    Ndarray,
+    Wgpu,
+    Cuda,
+}
+
+impl BackendKind {
+    /// The name used in flags and the configuration.
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendKind::Flex => "flex",
+            BackendKind::Ndarray => "ndarray",
+            BackendKind::Wgpu => "wgpu",
+            BackendKind::Cuda => "cuda",
+        }
+    }
+
+    /// Parses `flex|ndarray|wgpu|cuda`.
+    pub fn parse(text: &str) -> Result<Self> {
+        match text {
+            "flex" => Ok(BackendKind::Flex),
+            "ndarray" => Ok(BackendKind::Ndarray),
+            "wgpu" => Ok(BackendKind::Wgpu),
+            "cuda" => Ok(BackendKind::Cuda),
+            other => Err(TrainError::ConfigValue {
+                key: "run.backend".into(),
+                message: format!("unknown backend `{other}` (expected flex, ndarray, wgpu or cuda)"),
+            }),
+        }
+    }
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig::from_toml_str(DEFAULT_CONFIG_TOML, "embedded default.toml")
+            .expect("the embedded default configuration parses")
+    }
+}
+
+impl TrainConfig {
+    /// Parses a complete configuration (every key present), e.g. the embedded default or a
+    /// saved effective configuration.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self> {
+        let config: TrainConfig = toml::from_str(text).map_err(|e| parse_error(origin, e))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The default with a user file's keys on top (`path` may hold only some keys), then the
+    /// `key=value` overrides in order.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
+        let mut table: toml::Table =
+            toml::from_str(DEFAULT_CONFIG_TOML).expect("the embedded default is a TOML table");
+        if let Some(path) = path {
+            let text = std::fs::read_to_string(path).map_err(|source| TrainError::ConfigIo {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            let origin = path.display().to_string();
+            let user: toml::Table = toml::from_str(&text).map_err(|e| parse_error(&origin, e))?;
+            merge(&mut table, user, "", &origin, &text)?;
+        }
+        for assignment in overrides {
+            apply_override(&mut table, assignment)?;
+        }
+        let config: TrainConfig = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| parse_error("configuration", e))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The configuration as TOML (what is saved with every checkpoint).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a TrainConfig serialises to TOML")
+    }
+
+    /// The configuration as one line of JSON (for logs).
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("a TrainConfig serialises to JSON")
+    }
+
+    /// Checks values that TOML types cannot.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |key: &str, message: String| {
+            Err(TrainError::ConfigValue {
+                key: key.into(),
+                message,
+            })
+        };
+        for (key, v) in [("data.height", self.data.height), ("data.width", self.data.width)] {
+            if v < 64 || v % 32 != 0 {
+                return bad(key, format!("{v} must be a multiple of 32 and at least 64 (the encoders downsample 32x)"));
+            }
+        }
+        if self.optim.batch_size == 0 {
+            return bad("optim.batch_size", "must be at least 1".into());
+        }
+        if !(self.optim.learning_rate > 0.0 && self.optim.learning_rate.is_finite()) {
+            return bad("optim.learning_rate", format!("{} must be positive", self.optim.learning_rate));
+        }
+        if self.optim.epochs == 0 {
+            return bad("optim.epochs", "must be at least 1".into());
+        }
+        if !(self.model.min_depth > 0.0 && self.model.min_depth < self.model.max_depth) {
+            return bad(
+                "model.min_depth",
+                format!("need 0 < min_depth < max_depth, got {} and {}", self.model.min_depth, self.model.max_depth),
+            );
+        }
+        if self.loss.num_scales == 0 || self.loss.num_scales > 4 {
+            return bad("loss.num_scales", format!("{} must be 1 to 4", self.loss.num_scales));
+        }
+        if self.run.log_every == 0 {
+            return bad("run.log_every", "must be at least 1".into());
+        }
+        if self.model.ablation != "none" {
+            scipad_model::pose_scipad::TableVAblation::parse(&self.model.ablation).map_err(|e| {
+                TrainError::ConfigValue {
+                    key: "model.ablation".into(),
+                    message: e.to_string(),
+                }
+            })?;
+        }
+        Ok(())
+    }
+
+    /// The run's name: `run.name`, or `run-<seed>`.
+    pub fn run_name(&self) -> String {
+        if self.run.name.is_empty() {
+            format!("run-{}", self.run.seed)
+        } else {
+            self.run.name.clone()
+        }
+    }
+}
+
+fn parse_error(origin: &str, e: toml::de::Error) -> TrainError {
+    TrainError::ConfigParse {
+        origin: origin.to_string(),
+        message: e.to_string().trim_end().to_string(),
+    }
+}
+
+/// Line number (1-based) of the first line of `text` that starts with `key`.
+fn line_of(text: &str, key: &str) -> Option<usize> {
+    text.lines()
+        .position(|l| {
+            let l = l.trim_start();
+            l.starts_with(key) && l[key.len()..].trim_start().starts_with(['=', ' ', ']'])
+                || l == format!("[{key}]")
+        })
+        .map(|i| i + 1)
+}
+
+/// Copies `user`'s keys into `base`, refusing keys `base` does not have.
+fn merge(base: &mut toml::Table, user: toml::Table, prefix: &str, origin: &str, text: &str) -> Result<()> {
+    for (key, value) in user {
+        let full = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+        let Some(slot) = base.get_mut(&key) else {
+            let at = line_of(text, &key).map(|l| format!(" (line {l})")).unwrap_or_default();
+            return Err(TrainError::ConfigParse {
+                origin: origin.to_string(),
+                message: format!("unknown key `{full}`{at}; see `scipad-worker --print-config` for every key"),
+            });
+        };
+        match (slot, value) {
+            (toml::Value::Table(slot), toml::Value::Table(value)) => merge(slot, value, &full, origin, text)?,
+            (toml::Value::Table(_), _) => {
+                return Err(TrainError::ConfigParse {
+                    origin: origin.to_string(),
+                    message: format!("`{full}` is a section, not a value"),
+                });
+            }
+            (slot, value) => *slot = value,
+        }
+    }
+    Ok(())
+}
+
+/// Applies one `section.key=value` override; `value` is TOML (`8`, `true`, `"x"`, `[15]`),
+/// and a bare word is taken as a string.
+fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<()> {
+    let origin = format!("--set {assignment}");
+    let Some((key, raw)) = assignment.split_once('=') else {
+        return Err(TrainError::ConfigParse {
+            origin,
+            message: "expected section.key=value".into(),
+        });
+    };
+    let key = key.trim();
+    let raw = raw.trim();
+    let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").expect("parsed one key"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().unwrap_or_default();
+    let mut node = table;
+    for part in parts {
+        node = match node.get_mut(part) {
+            Some(toml::Value::Table(t)) => t,
+            _ => {
+                return Err(TrainError::ConfigParse {
+                    origin,
+                    message: format!("unknown section `{part}` in `{key}`"),
+                })
+            }
+        };
+    }
+    match node.get_mut(last) {
+        Some(toml::Value::Table(_)) | None => Err(TrainError::ConfigParse {
+            origin,
+            message: format!("unknown key `{key}`; see `scipad-worker --print-config` for every key"),
+        }),
+        Some(slot) => {
+            *slot = value;
+            Ok(())
+        }
+    }
+}

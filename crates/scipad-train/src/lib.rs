@@ -1,0 +1,23 @@
+//! Training SCIPaD in one process: the step, its configuration and the loop.
+//!
+//! - [`config`]: the TOML configuration (every hyperparameter, documented defaults).
+//! - [`backend`]: flex / ndarray / wgpu / cuda chosen at run time.
+//! - [`model`]: DepthNet + the chosen PoseNet as one module.
+//! - [`batch`]: samples → host batches → device tensors, and a prefetching loader.
+//! - [`sampler`]: the data order (DistributedSampler semantics); [`schedule`]: the rate.
+//! - [`step`]: forward, objective, gradients; [`trainer`]: Adam, the loop, checkpoints.
+//! - [`probe`]: depth predictions and errors against KITTI-layout ground-truth PNGs.
+
+pub mod backend;
+pub mod batch;
+pub mod config;
+pub mod error;
+pub mod model;
+pub mod probe;
+pub mod sampler;
+pub mod schedule;
+pub mod step;
+pub mod trainer;
+
+pub use config::TrainConfig;
+pub use error::{Result, TrainError};

@@ -1,0 +1,246 @@
+//! `scipad-worker`: trains SCIPaD. Without a coordinator it trains on its own, on a dataset
+//! path, and exits 0 when done.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use anyhow::Context;
+use clap::Parser;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use scipad_train::backend::{compiled_backends, open_device};
+use scipad_train::config::BackendKind;
+use scipad_train::trainer::{train, RunInfo, StepReport, TrainObserver};
+use scipad_train::TrainConfig;
+use tracing_subscriber::fmt::MakeWriter;
+
+/// Train SCIPaD (DepthNet + PoseNet) with the self-supervised Monodepth2 objective.
+///
+/// Every hyperparameter lives in the TOML configuration (`--print-config` shows them all with
+/// their defaults and sources); flags below override it, and `--set section.key=value`
+/// overrides any key.
+#[derive(Parser, Debug)]
+#[command(name = "scipad-worker", version)]
+struct Args {
+    /// Configuration file (TOML); keys it leaves out keep their defaults.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// Override one key, e.g. `--set optim.batch_size=12` (repeatable, applied in order).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Backend: flex (fast CPU), ndarray, wgpu or cuda [config: run.backend].
+    #[arg(long)]
+    backend: Option<String>,
+    /// Dataset: KITTI Raw, KITTI Odometry, own frames or the synthetic set [config: data.path].
+    #[arg(long)]
+    data: Option<String>,
+    /// Stop after this many steps; 0 = all epochs [config: run.max_steps].
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Checkpoint folder [config: run.store].
+    #[arg(long)]
+    store: Option<String>,
+    /// Snippets per step [config: optim.batch_size].
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Run name (folder under <store>/runs) [config: run.name].
+    #[arg(long)]
+    name: Option<String>,
+    /// Print the effective configuration and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Log format on stderr: human or json.
+    #[arg(long, default_value = "human")]
+    log_format: String,
+    /// No progress bar (log lines only).
+    #[arg(long)]
+    no_progress: bool,
+}
+
+impl Args {
+    /// The flags as `--set` overrides, after the user's own `--set`s.
+    fn overrides(&self) -> anyhow::Result<Vec<String>> {
+        let mut all = self.set.clone();
+        let quote = toml_quote;
+        if let Some(b) = &self.backend {
+            BackendKind::parse(b)?;
+            all.push(format!("run.backend={}", quote(b)));
+        }
+        if let Some(d) = &self.data {
+            all.push(format!("data.path={}", quote(d)));
+        }
+        if let Some(n) = self.max_steps {
+            all.push(format!("run.max_steps={n}"));
+        }
+        if let Some(s) = &self.store {
+            all.push(format!("run.store={}", quote(s)));
+        }
+        if let Some(b) = self.batch_size {
+            all.push(format!("optim.batch_size={b}"));
+        }
+        if let Some(n) = &self.name {
+            all.push(format!("run.name={}", quote(n)));
+        }
+        Ok(all)
+    }
+}
+
+/// A TOML basic string literal.
+fn toml_quote(s: &str) -> String {
+    let mut out = String::from("\"");
+    for c in s.chars() {
+        match c {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            c if c.is_control() => out.push_str(&format!("\\u{:04X}", c as u32)),
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
+}
+
+/// The progress bar, shared with the log writer so log lines print above it.
+static BAR: OnceLock<ProgressBar> = OnceLock::new();
+
+/// stderr that suspends the progress bar around each write.
+#[derive(Clone, Copy)]
+struct BarAwareStderr;
+
+impl Write for BarAwareStderr {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match BAR.get() {
+            Some(bar) => bar.suspend(|| std::io::stderr().write(buf)),
+            None => std::io::stderr().write(buf),
+        }
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
+    }
+}
+
+impl<'a> MakeWriter<'a> for BarAwareStderr {
+    type Writer = BarAwareStderr;
+    fn make_writer(&'a self) -> Self::Writer {
+        *self
+    }
+}
+
+fn init_logging(format: &str) -> anyhow::Result<()> {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(BarAwareStderr);
+    match format {
+        "human" => builder.init(),
+        "json" => builder.json().init(),
+        other => anyhow::bail!("--log-format: unknown format `{other}` (expected human or json)"),
+    }
+    Ok(())
+}
+
+/// Progress bar and tracing events for the training loop.
+struct Progress {
+    show_bar: bool,
+    log_every: u64,
+}
+
+impl TrainObserver for Progress {
+    fn on_start(&mut self, info: &RunInfo) {
+        tracing::info!(
+            dataset = %info.dataset,
+            snippets = info.snippets,
+            steps_per_epoch = info.steps_per_epoch,
+            total_steps = info.total_steps,
+            run_dir = %info.run_dir.display(),
+            "training starts"
+        );
+        for line in &info.pretrained {
+            tracing::info!(weights = %line, "pretrained weights loaded");
+        }
+        if info.pretrained.is_empty() {
+            tracing::info!("no ImageNet weights given: every network starts from random weights");
+        }
+        if self.show_bar {
+            let bar = ProgressBar::with_draw_target(Some(info.total_steps), ProgressDrawTarget::stderr()).with_style(
+                ProgressStyle::with_template("{bar:30} step {pos}/{len} {msg} [{elapsed_precise} eta {eta}]")
+                    .expect("static template"),
+            );
+            let _ = BAR.set(bar);
+        }
+    }
+
+    fn on_step(&mut self, r: &StepReport) {
+        if let Some(bar) = BAR.get() {
+            bar.set_position(r.step);
+            bar.set_message(format!("loss {:.4} | {:.1} img/s", r.metrics.loss, r.images_per_second));
+        }
+        if r.step % self.log_every == 0 || r.step == r.total_steps {
+            tracing::info!(
+                step = r.step,
+                epoch = r.epoch,
+                lr = r.learning_rate,
+                loss = r.metrics.loss,
+                photometric = r.metrics.photometric,
+                smoothness = r.metrics.smoothness,
+                automask = r.metrics.automask_fraction,
+                images_per_second = format!("{:.2}", r.images_per_second),
+                data_wait_ms = format!("{:.1}", r.data_wait_seconds * 1e3),
+                "step"
+            );
+        }
+    }
+
+    fn on_epoch_end(&mut self, epoch: u32, step: u64) {
+        tracing::info!(epoch, step, "epoch ends");
+    }
+
+    fn on_checkpoint(&mut self, path: &Path, step: u64) {
+        tracing::info!(step, path = %path.display(), "checkpoint written");
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let overrides = args.overrides()?;
+    let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
+    if args.print_config {
+        print!("{}", config.to_toml());
+        return Ok(());
+    }
+    init_logging(&args.log_format)?;
+    tracing::info!(config = %config.to_json(), "effective configuration");
+    let compiled: Vec<&str> = compiled_backends().iter().map(|b| b.name()).collect();
+    let device = open_device(config.run.backend)
+        .with_context(|| format!("backends compiled into this binary: {}", compiled.join(", ")))?;
+    tracing::info!(backend = config.run.backend.name(), ?device, "device ready");
+    let mut progress = Progress {
+        show_bar: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        log_every: config.run.log_every,
+    };
+    let summary = train(&config, &device, &mut progress)?;
+    if let Some(bar) = BAR.get() {
+        bar.finish_and_clear();
+    }
+    tracing::info!(
+        steps = summary.steps,
+        first_loss = summary.first.loss,
+        last_loss = summary.last.loss,
+        seconds = format!("{:.1}", summary.seconds),
+        checkpoint = %summary.last_checkpoint.as_deref().map(|p| p.display().to_string()).unwrap_or_default(),
+        "training done"
+    );
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    match run(args) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            if let Some(bar) = BAR.get() {
+                bar.abandon();
+            }
+            eprintln!("scipad-worker: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
