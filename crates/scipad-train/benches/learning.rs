@@ -1,0 +1,213 @@
+//! The learning benchmark: train on the synthetic KITTI-layout set and measure depth and pose
+//! against its ground truth, for any PoseNet setting, everything else equal.
+//!
+//! ```text
+//! cargo bench -p scipad-train --bench learning -- [--backend flex|cuda|...] \
+//!     [--pose scipad|baseline] [--unfrozen] [--size full|tiny] [--height 64] [--width 192] \
+//!     [--batch 8] [--steps 2000] [--lr 1e-4] [--eval-every 250] [--drives 4] [--frames 60] \
+//!     [--seed 0] [--json FILE]
+//! ```
+//! The dataset is rendered at the training size (no resize), trained on
+//! `splits/synth/train_files.txt` with augmentation, evaluated on `test_files.txt`:
+//! - depth: Monodepth2's errors after per-image median scaling (no crop; 1e-3 < gt < 80 m);
+//! - pose: for each test snippet the predicted 0 → +1 motion against the ground truth
+//!   (`poses_cam2.txt`): translation error after a per-snippet least-squares scale (metres)
+//!   and rotation error (degrees). This is not KITTI's odometry metric (issue 5 adds that).
+//!
+//! Every network starts from random weights (no ImageNet file here): never compare the
+//! numbers with the paper's.
+
+use std::path::Path;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::tensor::{Tensor, TensorData};
+use scipad_data::snippet::Sample;
+use scipad_geometry::pose::transformation_from_parameters;
+use scipad_model::pose_scipad::{ScipadPoseInput, SourceFrame};
+use scipad_synth::output::poses_cam2_path;
+use scipad_synth::{generate, SynthOptions};
+use scipad_train::backend::open_device;
+use scipad_train::batch::{invert_4x4, HostBatch};
+use scipad_train::config::BackendKind;
+use scipad_train::model::{PoseNet, ScipadModel};
+use scipad_train::probe::depth_errors;
+use scipad_train::sampler::epoch_batches;
+use scipad_train::trainer::{open_training_data, Trainer};
+use scipad_train::TrainConfig;
+
+type M4 = [[f32; 4]; 4];
+
+fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .map(|v| v.parse().unwrap_or_else(|_| panic!("{name}: cannot parse {v}")))
+        .unwrap_or(default)
+}
+
+fn flag(name: &str) -> bool {
+    std::env::args().any(|a| a == name)
+}
+
+fn mul(a: &M4, b: &M4) -> M4 {
+    let mut c = [[0f32; 4]; 4];
+    for r in 0..4 {
+        for k in 0..4 {
+            c[r][k] = (0..4).map(|i| a[r][i] * b[i][k]).sum();
+        }
+    }
+    c
+}
+
+fn read_poses(path: &Path) -> Vec<M4> {
+    std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .lines()
+        .map(|l| {
+            let v: Vec<f32> = l.split_whitespace().map(|x| x.parse().expect("pose value")).collect();
+            let mut m = [[0f32; 4]; 4];
+            for r in 0..3 {
+                m[r].copy_from_slice(&v[4 * r..4 * r + 4]);
+            }
+            m[3][3] = 1.0;
+            m
+        })
+        .collect()
+}
+
+/// Mean translation error (m, after a least-squares scale) and rotation error (degrees) of
+/// the predicted 0 → +1 transform.
+fn pose_errors(model: &ScipadModel, samples: &[Sample], root: &Path, device: &burn::tensor::Device) -> (f64, f64) {
+    let (mut t_err, mut r_err) = (0f64, 0f64);
+    for s in samples {
+        let mut parts = s.id.split_whitespace();
+        let folder = parts.next().unwrap();
+        let frame: usize = parts.next().unwrap().parse().unwrap();
+        let drive: usize = folder.rsplit("drive_").next().unwrap()[..4].parse().unwrap();
+        let poses = read_poses(&poses_cam2_path(root, drive));
+        // Ground truth: T_{+1 <- 0} = inv(T_w_{+1}) · T_w_0.
+        let gt = mul(&invert_4x4(&poses[frame + 1]).unwrap(), &poses[frame]);
+
+        let (h, w) = s.size();
+        let (h, w) = (h as usize, w as usize);
+        let image = |i: usize| Tensor::<4>::from_data(TensorData::new(s.frames[i].to_chw_f32(), [1, 3, h, w]), device);
+        let (f0, f1) = (image(0), image(2)); // offsets [0, -1, 1]
+        let inv = invert_4x4(&s.k).unwrap();
+        let inv_k = Tensor::<3>::from_data(TensorData::new(inv.iter().flatten().copied().collect::<Vec<f32>>(), [1, 4, 4]), device);
+        let pose = match &model.pose {
+            PoseNet::Baseline(net) => net.forward_pair(f0, f1).unwrap(),
+            PoseNet::Scipad(net) => {
+                let disp = model.depth.forward(f0.clone()).unwrap().disp[0].clone();
+                let depth0 = model.depth.depth(disp).depth;
+                net.forward(ScipadPoseInput { frame0: f0, source: f1, source_frame: SourceFrame::Next, depth0, inv_k })
+                    .unwrap()
+                    .pose
+            }
+        };
+        let t = transformation_from_parameters(pose.axisangle.reshape([1, 3]), pose.translation.reshape([1, 3]), false);
+        let p: Vec<f32> = t.into_data().iter::<f32>().collect();
+        let tp = [p[3] as f64, p[7] as f64, p[11] as f64];
+        let tg = [gt[0][3] as f64, gt[1][3] as f64, gt[2][3] as f64];
+        let scale = (0..3).map(|i| tp[i] * tg[i]).sum::<f64>() / (0..3).map(|i| tp[i] * tp[i]).sum::<f64>().max(1e-12);
+        t_err += (0..3).map(|i| (tg[i] - scale * tp[i]).powi(2)).sum::<f64>().sqrt();
+        // Rotation error: angle of R_gt^T R_pred.
+        let trace: f64 = (0..3).map(|i| (0..3).map(|k| gt[k][i] as f64 * p[4 * k + i] as f64).sum::<f64>()).sum();
+        r_err += ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    }
+    let n = samples.len().max(1) as f64;
+    (t_err / n, r_err / n)
+}
+
+fn main() {
+    let backend: String = arg("--backend", "flex".to_string());
+    let pose: String = arg("--pose", "scipad".to_string());
+    let size: String = arg("--size", "tiny".to_string());
+    let (height, width): (u32, u32) = (arg("--height", 64), arg("--width", 192));
+    let batch_size: usize = arg("--batch", 8);
+    let steps: u64 = arg("--steps", 2000);
+    let lr: f64 = arg("--lr", 1e-4);
+    let eval_every: u64 = arg("--eval-every", 250);
+    let drives: usize = arg("--drives", 4);
+    let frames: usize = arg("--frames", 60);
+    let seed: u64 = arg("--seed", 0);
+    let json: String = arg("--json", String::new());
+    let unfrozen = flag("--unfrozen");
+
+    let dir = tempfile::tempdir().expect("temp dir");
+    let root = dir.path();
+    let mut synth = SynthOptions::new(root);
+    synth.drives = drives;
+    synth.frames_per_drive = frames;
+    synth.size = Some((width as usize, height as usize));
+    synth.seed = seed;
+    generate(&synth, &|_, _| {}).expect("synthetic set");
+
+    let base = vec![
+        format!("data.path={:?}", root.display().to_string()),
+        "data.intrinsics=calibration".to_string(),
+        format!("data.height={height}"),
+        format!("data.width={width}"),
+        format!("model.size={size:?}"),
+        format!("model.pose_net={pose:?}"),
+        format!("model.unfrozen_flow_backbone={unfrozen}"),
+        format!("optim.batch_size={batch_size}"),
+        format!("run.backend={backend:?}"),
+        format!("run.seed={seed}"),
+    ];
+    let mut train_cfg = base.clone();
+    train_cfg.push(format!("data.split={:?}", root.join("splits/synth/train_files.txt").display().to_string()));
+    let config = TrainConfig::load(None, &train_cfg).unwrap_or_else(|e| panic!("{e}"));
+    let mut test_cfg = base;
+    test_cfg.push(format!("data.split={:?}", root.join("splits/synth/test_files.txt").display().to_string()));
+    test_cfg.push("data.augment=false".into());
+    let test_config = TrainConfig::load(None, &test_cfg).unwrap_or_else(|e| panic!("{e}"));
+
+    let loader = open_training_data(&config).unwrap_or_else(|e| panic!("{e}"));
+    let test_loader = open_training_data(&test_config).unwrap_or_else(|e| panic!("{e}"));
+    let test: Vec<Sample> = (0..test_loader.len()).map(|i| test_loader.load(i).unwrap()).collect();
+    let device = open_device(BackendKind::parse(&backend).unwrap()).unwrap_or_else(|e| panic!("{e}"));
+    let (mut trainer, _) = Trainer::new(config.clone(), &device).unwrap_or_else(|e| panic!("{e}"));
+    eprintln!("train {} snippets, test {} snippets, {pose} PoseNet (unfrozen flow backbone: {unfrozen}), {size}, {height}x{width}, batch {batch_size}, lr {lr}", loader.len(), test.len());
+
+    let started = Instant::now();
+    let mut rows = Vec::new();
+    let mut epoch = 0u64;
+    #[allow(unused_assignments)] // every path through the loop assigns it
+    let mut last_loss = f32::NAN;
+    let evaluate = |trainer: &Trainer, step: u64, loss: f32, secs: f64| {
+        let valid = trainer.model().valid();
+        let d = depth_errors(&valid, &test, root, &device).unwrap_or_else(|e| panic!("{e}"));
+        let (t, r) = pose_errors(&valid, &test, root, &device);
+        let row = format!(
+            "{{\"step\":{step},\"loss\":{loss:.5},\"abs_rel\":{:.4},\"sq_rel\":{:.4},\"rmse\":{:.3},\"a1\":{:.4},\"t_err_m\":{t:.4},\"r_err_deg\":{r:.4},\"seconds\":{secs:.0}}}",
+            d.abs_rel, d.sq_rel, d.rmse, d.a1
+        );
+        eprintln!("{row}");
+        row
+    };
+    rows.push(evaluate(&trainer, 0, f32::NAN, 0.0));
+    'outer: loop {
+        for group in epoch_batches(loader.len(), seed, epoch, 0, 1, batch_size) {
+            let samples: Vec<Sample> = group.iter().map(|&i| loader.load(i).unwrap()).collect();
+            let batch = HostBatch::from_samples(&samples).unwrap();
+            last_loss = trainer.train_step(&batch, lr).unwrap_or_else(|e| panic!("{e}")).loss;
+            if trainer.step % eval_every == 0 || trainer.step == steps {
+                rows.push(evaluate(&trainer, trainer.step, last_loss, started.elapsed().as_secs_f64()));
+            }
+            if trainer.step >= steps {
+                break 'outer;
+            }
+        }
+        epoch += 1;
+    }
+    let summary = format!(
+        "{{\"pose\":\"{pose}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"size\":\"{size}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
+        rows.join(",")
+    );
+    println!("{summary}");
+    if !json.is_empty() {
+        std::fs::write(&json, format!("{summary}\n")).unwrap_or_else(|e| panic!("{json}: {e}"));
+    }
+}

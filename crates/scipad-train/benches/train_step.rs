@@ -1,0 +1,158 @@
+//! Benchmark of one full training step (forward, backward, Adam) of DepthNet + PoseNet with
+//! the Monodepth2 objective, on any backend.
+//!
+//! ```text
+//! cargo bench -p scipad-train --bench train_step -- \
+//!     [--backend flex|ndarray|wgpu|cuda] [--pose scipad|baseline] [--size full|tiny] \
+//!     [--height 192] [--width 640] [--batch 8] [--warmup 3] [--steps 10] [--json FILE]
+//! ```
+//! Input: a fixed pseudo-random batch of 3-frame snippets with Monodepth2's KITTI K (the
+//! step's cost does not depend on the pixel values). Reports ms/step (median and mean over
+//! the timed steps, each ending in a device sync), images/s (one image = one snippet), the
+//! peak resident memory of the process (CPU) and the device pool's peak reservation (GPU).
+
+use std::time::Instant;
+
+use scipad_train::backend::open_device;
+use scipad_train::batch::{invert_4x4, HostBatch};
+use scipad_train::config::BackendKind;
+use scipad_train::trainer::Trainer;
+use scipad_train::TrainConfig;
+
+struct Args {
+    backend: String,
+    pose: String,
+    size: String,
+    height: usize,
+    width: usize,
+    batch: usize,
+    warmup: usize,
+    steps: usize,
+    json: Option<String>,
+}
+
+fn parse_args() -> Args {
+    let mut a = Args {
+        backend: "flex".into(),
+        pose: "scipad".into(),
+        size: "full".into(),
+        height: 192,
+        width: 640,
+        batch: 8,
+        warmup: 3,
+        steps: 10,
+        json: None,
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        if flag == "--bench" {
+            continue; // cargo bench passes this
+        }
+        let mut value = || it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
+        match flag.as_str() {
+            "--backend" => a.backend = value(),
+            "--pose" => a.pose = value(),
+            "--size" => a.size = value(),
+            "--height" => a.height = value().parse().expect("--height"),
+            "--width" => a.width = value().parse().expect("--width"),
+            "--batch" => a.batch = value().parse().expect("--batch"),
+            "--warmup" => a.warmup = value().parse().expect("--warmup"),
+            "--steps" => a.steps = value().parse().expect("--steps"),
+            "--json" => a.json = Some(value()),
+            other => panic!("unknown flag {other}"),
+        }
+    }
+    a
+}
+
+/// A deterministic batch: smooth colour patterns plus noise, Monodepth2's K at this size.
+fn synthetic_batch(b: usize, h: usize, w: usize) -> HostBatch {
+    let plane = 3 * h * w;
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    let mut rand = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let frame = |shift: f32, rand: &mut dyn FnMut() -> f32| -> Vec<f32> {
+        let mut v = vec![0f32; b * plane];
+        for (i, x) in v.iter_mut().enumerate() {
+            let px = (i % w) as f32 + shift;
+            let py = ((i / w) % h) as f32;
+            *x = (0.5 + 0.3 * (px * 0.07).sin() * (py * 0.05).cos() + 0.1 * rand()).clamp(0.0, 1.0);
+        }
+        v
+    };
+    let frames: Vec<Vec<f32>> = [0.0, -2.0, 2.0].iter().map(|&s| frame(s, &mut rand)).collect();
+    let (fx, fy, cx, cy) = (0.58 * w as f32, 1.92 * h as f32, 0.5 * w as f32, 0.5 * h as f32);
+    let k = [[fx, 0.0, cx, 0.0], [0.0, fy, cy, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+    let inv = invert_4x4(&k).expect("K is invertible");
+    HostBatch {
+        indices: (0..b).collect(),
+        offsets: vec![0, -1, 1],
+        shape: [b, 3, h, w],
+        frames_aug: frames.clone(),
+        frames,
+        k: (0..b).flat_map(|_| k.iter().flatten().copied().collect::<Vec<_>>()).collect(),
+        inv_k: (0..b).flat_map(|_| inv.iter().flatten().copied().collect::<Vec<_>>()).collect(),
+    }
+}
+
+/// Peak resident set of this process (Linux `VmHWM`), in MiB.
+fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+fn main() {
+    let a = parse_args();
+    let backend = BackendKind::parse(&a.backend).unwrap_or_else(|e| panic!("{e}"));
+    let overrides = vec![
+        format!("run.backend={:?}", a.backend),
+        format!("model.pose_net={:?}", a.pose),
+        format!("model.size={:?}", a.size),
+        format!("data.height={}", a.height),
+        format!("data.width={}", a.width),
+        format!("optim.batch_size={}", a.batch),
+    ];
+    let config = TrainConfig::load(None, &overrides).unwrap_or_else(|e| panic!("{e}"));
+    let device = open_device(backend).unwrap_or_else(|e| panic!("{e}"));
+    let (mut trainer, _) = Trainer::new(config, &device).unwrap_or_else(|e| panic!("{e}"));
+    let batch = synthetic_batch(a.batch, a.height, a.width);
+
+    let mut peak_pool = 0u64;
+    let mut times = Vec::new();
+    let mut last_loss = 0.0;
+    for i in 0..a.warmup + a.steps {
+        let t0 = Instant::now();
+        let m = trainer.train_step(&batch, 1e-4).unwrap_or_else(|e| panic!("{e}"));
+        trainer.device().sync().expect("device sync");
+        let dt = t0.elapsed().as_secs_f64();
+        if let Some(u) = trainer.device().memory_pool_usage() {
+            peak_pool = peak_pool.max(u.bytes_reserved);
+        }
+        last_loss = m.loss;
+        eprintln!("step {i}: {:.1} ms, loss {:.5}{}", dt * 1e3, m.loss, if i < a.warmup { " (warm-up)" } else { "" });
+        if i >= a.warmup {
+            times.push(dt);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let median = times[times.len() / 2];
+    let mean = times.iter().sum::<f64>() / times.len() as f64;
+    let rss = peak_rss_mib().unwrap_or(f64::NAN);
+    let pool_mib = peak_pool as f64 / (1024.0 * 1024.0);
+    let summary = format!(
+        "{{\"backend\":\"{}\",\"pose\":\"{}\",\"size\":\"{}\",\"height\":{},\"width\":{},\"batch\":{},\"steps\":{},\
+         \"median_ms\":{:.2},\"mean_ms\":{:.2},\"images_per_s\":{:.3},\"peak_rss_mib\":{:.0},\"peak_device_pool_mib\":{:.0},\"last_loss\":{:.6}}}",
+        a.backend, a.pose, a.size, a.height, a.width, a.batch, a.steps,
+        median * 1e3, mean * 1e3, a.batch as f64 / median, rss, pool_mib, last_loss
+    );
+    println!("{summary}");
+    if let Some(path) = a.json {
+        std::fs::write(&path, format!("{summary}\n")).unwrap_or_else(|e| panic!("{path}: {e}"));
+    }
+}
