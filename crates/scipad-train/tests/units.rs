@@ -139,8 +139,8 @@ mod sampler {
         let inv = invert_4x4(&k).unwrap();
         for r in 0..4 {
             for c in 0..4 {
-                let v: f32 = (0..4).map(|i| k[r][i] * inv[i][c]).sum();
-                assert!((v - (r == c) as u8 as f32).abs() < 1e-6);
+                let v: f32 = (0..4).map(|i| k[r][i] as f64 * inv[i][c] as f64).sum::<f64>() as f32;
+                assert!((v - (r == c) as u8 as f32).abs() < 1e-4, "{v}"); // f32 inverse of entries up to 300
             }
         }
         assert!(invert_4x4(&[[0.0; 4]; 4]).is_none());

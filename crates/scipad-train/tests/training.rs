@@ -1,0 +1,285 @@
+//! Training end to end on the synthetic set: conventions, checkpoints, learning.
+
+/// The conventions that join data and objective (frame order, K at the training size, the
+/// direction of the relative pose, disparity ↔ depth), checked with the synthetic set's
+/// ground truth: the true depth and the true camera motion must explain the frames far better
+/// than no motion or a reversed motion does.
+mod ground_truth {
+
+    use burn::tensor::{Tensor, TensorData};
+    use scipad_synth::output::poses_cam2_path;
+    use scipad_synth::{generate, SynthOptions};
+    use scipad_train::backend::open_device;
+    use scipad_train::batch::{invert_4x4, HostBatch};
+    use scipad_train::config::BackendKind;
+    use scipad_train::probe::ground_truth_path;
+    use scipad_train::step::TrainStep;
+    use scipad_train::trainer::open_training_data;
+    use scipad_train::TrainConfig;
+    use scipad_objective::loss::LossInputs;
+
+    type M4 = [[f32; 4]; 4];
+
+    fn mul(a: &M4, b: &M4) -> M4 {
+        let mut c = [[0f32; 4]; 4];
+        for r in 0..4 {
+            for k in 0..4 {
+                c[r][k] = (0..4).map(|i| a[r][i] * b[i][k]).sum();
+            }
+        }
+        c
+    }
+
+    fn read_poses(path: &std::path::Path) -> Vec<M4> {
+        std::fs::read_to_string(path)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: Vec<f32> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
+                let mut m = [[0f32; 4]; 4];
+                for r in 0..3 {
+                    for c in 0..4 {
+                        m[r][c] = v[4 * r + c];
+                    }
+                }
+                m[3][3] = 1.0;
+                m
+            })
+            .collect()
+    }
+
+    #[test]
+    fn true_depth_and_motion_explain_the_frames() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut synth = SynthOptions::new(dir.path());
+        synth.drives = 1;
+        synth.frames_per_drive = 6;
+        synth.size = Some((192, 64));
+        generate(&synth, &|_, _| {}).unwrap();
+        let config = TrainConfig::load(
+            None,
+            &[
+                format!("data.path={:?}", dir.path().display().to_string()),
+                "data.intrinsics=calibration".into(),
+                "data.augment=false".into(),
+                "data.height=64".into(),
+                "data.width=192".into(),
+            ],
+        )
+        .unwrap();
+        let loader = open_training_data(&config).unwrap();
+        let samples: Vec<_> = (0..2).map(|i| loader.load(i).unwrap()).collect();
+        let batch = HostBatch::from_samples(&samples).unwrap();
+        let device = open_device(BackendKind::Flex).unwrap();
+        let on_device = batch.to_device(&device);
+
+        let drive = samples[0].id.split_whitespace().next().unwrap().to_string();
+        let poses = read_poses(&poses_cam2_path(dir.path(), 0));
+        assert!(drive.ends_with("drive_0000_sync") || drive.contains("drive_0001"), "{drive}");
+        let step = TrainStep::from_config(&config);
+        let (min_d, max_d) = (config.model.min_depth, config.model.max_depth);
+
+        // Ground-truth depth as the sigmoid disparity the objective expects (sky: 0 = max depth).
+        let mut disp = Vec::new();
+        for s in &samples {
+            let gt = scipad_data::depth_png::read_depth_png(ground_truth_path(dir.path(), &s.id).unwrap()).unwrap();
+            disp.extend(gt.data.iter().map(|&d| {
+                if d <= 0.0 { 0.0 } else { ((1.0 / d as f64 - 1.0 / max_d) / (1.0 / min_d - 1.0 / max_d)) as f32 }
+            }));
+        }
+        let disp = Tensor::<4>::from_data(TensorData::new(disp, [2, 1, 64, 192]), &device);
+        let frame_of = |id: &str| -> usize { id.split_whitespace().nth(1).unwrap().parse().unwrap() };
+
+        // Per source offset, T_src<-tgt = inv(T_w_src) · T_w_tgt (Monodepth2's cam_T_cam).
+        let transforms = |reverse: bool, identity: bool| -> Vec<Tensor<3>> {
+            [-1i32, 1]
+                .iter()
+                .map(|&o| {
+                    let mut flat: Vec<f32> = Vec::new();
+                    for s in &samples {
+                        let t = frame_of(&s.id);
+                        let src = (t as i32 + o) as usize;
+                        let m = if identity {
+                            invert_4x4(&poses[t]).map(|i| mul(&i, &poses[t])).unwrap()
+                        } else if reverse {
+                            mul(&invert_4x4(&poses[t]).unwrap(), &poses[src])
+                        } else {
+                            mul(&invert_4x4(&poses[src]).unwrap(), &poses[t])
+                        };
+                        flat.extend(m.iter().flatten());
+                    }
+                    Tensor::from_data(TensorData::new(flat, [2, 4, 4]), &device)
+                })
+                .collect()
+        };
+        let loss = |tf: Vec<Tensor<3>>| -> f32 {
+            let out = step
+                .loss
+                .clone()
+                .with_num_scales(1)
+                .with_automask(false)
+                .compute(LossInputs {
+                    target: on_device.frames[0].clone(),
+                    target_pyramid: None,
+                    sources: vec![on_device.frames[1].clone(), on_device.frames[2].clone()],
+                    disparities: vec![disp.clone()],
+                    k: on_device.k.clone(),
+                    inv_k: on_device.inv_k.clone(),
+                    transforms: tf,
+                })
+                .unwrap();
+            out.photometric.into_scalar()
+        };
+        let truth = loss(transforms(false, false));
+        let still = loss(transforms(false, true));
+        let reversed = loss(transforms(true, false));
+        eprintln!("photometric: truth {truth:.4}, no motion {still:.4}, reversed motion {reversed:.4}");
+        assert!(truth < 0.6 * still && truth < 0.6 * reversed, "truth {truth}, still {still}, reversed {reversed}");
+    }
+}
+
+/// Checkpoints: what is saved loads back to the same network; a failed write names the file.
+mod checkpoint {
+
+    use burn::module::Module;
+    use burn::tensor::{Tensor, TensorData};
+    use scipad_train::backend::open_device;
+    use scipad_train::config::BackendKind;
+    use scipad_train::probe::load_checkpoint;
+    use scipad_train::trainer::{CheckpointState, Trainer};
+    use scipad_train::{TrainConfig, TrainError};
+
+    fn tiny(pose: &str) -> TrainConfig {
+        TrainConfig::load(
+            None,
+            &["model.size=tiny".into(), format!("model.pose_net={pose:?}"), "data.height=64".into(), "data.width=128".into()],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn a_saved_checkpoint_loads_back_to_the_same_network() {
+        let device = open_device(BackendKind::Flex).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let (trainer, _) = Trainer::new(tiny("scipad"), &device).unwrap();
+        let state = CheckpointState { step: 0, epoch: 0, batches_done: 0, learning_rate: 1e-4, last: Default::default() };
+        let ck = dir.path().join("runs/x/checkpoints/0000000000");
+        trainer.save_checkpoint(&ck, &state).unwrap();
+        assert!(!dir.path().join("runs/x/checkpoints/.0000000000.partial").exists());
+
+        let (config, loaded) = load_checkpoint(&ck, &device).unwrap();
+        assert_eq!(&config, trainer.config());
+        let image: Vec<f32> = (0..3 * 64 * 128).map(|i| ((i * 7919) % 255) as f32 / 255.0).collect();
+        let image = Tensor::<4>::from_data(TensorData::new(image, [1, 3, 64, 128]), &device);
+        let a = trainer.model().valid().depth.forward(image.clone()).unwrap().disp[0].clone();
+        let b = loaded.valid().depth.forward(image).unwrap().disp[0].clone();
+        let (a, b): (Vec<f32>, Vec<f32>) = (a.into_data().iter().collect(), b.into_data().iter().collect());
+        assert_eq!(a, b);
+
+        // A corrupt weights file is an error naming it.
+        std::fs::write(ck.join("model.bpk"), b"not a burnpack").unwrap();
+        let e = load_checkpoint(&ck, &device).err().expect("corrupt weights are refused");
+        assert!(matches!(&e, TrainError::Checkpoint { path, .. } if path.ends_with("model.bpk")), "{e}");
+    }
+
+    #[test]
+    fn an_unwritable_store_is_an_error_naming_the_path() {
+        let device = open_device(BackendKind::Flex).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let blocker = dir.path().join("file");
+        std::fs::write(&blocker, b"x").unwrap();
+        let (trainer, _) = Trainer::new(tiny("baseline"), &device).unwrap();
+        let state = CheckpointState { step: 1, epoch: 0, batches_done: 1, learning_rate: 1e-4, last: Default::default() };
+        let e = trainer.save_checkpoint(&blocker.join("runs/0000000001"), &state).unwrap_err();
+        assert!(matches!(&e, TrainError::Checkpoint { path, .. } if path.starts_with(&blocker)), "{e}");
+    }
+}
+
+/// Proof that the step learns: overfit a few synthetic snippets at a tiny size and watch the
+/// photometric loss and the depth error against the synthetic ground truth fall.
+mod overfit {
+
+    use std::sync::Arc;
+
+    use scipad_data::snippet::{SnippetLoader, SnippetOptions};
+    use scipad_synth::{generate, SynthOptions};
+    use scipad_train::backend::open_device;
+    use scipad_train::batch::HostBatch;
+    use scipad_train::config::{BackendKind, PoseNetKind};
+    use scipad_train::probe::depth_errors;
+    use scipad_train::trainer::Trainer;
+    use scipad_train::TrainConfig;
+
+    const H: u32 = 64;
+    const W: u32 = 192;
+
+    fn overfit(pose_net: &str, steps: usize, lr: f64) -> (Vec<f32>, f64, f64) {
+        let dir = tempfile::tempdir().unwrap();
+        let mut synth = SynthOptions::new(dir.path());
+        synth.drives = 1;
+        synth.frames_per_drive = 8;
+        synth.size = Some((W as usize, H as usize));
+        synth.threads = Some(2);
+        generate(&synth, &|_, _| {}).unwrap();
+
+        let overrides: Vec<String> = [
+            format!("data.path={:?}", dir.path().display().to_string()),
+            "data.intrinsics=\"calibration\"".into(), // the synthetic cameras' own K
+            "data.augment=false".into(),
+            format!("data.height={H}"),
+            format!("data.width={W}"),
+            "model.size=\"tiny\"".into(),
+            format!("model.pose_net={pose_net:?}"),
+            "optim.batch_size=4".into(),
+        ]
+        .into();
+        let config = TrainConfig::load(None, &overrides).unwrap();
+        assert_eq!(config.model.pose_net == PoseNetKind::Scipad, pose_net == "scipad");
+        let loader = scipad_train::trainer::open_training_data(&config).unwrap();
+        let loader: Arc<SnippetLoader> = loader;
+        assert!(loader.len() >= 4, "{}", loader.dataset().describe());
+        let samples: Vec<_> = (0..4).map(|i| loader.load(i).unwrap()).collect();
+        let batch = HostBatch::from_samples(&samples).unwrap();
+
+        let device = open_device(BackendKind::Flex).unwrap();
+        let (mut trainer, _) = Trainer::new(config, &device).unwrap();
+        use burn::module::Module;
+        let before = depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
+        let mut photometric = Vec::new();
+        let every: usize = std::env::var("SCIPAD_OVERFIT_PROBE_EVERY").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
+        for i in 0..steps {
+            photometric.push(trainer.train_step(&batch, lr).unwrap().photometric);
+            if every > 0 && (i + 1) % every == 0 {
+                let eval = depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
+                let train_bn = depth_errors(trainer.model(), &samples, dir.path(), trainer.device()).unwrap();
+                eprintln!("step {}: photometric {:.4} abs rel eval-BN {:.4} train-BN {:.4}", i + 1, photometric[i], eval.abs_rel, train_bn.abs_rel);
+            }
+        }
+        let after = depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
+        eprintln!("{pose_net}: photometric {photometric:?}\nabs rel {:.4} -> {:.4}, a1 {:.3} -> {:.3}", before.abs_rel, after.abs_rel, before.a1, after.a1);
+        let _ = SnippetOptions::default();
+        (photometric, before.abs_rel, after.abs_rel)
+    }
+
+    fn mean(v: &[f32]) -> f32 {
+        v.iter().sum::<f32>() / v.len() as f32
+    }
+
+    #[test]
+    #[ignore = "diagnostic: SCIPAD_OVERFIT_POSE, _STEPS, _LR, _PROBE_EVERY"]
+    fn overfit_diagnostic() {
+        let pose = std::env::var("SCIPAD_OVERFIT_POSE").unwrap_or_else(|_| "baseline".into());
+        let steps: usize = std::env::var("SCIPAD_OVERFIT_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(100);
+        let lr: f64 = std::env::var("SCIPAD_OVERFIT_LR").ok().and_then(|s| s.parse().ok()).unwrap_or(1e-3);
+        overfit(&pose, steps, lr);
+    }
+
+    #[test]
+    fn scipad_overfits_a_few_snippets() {
+        let steps: usize = std::env::var("SCIPAD_OVERFIT_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(60);
+        let (photo, before, after) = overfit("scipad", steps, 1e-3);
+        let (start, end) = (mean(&photo[..3]), mean(&photo[photo.len() - 3..]));
+        assert!(end < 0.7 * start, "photometric loss {start} -> {end}");
+        assert!(after < 0.8 * before, "abs rel {before} -> {after}");
+    }
+}
