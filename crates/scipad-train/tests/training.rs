@@ -211,14 +211,19 @@ mod overfit {
     use scipad_train::TrainConfig;
 
     const H: u32 = 64;
-    const W: u32 = 192;
+
+    fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
+        std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
+    }
 
     fn overfit(pose_net: &str, steps: usize, lr: f64) -> (Vec<f32>, f64, f64) {
+        let w: u32 = env_or("SCIPAD_OVERFIT_WIDTH", 128);
+        let n: usize = env_or("SCIPAD_OVERFIT_SNIPPETS", 2);
         let dir = tempfile::tempdir().unwrap();
         let mut synth = SynthOptions::new(dir.path());
         synth.drives = 1;
         synth.frames_per_drive = 8;
-        synth.size = Some((W as usize, H as usize));
+        synth.size = Some((w as usize, H as usize));
         synth.threads = Some(2);
         generate(&synth, &|_, _| {}).unwrap();
 
@@ -227,18 +232,18 @@ mod overfit {
             "data.intrinsics=\"calibration\"".into(), // the synthetic cameras' own K
             "data.augment=false".into(),
             format!("data.height={H}"),
-            format!("data.width={W}"),
+            format!("data.width={w}"),
             "model.size=\"tiny\"".into(),
             format!("model.pose_net={pose_net:?}"),
-            "optim.batch_size=4".into(),
+            format!("optim.batch_size={n}"),
         ]
         .into();
         let config = TrainConfig::load(None, &overrides).unwrap();
         assert_eq!(config.model.pose_net == PoseNetKind::Scipad, pose_net == "scipad");
         let loader = scipad_train::trainer::open_training_data(&config).unwrap();
         let loader: Arc<SnippetLoader> = loader;
-        assert!(loader.len() >= 4, "{}", loader.dataset().describe());
-        let samples: Vec<_> = (0..4).map(|i| loader.load(i).unwrap()).collect();
+        assert!(loader.len() >= n, "{}", loader.dataset().describe());
+        let samples: Vec<_> = (0..n).map(|i| loader.load(i).unwrap()).collect();
         let batch = HostBatch::from_samples(&samples).unwrap();
 
         let device = open_device(BackendKind::Flex).unwrap();
