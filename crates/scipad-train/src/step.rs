@@ -136,7 +136,12 @@ impl TrainStep {
         let out = self.forward(model, batch)?;
         let metrics = read_metrics(&out);
         if !metrics.loss.is_finite() {
-            return Err(TrainError::NonFiniteLoss { step, value: metrics.loss });
+            return Err(TrainError::NonFiniteLoss {
+                step,
+                value: metrics.loss,
+                photometric: metrics.photometric,
+                smoothness: metrics.smoothness,
+            });
         }
         let grads = out.total.backward();
         Ok((GradientsParams::from_grads(grads, model), metrics))
