@@ -19,6 +19,8 @@ mod ground_truth {
     use scipad_objective::loss::LossInputs;
 
     type M4 = [[f32; 4]; 4];
+    const GH: usize = 64;
+    const GW: usize = 192;
 
     fn mul(a: &M4, b: &M4) -> M4 {
         let mut c = [[0f32; 4]; 4];
@@ -54,7 +56,7 @@ mod ground_truth {
         let mut synth = SynthOptions::new(dir.path());
         synth.drives = 1;
         synth.frames_per_drive = 6;
-        synth.size = Some((192, 64));
+        synth.size = Some((GW, GH));
         generate(&synth, &|_, _| {}).unwrap();
         let config = TrainConfig::load(
             None,
@@ -62,8 +64,8 @@ mod ground_truth {
                 format!("data.path={:?}", dir.path().display().to_string()),
                 "data.intrinsics=calibration".into(),
                 "data.augment=false".into(),
-                "data.height=64".into(),
-                "data.width=192".into(),
+                format!("data.height={GH}"),
+                format!("data.width={GW}"),
             ],
         )
         .unwrap();
@@ -87,7 +89,7 @@ mod ground_truth {
                 if d <= 0.0 { 0.0 } else { ((1.0 / d as f64 - 1.0 / max_d) / (1.0 / min_d - 1.0 / max_d)) as f32 }
             }));
         }
-        let disp = Tensor::<4>::from_data(TensorData::new(disp, [2, 1, 64, 192]), &device);
+        let disp = Tensor::<4>::from_data(TensorData::new(disp, [2, 1, GH, GW]), &device);
         let frame_of = |id: &str| -> usize { id.split_whitespace().nth(1).unwrap().parse().unwrap() };
 
         // Per source offset, T_src<-tgt = inv(T_w_src) · T_w_tgt (Monodepth2's cam_T_cam).
@@ -154,10 +156,10 @@ mod ground_truth {
             scipad_eval::depth::evaluate_depth_map(&depth, &gt, None, true).unwrap().0.abs_rel
         };
         let descend = |direction: f32| -> (f32, f64) {
-            let mut disp_values = vec![0.01f32; 2 * 64 * 192];
+            let mut disp_values = vec![0.01f32; 2 * GH * GW];
             let mut photometric = 0f32;
             for _ in 0..80 {
-                let x = Tensor::<4>::from_data(TensorData::new(disp_values.clone(), [2, 1, 64, 192]), &ad).require_grad();
+                let x = Tensor::<4>::from_data(TensorData::new(disp_values.clone(), [2, 1, GH, GW]), &ad).require_grad();
                 let out = step
                     .loss
                     .clone()
@@ -186,7 +188,7 @@ mod ground_truth {
         let (up, up_err) = descend(-1.0);
         eprintln!(
             "free disparity under the true motion: downhill photometric {down:.4} (abs rel {down_err:.3}), uphill {up:.4} (abs rel {up_err:.3}); truth {truth:.4}, flat start abs rel {:.3}",
-            abs_rel(&vec![0.01f32; 2 * 64 * 192])
+            abs_rel(&vec![0.01f32; 2 * GH * GW])
         );
         assert!(down < 1.6 * truth && down < 0.3 * up, "downhill {down}, uphill {up}, truth {truth}");
     }
