@@ -93,6 +93,7 @@ fn synthetic_batch(b: usize, h: usize, w: usize) -> HostBatch {
         offsets: vec![0, -1, 1],
         shape: [b, 3, h, w],
         frames_aug: frames.clone(),
+        target_pyramid: Vec::new(), // the objective resizes: same cost order, no Lanczos on the host
         frames,
         k: (0..b).flat_map(|_| k.iter().flatten().copied().collect::<Vec<_>>()).collect(),
         inv_k: (0..b).flat_map(|_| inv.iter().flatten().copied().collect::<Vec<_>>()).collect(),

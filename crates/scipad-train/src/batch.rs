@@ -9,9 +9,13 @@ use std::thread::JoinHandle;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
+use scipad_data::resize::resize_lanczos3;
 use scipad_data::snippet::{Sample, SnippetLoader};
 
 use crate::error::{Result, TrainError};
+
+/// Scales of the target pyramid (0 = full resolution), as Monodepth2's four.
+pub const PYRAMID_SCALES: usize = 4;
 
 /// A batch in host memory, frames planar f32 in [0, 1].
 #[derive(Debug, Clone)]
@@ -26,6 +30,10 @@ pub struct HostBatch {
     pub frames: Vec<Vec<f32>>,
     /// Per offset, the colour-augmented frames (for the networks).
     pub frames_aug: Vec<Vec<f32>>,
+    /// The un-augmented target at scales 1, 2, 3 (`[batch, 3, H / 2^s, W / 2^s]`), each
+    /// Lanczos-resized from the previous scale as Monodepth2's loader does with PIL: what the
+    /// smoothness term's edge weights see. Empty: the objective resizes bilinearly instead.
+    pub target_pyramid: Vec<Vec<f32>>,
     /// Intrinsics at the training size, `[batch, 4, 4]` flattened.
     pub k: Vec<f32>,
     /// Their inverses.
@@ -40,6 +48,8 @@ pub struct Batch {
     pub frames: Vec<Tensor<4>>,
     /// Per offset `[B, 3, H, W]`, colour-augmented: what the networks see.
     pub frames_aug: Vec<Tensor<4>>,
+    /// The un-augmented target at scales 0..=3 (`None` if the host batch had no pyramid).
+    pub target_pyramid: Option<Vec<Tensor<4>>>,
     /// `[B, 4, 4]`
     pub k: Tensor<3>,
     /// `[B, 4, 4]`
@@ -60,6 +70,10 @@ impl HostBatch {
         let n = samples.len();
         let mut frames = vec![vec![0f32; n * plane]; offsets.len()];
         let mut frames_aug = vec![vec![0f32; n * plane]; offsets.len()];
+        let target = offsets.iter().position(|&o| o == 0).unwrap_or(0);
+        let mut target_pyramid: Vec<Vec<f32>> = (1..PYRAMID_SCALES)
+            .map(|sc| vec![0f32; n * 3 * (h >> sc) * (w >> sc)])
+            .collect();
         let mut k = Vec::with_capacity(16 * n);
         let mut inv_k = Vec::with_capacity(16 * n);
         for (b, s) in samples.iter().enumerate() {
@@ -73,6 +87,13 @@ impl HostBatch {
                 s.frames[f].write_chw_f32(&mut frames[f][b * plane..(b + 1) * plane]);
                 s.frames_aug[f].write_chw_f32(&mut frames_aug[f][b * plane..(b + 1) * plane]);
             }
+            let mut level = s.frames[target].clone();
+            for (i, out) in target_pyramid.iter_mut().enumerate() {
+                let sc = i + 1;
+                let (hs, ws) = (h >> sc, w >> sc);
+                level = resize_lanczos3(&level, ws as u32, hs as u32)?;
+                level.write_chw_f32(&mut out[b * 3 * hs * ws..(b + 1) * 3 * hs * ws]);
+            }
             let inv = invert_4x4(&s.k).ok_or_else(|| TrainError::Batch(format!("snippet {}: K {:?} is singular", s.id, s.k)))?;
             k.extend(s.k.iter().flatten());
             inv_k.extend(inv.iter().flatten());
@@ -83,6 +104,7 @@ impl HostBatch {
             shape: [n, 3, h, w],
             frames,
             frames_aug,
+            target_pyramid,
             k,
             inv_k,
         })
@@ -91,11 +113,22 @@ impl HostBatch {
     /// Copies the batch onto `device`.
     pub fn to_device(&self, device: &Device) -> Batch {
         let image = |v: &Vec<f32>| Tensor::<4>::from_data(TensorData::new(v.clone(), self.shape), device);
-        let b = self.shape[0];
+        let [b, _, h, w] = self.shape;
+        let frames: Vec<Tensor<4>> = self.frames.iter().map(image).collect();
+        let target = self.offsets.iter().position(|&o| o == 0).unwrap_or(0);
+        let target_pyramid = (!self.target_pyramid.is_empty()).then(|| {
+            let mut levels = vec![frames[target].clone()];
+            for (i, v) in self.target_pyramid.iter().enumerate() {
+                let sc = i + 1;
+                levels.push(Tensor::from_data(TensorData::new(v.clone(), [b, 3, h >> sc, w >> sc]), device));
+            }
+            levels
+        });
         Batch {
             offsets: self.offsets.clone(),
-            frames: self.frames.iter().map(image).collect(),
+            frames,
             frames_aug: self.frames_aug.iter().map(image).collect(),
+            target_pyramid,
             k: Tensor::from_data(TensorData::new(self.k.clone(), [b, 4, 4]), device),
             inv_k: Tensor::from_data(TensorData::new(self.inv_k.clone(), [b, 4, 4]), device),
         }

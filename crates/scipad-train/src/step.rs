@@ -117,7 +117,7 @@ impl TrainStep {
         }
         let out = self.loss.compute(LossInputs {
             target: batch.frames[target].clone(),
-            target_pyramid: None,
+            target_pyramid: batch.target_pyramid.as_ref().map(|p| p[..self.loss.num_scales].to_vec()),
             sources,
             disparities: disparities[..self.loss.num_scales].to_vec(),
             k: batch.k.clone(),

@@ -72,6 +72,12 @@ mod ground_truth {
         let loader = open_training_data(&config).unwrap();
         let samples: Vec<_> = (0..2).map(|i| loader.load(i).unwrap()).collect();
         let batch = HostBatch::from_samples(&samples).unwrap();
+        // Monodepth2's loader pyramid: each scale Lanczos-resized from the one above.
+        let level1 = scipad_data::resize::resize_lanczos3(&samples[1].frames[0], (GW / 2) as u32, (GH / 2) as u32).unwrap();
+        let plane1 = 3 * (GH / 2) * (GW / 2);
+        assert_eq!(batch.target_pyramid.len(), 3);
+        assert_eq!(batch.target_pyramid[0][plane1..2 * plane1], level1.to_chw_f32()[..]);
+        assert_eq!(batch.target_pyramid[2].len(), 2 * 3 * (GH / 8) * (GW / 8));
         let device = open_device(BackendKind::Flex).unwrap();
         let on_device = batch.to_device(&device);
 
