@@ -16,7 +16,8 @@ mod ground_truth {
     use scipad_train::step::TrainStep;
     use scipad_train::trainer::open_training_data;
     use scipad_train::TrainConfig;
-    use scipad_objective::loss::LossInputs;
+    use scipad_objective::loss::{LossInputs, LossOutput};
+    use scipad_train::batch::Batch;
 
     type M4 = [[f32; 4]; 4];
     const GH: usize = 64;
@@ -120,24 +121,24 @@ mod ground_truth {
                 })
                 .collect()
         };
-        let loss = |tf: Vec<Tensor<3>>| -> f32 {
-            let out = step
-                .loss
+        // One scale, no auto-masking: the plain photometric error of a depth and a motion.
+        let objective = |b: &Batch, disparity: Tensor<4>, transforms: Vec<Tensor<3>>| -> LossOutput {
+            step.loss
                 .clone()
                 .with_num_scales(1)
                 .with_automask(false)
                 .compute(LossInputs {
-                    target: on_device.frames[0].clone(),
+                    target: b.frames[0].clone(),
                     target_pyramid: None,
-                    sources: vec![on_device.frames[1].clone(), on_device.frames[2].clone()],
-                    disparities: vec![disp.clone()],
-                    k: on_device.k.clone(),
-                    inv_k: on_device.inv_k.clone(),
-                    transforms: tf,
+                    sources: vec![b.frames[1].clone(), b.frames[2].clone()],
+                    disparities: vec![disparity],
+                    k: b.k.clone(),
+                    inv_k: b.inv_k.clone(),
+                    transforms,
                 })
-                .unwrap();
-            out.photometric.into_scalar()
+                .unwrap()
         };
+        let loss = |tf: Vec<Tensor<3>>| -> f32 { objective(&on_device, disp.clone(), tf).photometric.into_scalar() };
         let truth = loss(transforms(false, false));
         let still = loss(transforms(false, true));
         let reversed = loss(transforms(true, false));
@@ -166,21 +167,7 @@ mod ground_truth {
             let mut photometric = 0f32;
             for _ in 0..80 {
                 let x = Tensor::<4>::from_data(TensorData::new(disp_values.clone(), [2, 1, GH, GW]), &ad).require_grad();
-                let out = step
-                    .loss
-                    .clone()
-                    .with_num_scales(1)
-                    .with_automask(false)
-                    .compute(LossInputs {
-                        target: batch_ad.frames[0].clone(),
-                        target_pyramid: None,
-                        sources: vec![batch_ad.frames[1].clone(), batch_ad.frames[2].clone()],
-                        disparities: vec![x.clone()],
-                        k: batch_ad.k.clone(),
-                        inv_k: batch_ad.inv_k.clone(),
-                        transforms: tf_ad.clone(),
-                    })
-                    .unwrap();
+                let out = objective(&batch_ad, x.clone(), tf_ad.clone());
                 photometric = out.photometric.clone().into_scalar();
                 let grads = out.total.backward();
                 let g: Vec<f32> = x.grad(&grads).unwrap().into_data().iter::<f32>().collect();
