@@ -19,7 +19,10 @@ fn errors_match_hand_computed_values() {
 #[test]
 fn median_scaling_removes_a_global_scale_and_masks_the_range() {
     let gt = vec![0.0f32, 5.0, 10.0, 20.0, 90.0];
-    let pred: Vec<f32> = gt.iter().map(|g| g / 7.0 + 0.01 * (*g == 0.0) as u8 as f32).collect();
+    let pred: Vec<f32> = gt
+        .iter()
+        .map(|g| g / 7.0 + 0.01 * (*g == 0.0) as u8 as f32)
+        .collect();
     let (e, ratio) = evaluate_depth_map(&pred, &gt, None, true).unwrap();
     assert!((ratio - 7.0).abs() < 1e-5, "{ratio}");
     assert!(e.abs_rel < 1e-6 && e.a1 == 1.0, "{e:?}");

@@ -43,7 +43,10 @@ fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
     args.iter()
         .position(|a| a == name)
         .and_then(|i| args.get(i + 1))
-        .map(|v| v.parse().unwrap_or_else(|_| panic!("{name}: cannot parse {v}")))
+        .map(|v| {
+            v.parse()
+                .unwrap_or_else(|_| panic!("{name}: cannot parse {v}"))
+        })
         .unwrap_or(default)
 }
 
@@ -66,7 +69,10 @@ fn read_poses(path: &Path) -> Vec<M4> {
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
         .lines()
         .map(|l| {
-            let v: Vec<f32> = l.split_whitespace().map(|x| x.parse().expect("pose value")).collect();
+            let v: Vec<f32> = l
+                .split_whitespace()
+                .map(|x| x.parse().expect("pose value"))
+                .collect();
             let mut m = [[0f32; 4]; 4];
             for r in 0..3 {
                 m[r].copy_from_slice(&v[4 * r..4 * r + 4]);
@@ -79,41 +85,79 @@ fn read_poses(path: &Path) -> Vec<M4> {
 
 /// Mean translation error (m, after a least-squares scale) and rotation error (degrees) of
 /// the predicted 0 → +1 transform.
-fn pose_errors(model: &ScipadModel, samples: &[Sample], root: &Path, device: &burn::tensor::Device) -> (f64, f64) {
+fn pose_errors(
+    model: &ScipadModel,
+    samples: &[Sample],
+    root: &Path,
+    device: &burn::tensor::Device,
+) -> (f64, f64) {
     let (mut t_err, mut r_err) = (0f64, 0f64);
     for s in samples {
         let mut parts = s.id.split_whitespace();
         let folder = parts.next().unwrap();
         let frame: usize = parts.next().unwrap().parse().unwrap();
-        let drive: usize = folder.rsplit("drive_").next().unwrap()[..4].parse().unwrap();
+        let drive: usize = folder.rsplit("drive_").next().unwrap()[..4]
+            .parse()
+            .unwrap();
         let poses = read_poses(&poses_cam2_path(root, drive));
         // Ground truth: T_{+1 <- 0} = inv(T_w_{+1}) · T_w_0.
         let gt = mul(&invert_4x4(&poses[frame + 1]).unwrap(), &poses[frame]);
 
         let (h, w) = s.size();
         let (h, w) = (h as usize, w as usize);
-        let image = |i: usize| Tensor::<4>::from_data(TensorData::new(s.frames[i].to_chw_f32(), [1, 3, h, w]), device);
+        let image = |i: usize| {
+            Tensor::<4>::from_data(
+                TensorData::new(s.frames[i].to_chw_f32(), [1, 3, h, w]),
+                device,
+            )
+        };
         let (f0, f1) = (image(0), image(2)); // offsets [0, -1, 1]
         let inv = invert_4x4(&s.k).unwrap();
-        let inv_k = Tensor::<3>::from_data(TensorData::new(inv.iter().flatten().copied().collect::<Vec<f32>>(), [1, 4, 4]), device);
+        let inv_k = Tensor::<3>::from_data(
+            TensorData::new(
+                inv.iter().flatten().copied().collect::<Vec<f32>>(),
+                [1, 4, 4],
+            ),
+            device,
+        );
         let pose = match &model.pose {
             PoseNet::Baseline(net) => net.forward_pair(f0, f1).unwrap(),
             PoseNet::Scipad(net) => {
                 let disp = model.depth.forward(f0.clone()).unwrap().disp[0].clone();
                 let depth0 = model.depth.depth(disp).depth;
-                net.forward(ScipadPoseInput { frame0: f0, source: f1, source_frame: SourceFrame::Next, depth0, inv_k })
-                    .unwrap()
-                    .pose
+                net.forward(ScipadPoseInput {
+                    frame0: f0,
+                    source: f1,
+                    source_frame: SourceFrame::Next,
+                    depth0,
+                    inv_k,
+                })
+                .unwrap()
+                .pose
             }
         };
-        let t = transformation_from_parameters(pose.axisangle.reshape([1, 3]), pose.translation.reshape([1, 3]), false);
+        let t = transformation_from_parameters(
+            pose.axisangle.reshape([1, 3]),
+            pose.translation.reshape([1, 3]),
+            false,
+        );
         let p: Vec<f32> = t.into_data().iter::<f32>().collect();
         let tp = [p[3] as f64, p[7] as f64, p[11] as f64];
         let tg = [gt[0][3] as f64, gt[1][3] as f64, gt[2][3] as f64];
-        let scale = (0..3).map(|i| tp[i] * tg[i]).sum::<f64>() / (0..3).map(|i| tp[i] * tp[i]).sum::<f64>().max(1e-12);
-        t_err += (0..3).map(|i| (tg[i] - scale * tp[i]).powi(2)).sum::<f64>().sqrt();
+        let scale = (0..3).map(|i| tp[i] * tg[i]).sum::<f64>()
+            / (0..3).map(|i| tp[i] * tp[i]).sum::<f64>().max(1e-12);
+        t_err += (0..3)
+            .map(|i| (tg[i] - scale * tp[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
         // Rotation error: angle of R_gt^T R_pred.
-        let trace: f64 = (0..3).map(|i| (0..3).map(|k| gt[k][i] as f64 * p[4 * k + i] as f64).sum::<f64>()).sum();
+        let trace: f64 = (0..3)
+            .map(|i| {
+                (0..3)
+                    .map(|k| gt[k][i] as f64 * p[4 * k + i] as f64)
+                    .sum::<f64>()
+            })
+            .sum();
         r_err += ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
     }
     let n = samples.len().max(1) as f64;
@@ -157,17 +201,30 @@ fn main() {
         format!("run.seed={seed}"),
     ];
     let mut train_cfg = base.clone();
-    train_cfg.push(format!("data.split={:?}", root.join("splits/synth/train_files.txt").display().to_string()));
+    train_cfg.push(format!(
+        "data.split={:?}",
+        root.join("splits/synth/train_files.txt")
+            .display()
+            .to_string()
+    ));
     let config = TrainConfig::load(None, &train_cfg).unwrap_or_else(|e| panic!("{e}"));
     let mut test_cfg = base;
-    test_cfg.push(format!("data.split={:?}", root.join("splits/synth/test_files.txt").display().to_string()));
+    test_cfg.push(format!(
+        "data.split={:?}",
+        root.join("splits/synth/test_files.txt")
+            .display()
+            .to_string()
+    ));
     test_cfg.push("data.augment=false".into());
     let test_config = TrainConfig::load(None, &test_cfg).unwrap_or_else(|e| panic!("{e}"));
 
     let loader = open_training_data(&config).unwrap_or_else(|e| panic!("{e}"));
     let test_loader = open_training_data(&test_config).unwrap_or_else(|e| panic!("{e}"));
-    let test: Vec<Sample> = (0..test_loader.len()).map(|i| test_loader.load(i).unwrap()).collect();
-    let device = open_device(BackendKind::parse(&backend).unwrap()).unwrap_or_else(|e| panic!("{e}"));
+    let test: Vec<Sample> = (0..test_loader.len())
+        .map(|i| test_loader.load(i).unwrap())
+        .collect();
+    let device =
+        open_device(BackendKind::parse(&backend).unwrap()).unwrap_or_else(|e| panic!("{e}"));
     let (mut trainer, _) = Trainer::new(config.clone(), &device).unwrap_or_else(|e| panic!("{e}"));
     eprintln!("train {} snippets, test {} snippets, {pose} PoseNet (unfrozen flow backbone: {unfrozen}), {size}, {height}x{width}, batch {batch_size}, lr {lr}", loader.len(), test.len());
 
@@ -192,9 +249,17 @@ fn main() {
         for group in epoch_batches(loader.len(), seed, epoch, 0, 1, batch_size) {
             let samples: Vec<Sample> = group.iter().map(|&i| loader.load(i).unwrap()).collect();
             let batch = HostBatch::from_samples(&samples).unwrap();
-            last_loss = trainer.train_step(&batch, lr).unwrap_or_else(|e| panic!("{e}")).loss;
+            last_loss = trainer
+                .train_step(&batch, lr)
+                .unwrap_or_else(|e| panic!("{e}"))
+                .loss;
             if trainer.step % eval_every == 0 || trainer.step == steps {
-                rows.push(evaluate(&trainer, trainer.step, last_loss, started.elapsed().as_secs_f64()));
+                rows.push(evaluate(
+                    &trainer,
+                    trainer.step,
+                    last_loss,
+                    started.elapsed().as_secs_f64(),
+                ));
             }
             if trainer.step >= steps {
                 break 'outer;

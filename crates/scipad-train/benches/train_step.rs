@@ -84,9 +84,22 @@ fn synthetic_batch(b: usize, h: usize, w: usize) -> HostBatch {
         }
         v
     };
-    let frames: Vec<Vec<f32>> = [0.0, -2.0, 2.0].iter().map(|&s| frame(s, &mut rand)).collect();
-    let (fx, fy, cx, cy) = (0.58 * w as f32, 1.92 * h as f32, 0.5 * w as f32, 0.5 * h as f32);
-    let k = [[fx, 0.0, cx, 0.0], [0.0, fy, cy, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+    let frames: Vec<Vec<f32>> = [0.0, -2.0, 2.0]
+        .iter()
+        .map(|&s| frame(s, &mut rand))
+        .collect();
+    let (fx, fy, cx, cy) = (
+        0.58 * w as f32,
+        1.92 * h as f32,
+        0.5 * w as f32,
+        0.5 * h as f32,
+    );
+    let k = [
+        [fx, 0.0, cx, 0.0],
+        [0.0, fy, cy, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
     let inv = invert_4x4(&k).expect("K is invertible");
     HostBatch {
         indices: (0..b).collect(),
@@ -95,8 +108,12 @@ fn synthetic_batch(b: usize, h: usize, w: usize) -> HostBatch {
         frames_aug: frames.clone(),
         target_pyramid: Vec::new(), // the objective resizes: same cost order, no Lanczos on the host
         frames,
-        k: (0..b).flat_map(|_| k.iter().flatten().copied().collect::<Vec<_>>()).collect(),
-        inv_k: (0..b).flat_map(|_| inv.iter().flatten().copied().collect::<Vec<_>>()).collect(),
+        k: (0..b)
+            .flat_map(|_| k.iter().flatten().copied().collect::<Vec<_>>())
+            .collect(),
+        inv_k: (0..b)
+            .flat_map(|_| inv.iter().flatten().copied().collect::<Vec<_>>())
+            .collect(),
     }
 }
 
@@ -129,14 +146,21 @@ fn main() {
     let mut last_loss = 0.0;
     for i in 0..a.warmup + a.steps {
         let t0 = Instant::now();
-        let m = trainer.train_step(&batch, 1e-4).unwrap_or_else(|e| panic!("{e}"));
+        let m = trainer
+            .train_step(&batch, 1e-4)
+            .unwrap_or_else(|e| panic!("{e}"));
         trainer.device().sync().expect("device sync");
         let dt = t0.elapsed().as_secs_f64();
         if let Some(u) = trainer.device().memory_pool_usage() {
             peak_pool = peak_pool.max(u.bytes_reserved);
         }
         last_loss = m.loss;
-        eprintln!("step {i}: {:.1} ms, loss {:.5}{}", dt * 1e3, m.loss, if i < a.warmup { " (warm-up)" } else { "" });
+        eprintln!(
+            "step {i}: {:.1} ms, loss {:.5}{}",
+            dt * 1e3,
+            m.loss,
+            if i < a.warmup { " (warm-up)" } else { "" }
+        );
         if i >= a.warmup {
             times.push(dt);
         }

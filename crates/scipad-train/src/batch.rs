@@ -62,7 +62,9 @@ impl HostBatch {
     /// # Errors
     /// Samples with different offsets or sizes, or a singular K (naming the snippet).
     pub fn from_samples(samples: &[Sample]) -> Result<Self> {
-        let first = samples.first().ok_or_else(|| TrainError::Batch("a batch needs at least one sample".into()))?;
+        let first = samples
+            .first()
+            .ok_or_else(|| TrainError::Batch("a batch needs at least one sample".into()))?;
         let (h, w) = first.size();
         let (h, w) = (h as usize, w as usize);
         let offsets = first.offsets.clone();
@@ -80,7 +82,11 @@ impl HostBatch {
             if s.offsets != offsets || s.size() != first.size() {
                 return Err(TrainError::Batch(format!(
                     "snippet {} has offsets {:?} and size {:?}, the batch has {:?} and {:?}",
-                    s.id, s.offsets, s.size(), offsets, first.size()
+                    s.id,
+                    s.offsets,
+                    s.size(),
+                    offsets,
+                    first.size()
                 )));
             }
             for f in 0..offsets.len() {
@@ -94,7 +100,9 @@ impl HostBatch {
                 level = resize_lanczos3(&level, ws as u32, hs as u32)?;
                 level.write_chw_f32(&mut out[b * 3 * hs * ws..(b + 1) * 3 * hs * ws]);
             }
-            let inv = invert_4x4(&s.k).ok_or_else(|| TrainError::Batch(format!("snippet {}: K {:?} is singular", s.id, s.k)))?;
+            let inv = invert_4x4(&s.k).ok_or_else(|| {
+                TrainError::Batch(format!("snippet {}: K {:?} is singular", s.id, s.k))
+            })?;
             k.extend(s.k.iter().flatten());
             inv_k.extend(inv.iter().flatten());
         }
@@ -112,7 +120,8 @@ impl HostBatch {
 
     /// Copies the batch onto `device`.
     pub fn to_device(&self, device: &Device) -> Batch {
-        let image = |v: &Vec<f32>| Tensor::<4>::from_data(TensorData::new(v.clone(), self.shape), device);
+        let image =
+            |v: &Vec<f32>| Tensor::<4>::from_data(TensorData::new(v.clone(), self.shape), device);
         let [b, _, h, w] = self.shape;
         let frames: Vec<Tensor<4>> = self.frames.iter().map(image).collect();
         let target = self.offsets.iter().position(|&o| o == 0).unwrap_or(0);
@@ -120,7 +129,10 @@ impl HostBatch {
             let mut levels = vec![frames[target].clone()];
             for (i, v) in self.target_pyramid.iter().enumerate() {
                 let sc = i + 1;
-                levels.push(Tensor::from_data(TensorData::new(v.clone(), [b, 3, h >> sc, w >> sc]), device));
+                levels.push(Tensor::from_data(
+                    TensorData::new(v.clone(), [b, 3, h >> sc, w >> sc]),
+                    device,
+                ));
             }
             levels
         });
@@ -183,7 +195,12 @@ pub struct Prefetcher {
 impl Prefetcher {
     /// Starts loading `groups` (one `Vec` of dataset indices per batch) with `threads` rayon
     /// threads (0 = all cores).
-    pub fn start(loader: Arc<SnippetLoader>, groups: Vec<Vec<usize>>, threads: usize, prefetch: usize) -> Result<Self> {
+    pub fn start(
+        loader: Arc<SnippetLoader>,
+        groups: Vec<Vec<usize>>,
+        threads: usize,
+        prefetch: usize,
+    ) -> Result<Self> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("scipad-loader-{i}"))
@@ -208,7 +225,10 @@ impl Prefetcher {
                 }
             })
             .map_err(|e| TrainError::Runtime(format!("cannot start the prefetch thread: {e}")))?;
-        Ok(Prefetcher { rx, handle: Some(handle) })
+        Ok(Prefetcher {
+            rx,
+            handle: Some(handle),
+        })
     }
 
     /// The next batch, `None` when all groups were delivered.

@@ -192,7 +192,9 @@ impl BackendKind {
             "cuda" => Ok(BackendKind::Cuda),
             other => Err(TrainError::ConfigValue {
                 key: "run.backend".into(),
-                message: format!("unknown backend `{other}` (expected flex, ndarray, wgpu or cuda)"),
+                message: format!(
+                    "unknown backend `{other}` (expected flex, ndarray, wgpu or cuda)"
+                ),
             }),
         }
     }
@@ -256,7 +258,10 @@ impl TrainConfig {
                 message,
             })
         };
-        for (key, v) in [("data.height", self.data.height), ("data.width", self.data.width)] {
+        for (key, v) in [
+            ("data.height", self.data.height),
+            ("data.width", self.data.width),
+        ] {
             if v < 64 || v % 32 != 0 {
                 return bad(key, format!("{v} must be a multiple of 32 and at least 64 (the encoders downsample 32x)"));
             }
@@ -265,7 +270,10 @@ impl TrainConfig {
             return bad("optim.batch_size", "must be at least 1".into());
         }
         if !(self.optim.learning_rate > 0.0 && self.optim.learning_rate.is_finite()) {
-            return bad("optim.learning_rate", format!("{} must be positive", self.optim.learning_rate));
+            return bad(
+                "optim.learning_rate",
+                format!("{} must be positive", self.optim.learning_rate),
+            );
         }
         if self.optim.epochs == 0 {
             return bad("optim.epochs", "must be at least 1".into());
@@ -273,22 +281,28 @@ impl TrainConfig {
         if !(self.model.min_depth > 0.0 && self.model.min_depth < self.model.max_depth) {
             return bad(
                 "model.min_depth",
-                format!("need 0 < min_depth < max_depth, got {} and {}", self.model.min_depth, self.model.max_depth),
+                format!(
+                    "need 0 < min_depth < max_depth, got {} and {}",
+                    self.model.min_depth, self.model.max_depth
+                ),
             );
         }
         if self.loss.num_scales == 0 || self.loss.num_scales > 4 {
-            return bad("loss.num_scales", format!("{} must be 1 to 4", self.loss.num_scales));
+            return bad(
+                "loss.num_scales",
+                format!("{} must be 1 to 4", self.loss.num_scales),
+            );
         }
         if self.run.log_every == 0 {
             return bad("run.log_every", "must be at least 1".into());
         }
         if self.model.ablation != "none" {
-            scipad_model::pose_scipad::TableVAblation::parse(&self.model.ablation).map_err(|e| {
-                TrainError::ConfigValue {
+            scipad_model::pose_scipad::TableVAblation::parse(&self.model.ablation).map_err(
+                |e| TrainError::ConfigValue {
                     key: "model.ablation".into(),
                     message: e.to_string(),
-                }
-            })?;
+                },
+            )?;
         }
         Ok(())
     }
@@ -322,18 +336,34 @@ fn line_of(text: &str, key: &str) -> Option<usize> {
 }
 
 /// Copies `user`'s keys into `base`, refusing keys `base` does not have.
-fn merge(base: &mut toml::Table, user: toml::Table, prefix: &str, origin: &str, text: &str) -> Result<()> {
+fn merge(
+    base: &mut toml::Table,
+    user: toml::Table,
+    prefix: &str,
+    origin: &str,
+    text: &str,
+) -> Result<()> {
     for (key, value) in user {
-        let full = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+        let full = if prefix.is_empty() {
+            key.clone()
+        } else {
+            format!("{prefix}.{key}")
+        };
         let Some(slot) = base.get_mut(&key) else {
-            let at = line_of(text, &key).map(|l| format!(" (line {l})")).unwrap_or_default();
+            let at = line_of(text, &key)
+                .map(|l| format!(" (line {l})"))
+                .unwrap_or_default();
             return Err(TrainError::ConfigParse {
                 origin: origin.to_string(),
-                message: format!("unknown key `{full}`{at}; see `scipad-worker --print-config` for every key"),
+                message: format!(
+                    "unknown key `{full}`{at}; see `scipad-worker --print-config` for every key"
+                ),
             });
         };
         match (slot, value) {
-            (toml::Value::Table(slot), toml::Value::Table(value)) => merge(slot, value, &full, origin, text)?,
+            (toml::Value::Table(slot), toml::Value::Table(value)) => {
+                merge(slot, value, &full, origin, text)?
+            }
             (toml::Value::Table(_), _) => {
                 return Err(TrainError::ConfigParse {
                     origin: origin.to_string(),
@@ -379,7 +409,9 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<()> {
     match node.get_mut(last) {
         Some(toml::Value::Table(_)) | None => Err(TrainError::ConfigParse {
             origin,
-            message: format!("unknown key `{key}`; see `scipad-worker --print-config` for every key"),
+            message: format!(
+                "unknown key `{key}`; see `scipad-worker --print-config` for every key"
+            ),
         }),
         Some(slot) => {
             *slot = value;

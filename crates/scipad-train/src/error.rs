@@ -38,7 +38,12 @@ pub enum TrainError {
     Objective(scipad_objective::ObjectiveError),
     /// The loss became NaN or infinite.
     #[error("step {step}: the loss is {value} (photometric {photometric}, smoothness {smoothness}); stopping (the weights may already hold NaN: resume from the last checkpoint, e.g. with a lower learning rate)")]
-    NonFiniteLoss { step: u64, value: f32, photometric: f32, smoothness: f32 },
+    NonFiniteLoss {
+        step: u64,
+        value: f32,
+        photometric: f32,
+        smoothness: f32,
+    },
     /// A checkpoint could not be written or read.
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },

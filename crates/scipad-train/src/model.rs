@@ -44,10 +44,11 @@ impl ModelConfig {
             .with_size(self.model_size())
             .with_unfrozen_flow_backbone(self.unfrozen_flow_backbone);
         if self.ablation != "none" {
-            let ablation = TableVAblation::parse(&self.ablation).map_err(|e| TrainError::ConfigValue {
-                key: "model.ablation".into(),
-                message: e.to_string(),
-            })?;
+            let ablation =
+                TableVAblation::parse(&self.ablation).map_err(|e| TrainError::ConfigValue {
+                    key: "model.ablation".into(),
+                    message: e.to_string(),
+                })?;
             config = ablation.apply(config);
         }
         Ok(config)
@@ -71,20 +72,29 @@ pub fn build_model(config: &ModelConfig, device: &Device) -> Result<(ScipadModel
                 .init(device)
                 .map_err(|e| TrainError::Model(e.to_string()))?,
         ),
-        PoseNetKind::Baseline => PoseNet::Baseline(BaselinePoseNetConfig::new().with_size(size).init(device)),
+        PoseNetKind::Baseline => {
+            PoseNet::Baseline(BaselinePoseNetConfig::new().with_size(size).init(device))
+        }
     };
 
     let mut loaded = Vec::new();
-    let pretrained_err = |e: scipad_model::pretrained::PretrainedError| TrainError::Model(e.to_string());
+    let pretrained_err =
+        |e: scipad_model::pretrained::PretrainedError| TrainError::Model(e.to_string());
     if !config.resnet18_weights.is_empty() {
         let path = Path::new(&config.resnet18_weights);
-        loaded.push(format!("depth encoder: {}", load_resnet_weights(&mut depth.encoder, path).map_err(pretrained_err)?));
+        loaded.push(format!(
+            "depth encoder: {}",
+            load_resnet_weights(&mut depth.encoder, path).map_err(pretrained_err)?
+        ));
         let pose_encoder = match &mut pose {
             PoseNet::Scipad(net) => net.semantic.as_mut(),
             PoseNet::Baseline(net) => Some(&mut net.encoder),
         };
         if let Some(encoder) = pose_encoder {
-            loaded.push(format!("pose encoder: {}", load_resnet_weights(encoder, path).map_err(pretrained_err)?));
+            loaded.push(format!(
+                "pose encoder: {}",
+                load_resnet_weights(encoder, path).map_err(pretrained_err)?
+            ));
         }
     }
     if !config.resnet50_weights.is_empty() {
@@ -97,7 +107,10 @@ pub fn build_model(config: &ModelConfig, device: &Device) -> Result<(ScipadModel
         let Some(frozen) = net.frozen.take() else {
             return Err(TrainError::ConfigValue {
                 key: "model.resnet50_weights".into(),
-                message: format!("the ablation `{}` has no feature-flow branch", config.ablation),
+                message: format!(
+                    "the ablation `{}` has no feature-flow branch",
+                    config.ablation
+                ),
             });
         };
         let (frozen, report) = frozen

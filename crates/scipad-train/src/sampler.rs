@@ -39,7 +39,10 @@ pub fn shard(order: &[usize], rank: usize, world: usize, remainder: Remainder) -
         Remainder::Drop => len - len % world,
         Remainder::Pad => len.div_ceil(world) * world,
     };
-    (rank..total).step_by(world).map(|i| order[i % len.max(1)]).collect()
+    (rank..total)
+        .step_by(world)
+        .map(|i| order[i % len.max(1)])
+        .collect()
 }
 
 /// The batches of one replica for one epoch: its share cut into `batch_size` chunks, the
@@ -52,11 +55,13 @@ pub fn epoch_batches(
     world: usize,
     batch_size: usize,
 ) -> Vec<Vec<usize>> {
-    let share = shard(&epoch_permutation(len, seed, epoch), rank, world, Remainder::Drop);
-    share
-        .chunks_exact(batch_size)
-        .map(|c| c.to_vec())
-        .collect()
+    let share = shard(
+        &epoch_permutation(len, seed, epoch),
+        rank,
+        world,
+        Remainder::Drop,
+    );
+    share.chunks_exact(batch_size).map(|c| c.to_vec()).collect()
 }
 
 /// Steps per epoch for one replica.

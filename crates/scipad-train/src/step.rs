@@ -63,13 +63,17 @@ impl TrainStep {
     /// # Errors
     /// A batch without frame 0 or sources, or inputs the networks refuse.
     pub fn forward(&self, model: &ScipadModel, batch: &Batch) -> Result<LossOutput> {
-        let target = batch
-            .offsets
-            .iter()
-            .position(|&o| o == 0)
-            .ok_or_else(|| TrainError::Batch(format!("offsets {:?} have no target frame 0", batch.offsets)))?;
+        let target = batch.offsets.iter().position(|&o| o == 0).ok_or_else(|| {
+            TrainError::Batch(format!(
+                "offsets {:?} have no target frame 0",
+                batch.offsets
+            ))
+        })?;
         let model_err = |e: &dyn std::fmt::Display| TrainError::Model(e.to_string());
-        let depth_out = model.depth.forward(batch.frames_aug[target].clone()).map_err(|e| model_err(&e))?;
+        let depth_out = model
+            .depth
+            .forward(batch.frames_aug[target].clone())
+            .map_err(|e| model_err(&e))?;
         let disparities: Vec<Tensor<4>> = depth_out.disp.to_vec();
         let depth0 = model.depth.depth(disparities[0].clone()).depth; // [B, 1, H, W]
 
@@ -97,7 +101,11 @@ impl TrainStep {
                         .forward(ScipadPoseInput {
                             frame0,
                             source,
-                            source_frame: if offset < 0 { SourceFrame::Previous } else { SourceFrame::Next },
+                            source_frame: if offset < 0 {
+                                SourceFrame::Previous
+                            } else {
+                                SourceFrame::Next
+                            },
                             depth0: depth0.clone(),
                             inv_k: batch.inv_k.clone(),
                         })
@@ -113,11 +121,17 @@ impl TrainStep {
             sources.push(batch.frames[i].clone());
         }
         if sources.is_empty() {
-            return Err(TrainError::Batch(format!("offsets {:?} have no source frame", batch.offsets)));
+            return Err(TrainError::Batch(format!(
+                "offsets {:?} have no source frame",
+                batch.offsets
+            )));
         }
         let out = self.loss.compute(LossInputs {
             target: batch.frames[target].clone(),
-            target_pyramid: batch.target_pyramid.as_ref().map(|p| p[..self.loss.num_scales].to_vec()),
+            target_pyramid: batch
+                .target_pyramid
+                .as_ref()
+                .map(|p| p[..self.loss.num_scales].to_vec()),
             sources,
             disparities: disparities[..self.loss.num_scales].to_vec(),
             k: batch.k.clone(),
@@ -132,7 +146,12 @@ impl TrainStep {
     /// # Errors
     /// As [`Self::forward`]; [`TrainError::NonFiniteLoss`] when the loss is NaN or infinite
     /// (`step` is only used in that message).
-    pub fn gradients(&self, model: &ScipadModel, batch: &Batch, step: u64) -> Result<(GradientsParams, StepMetrics)> {
+    pub fn gradients(
+        &self,
+        model: &ScipadModel,
+        batch: &Batch,
+        step: u64,
+    ) -> Result<(GradientsParams, StepMetrics)> {
         let out = self.forward(model, batch)?;
         let metrics = read_metrics(&out);
         if !metrics.loss.is_finite() {

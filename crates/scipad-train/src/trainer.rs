@@ -73,7 +73,9 @@ impl Trainer {
 
     /// The model being trained.
     pub fn model(&self) -> &ScipadModel {
-        self.model.as_ref().expect("the model is only taken during a step")
+        self.model
+            .as_ref()
+            .expect("the model is only taken during a step")
     }
 
     /// The configuration it was built with.
@@ -92,7 +94,10 @@ impl Trainer {
 
     /// Applies `grads` with learning rate `lr` and counts the step.
     pub fn apply(&mut self, grads: GradientsParams, lr: f64) {
-        let model = self.model.take().expect("the model is only taken during a step");
+        let model = self
+            .model
+            .take()
+            .expect("the model is only taken during a step");
         self.model = Some(self.optim.step(lr, model, grads));
         self.step += 1;
     }
@@ -122,12 +127,23 @@ impl Trainer {
         std::fs::create_dir_all(parent).map_err(|e| fail(parent, &e))?;
         let tmp = parent.join(format!(
             ".{}.partial",
-            dir.file_name().and_then(|n| n.to_str()).unwrap_or("checkpoint")
+            dir.file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("checkpoint")
         ));
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(|e| fail(&tmp, &e))?;
-        let weights = self.model().clone().valid().into_record().into_bytes().map_err(|e| fail(dir, &format!("{e:?}")))?;
-        let optim = self.optim.into_bytes().map_err(|e| fail(dir, &format!("{e:?}")))?;
+        let weights = self
+            .model()
+            .clone()
+            .valid()
+            .into_record()
+            .into_bytes()
+            .map_err(|e| fail(dir, &format!("{e:?}")))?;
+        let optim = self
+            .optim
+            .into_bytes()
+            .map_err(|e| fail(dir, &format!("{e:?}")))?;
         let state_json = serde_json::to_vec_pretty(state).expect("checkpoint state serialises");
         for (name, bytes) in [
             ("model.bpk", &weights[..]),
@@ -248,12 +264,18 @@ pub fn open_training_data(config: &TrainConfig) -> Result<Arc<SnippetLoader>> {
 
 /// The checkpoint folder of `step` in this run.
 pub fn checkpoint_dir(config: &TrainConfig, step: u64) -> PathBuf {
-    run_dir(config).join("checkpoints").join(format!("{step:010}"))
+    run_dir(config)
+        .join("checkpoints")
+        .join(format!("{step:010}"))
 }
 
 /// `<store>/runs/<run name>`.
 pub fn run_dir(config: &TrainConfig) -> PathBuf {
-    let store = config.run.store.strip_prefix("file://").unwrap_or(&config.run.store);
+    let store = config
+        .run
+        .store
+        .strip_prefix("file://")
+        .unwrap_or(&config.run.store);
     Path::new(store).join("runs").join(config.run_name())
 }
 
@@ -261,7 +283,11 @@ pub fn run_dir(config: &TrainConfig) -> PathBuf {
 ///
 /// # Errors
 /// Data, model, objective and checkpoint errors, each naming what failed; a non-finite loss.
-pub fn train(config: &TrainConfig, device: &Device, observer: &mut dyn TrainObserver) -> Result<RunSummary> {
+pub fn train(
+    config: &TrainConfig,
+    device: &Device,
+    observer: &mut dyn TrainObserver,
+) -> Result<RunSummary> {
     let started = Instant::now();
     let loader = open_training_data(config)?;
     let n = loader.len();
@@ -274,7 +300,11 @@ pub fn train(config: &TrainConfig, device: &Device, observer: &mut dyn TrainObse
         });
     }
     let planned = per_epoch * config.optim.epochs as u64;
-    let total_steps = if config.run.max_steps > 0 { config.run.max_steps.min(planned) } else { planned };
+    let total_steps = if config.run.max_steps > 0 {
+        config.run.max_steps.min(planned)
+    } else {
+        planned
+    };
 
     let (mut trainer, pretrained) = Trainer::new(config.clone(), device)?;
     observer.on_start(&RunInfo {
@@ -291,15 +321,27 @@ pub fn train(config: &TrainConfig, device: &Device, observer: &mut dyn TrainObse
     let mut last_checkpoint = None;
     let mut epoch = 0u32;
     while trainer.step < total_steps {
-        let lr = learning_rate(config.optim.learning_rate, &config.optim.lr_milestones, config.optim.lr_gamma, epoch);
+        let lr = learning_rate(
+            config.optim.learning_rate,
+            &config.optim.lr_milestones,
+            config.optim.lr_gamma,
+            epoch,
+        );
         let groups = epoch_batches(n, config.run.seed, epoch as u64, 0, 1, batch_size);
         let remaining = (total_steps - trainer.step) as usize;
         let groups: Vec<_> = groups.into_iter().take(remaining).collect();
-        let mut prefetch = Prefetcher::start(loader.clone(), groups, config.data.loader_threads, config.data.prefetch_batches)?;
+        let mut prefetch = Prefetcher::start(
+            loader.clone(),
+            groups,
+            config.data.loader_threads,
+            config.data.prefetch_batches,
+        )?;
         let mut batches_done = 0u64;
         loop {
             let t0 = Instant::now();
-            let Some(batch) = prefetch.next_batch() else { break };
+            let Some(batch) = prefetch.next_batch() else {
+                break;
+            };
             let batch = batch?;
             let waited = t0.elapsed().as_secs_f64();
             let metrics = trainer.train_step(&batch, lr)?;
@@ -317,10 +359,20 @@ pub fn train(config: &TrainConfig, device: &Device, observer: &mut dyn TrainObse
                 data_wait_seconds: waited,
                 images_per_second: batch.indices.len() as f64 / secs.max(1e-9),
             });
-            let periodic = config.run.checkpoint_every > 0 && trainer.step % config.run.checkpoint_every == 0;
+            let periodic =
+                config.run.checkpoint_every > 0 && trainer.step % config.run.checkpoint_every == 0;
             if periodic && trainer.step < total_steps {
                 let dir = checkpoint_dir(config, trainer.step);
-                trainer.save_checkpoint(&dir, &CheckpointState { step: trainer.step, epoch, batches_done, learning_rate: lr, last })?;
+                trainer.save_checkpoint(
+                    &dir,
+                    &CheckpointState {
+                        step: trainer.step,
+                        epoch,
+                        batches_done,
+                        learning_rate: lr,
+                        last,
+                    },
+                )?;
                 observer.on_checkpoint(&dir, trainer.step);
                 last_checkpoint = Some(dir);
             }
@@ -330,9 +382,22 @@ pub fn train(config: &TrainConfig, device: &Device, observer: &mut dyn TrainObse
         observer.on_epoch_end(epoch, trainer.step);
         // Checkpoint at each epoch end and at the end of the run.
         if epoch_done || trainer.step >= total_steps {
-            let (ck_epoch, ck_done) = if epoch_done { (epoch + 1, 0) } else { (epoch, batches_done) };
+            let (ck_epoch, ck_done) = if epoch_done {
+                (epoch + 1, 0)
+            } else {
+                (epoch, batches_done)
+            };
             let dir = checkpoint_dir(config, trainer.step);
-            trainer.save_checkpoint(&dir, &CheckpointState { step: trainer.step, epoch: ck_epoch, batches_done: ck_done, learning_rate: lr, last })?;
+            trainer.save_checkpoint(
+                &dir,
+                &CheckpointState {
+                    step: trainer.step,
+                    epoch: ck_epoch,
+                    batches_done: ck_done,
+                    learning_rate: lr,
+                    last,
+                },
+            )?;
             observer.on_checkpoint(&dir, trainer.step);
             last_checkpoint = Some(dir);
         }

@@ -7,17 +7,17 @@
 mod ground_truth {
 
     use burn::tensor::{Tensor, TensorData};
+    use scipad_objective::loss::{LossInputs, LossOutput};
     use scipad_synth::output::poses_cam2_path;
     use scipad_synth::{generate, SynthOptions};
     use scipad_train::backend::open_device;
+    use scipad_train::batch::Batch;
     use scipad_train::batch::{invert_4x4, HostBatch};
     use scipad_train::config::BackendKind;
     use scipad_train::probe::ground_truth_path;
     use scipad_train::step::TrainStep;
     use scipad_train::trainer::open_training_data;
     use scipad_train::TrainConfig;
-    use scipad_objective::loss::{LossInputs, LossOutput};
-    use scipad_train::batch::Batch;
 
     type M4 = [[f32; 4]; 4];
     const GH: usize = 64;
@@ -74,30 +74,49 @@ mod ground_truth {
         let samples: Vec<_> = (0..2).map(|i| loader.load(i).unwrap()).collect();
         let batch = HostBatch::from_samples(&samples).unwrap();
         // Monodepth2's loader pyramid: each scale Lanczos-resized from the one above.
-        let level1 = scipad_data::resize::resize_lanczos3(&samples[1].frames[0], (GW / 2) as u32, (GH / 2) as u32).unwrap();
+        let level1 = scipad_data::resize::resize_lanczos3(
+            &samples[1].frames[0],
+            (GW / 2) as u32,
+            (GH / 2) as u32,
+        )
+        .unwrap();
         let plane1 = 3 * (GH / 2) * (GW / 2);
         assert_eq!(batch.target_pyramid.len(), 3);
-        assert_eq!(batch.target_pyramid[0][plane1..2 * plane1], level1.to_chw_f32()[..]);
+        assert_eq!(
+            batch.target_pyramid[0][plane1..2 * plane1],
+            level1.to_chw_f32()[..]
+        );
         assert_eq!(batch.target_pyramid[2].len(), 2 * 3 * (GH / 8) * (GW / 8));
         let device = open_device(BackendKind::Flex).unwrap();
         let on_device = batch.to_device(&device);
 
         let drive = samples[0].id.split_whitespace().next().unwrap().to_string();
         let poses = read_poses(&poses_cam2_path(dir.path(), 0));
-        assert!(drive.ends_with("drive_0000_sync") || drive.contains("drive_0001"), "{drive}");
+        assert!(
+            drive.ends_with("drive_0000_sync") || drive.contains("drive_0001"),
+            "{drive}"
+        );
         let step = TrainStep::from_config(&config);
         let (min_d, max_d) = (config.model.min_depth, config.model.max_depth);
 
         // Ground-truth depth as the sigmoid disparity the objective expects (sky: 0 = max depth).
         let mut disp = Vec::new();
         for s in &samples {
-            let gt = scipad_data::depth_png::read_depth_png(ground_truth_path(dir.path(), &s.id).unwrap()).unwrap();
+            let gt = scipad_data::depth_png::read_depth_png(
+                ground_truth_path(dir.path(), &s.id).unwrap(),
+            )
+            .unwrap();
             disp.extend(gt.data.iter().map(|&d| {
-                if d <= 0.0 { 0.0 } else { ((1.0 / d as f64 - 1.0 / max_d) / (1.0 / min_d - 1.0 / max_d)) as f32 }
+                if d <= 0.0 {
+                    0.0
+                } else {
+                    ((1.0 / d as f64 - 1.0 / max_d) / (1.0 / min_d - 1.0 / max_d)) as f32
+                }
             }));
         }
         let disp = Tensor::<4>::from_data(TensorData::new(disp, [2, 1, GH, GW]), &device);
-        let frame_of = |id: &str| -> usize { id.split_whitespace().nth(1).unwrap().parse().unwrap() };
+        let frame_of =
+            |id: &str| -> usize { id.split_whitespace().nth(1).unwrap().parse().unwrap() };
 
         // Per source offset, T_src<-tgt = inv(T_w_src) · T_w_tgt (Monodepth2's cam_T_cam).
         let transforms = |reverse: bool, identity: bool| -> Vec<Tensor<3>> {
@@ -122,28 +141,38 @@ mod ground_truth {
                 .collect()
         };
         // One scale, no auto-masking: the plain photometric error of a depth and a motion.
-        let objective = |b: &Batch, disparity: Tensor<4>, transforms: Vec<Tensor<3>>| -> LossOutput {
-            step.loss
-                .clone()
-                .with_num_scales(1)
-                .with_automask(false)
-                .compute(LossInputs {
-                    target: b.frames[0].clone(),
-                    target_pyramid: None,
-                    sources: vec![b.frames[1].clone(), b.frames[2].clone()],
-                    disparities: vec![disparity],
-                    k: b.k.clone(),
-                    inv_k: b.inv_k.clone(),
-                    transforms,
-                })
-                .unwrap()
+        let objective =
+            |b: &Batch, disparity: Tensor<4>, transforms: Vec<Tensor<3>>| -> LossOutput {
+                step.loss
+                    .clone()
+                    .with_num_scales(1)
+                    .with_automask(false)
+                    .compute(LossInputs {
+                        target: b.frames[0].clone(),
+                        target_pyramid: None,
+                        sources: vec![b.frames[1].clone(), b.frames[2].clone()],
+                        disparities: vec![disparity],
+                        k: b.k.clone(),
+                        inv_k: b.inv_k.clone(),
+                        transforms,
+                    })
+                    .unwrap()
+            };
+        let loss = |tf: Vec<Tensor<3>>| -> f32 {
+            objective(&on_device, disp.clone(), tf)
+                .photometric
+                .into_scalar()
         };
-        let loss = |tf: Vec<Tensor<3>>| -> f32 { objective(&on_device, disp.clone(), tf).photometric.into_scalar() };
         let truth = loss(transforms(false, false));
         let still = loss(transforms(false, true));
         let reversed = loss(transforms(true, false));
-        eprintln!("photometric: truth {truth:.4}, no motion {still:.4}, reversed motion {reversed:.4}");
-        assert!(truth < 0.6 * still && truth < 0.6 * reversed, "truth {truth}, still {still}, reversed {reversed}");
+        eprintln!(
+            "photometric: truth {truth:.4}, no motion {still:.4}, reversed motion {reversed:.4}"
+        );
+        assert!(
+            truth < 0.6 * still && truth < 0.6 * reversed,
+            "truth {truth}, still {still}, reversed {reversed}"
+        );
 
         // The objective's gradient with respect to depth points downhill: under the true
         // motion, sign-gradient steps on a free log-disparity map (starting flat) must bring
@@ -153,20 +182,39 @@ mod ground_truth {
         // printed, not asserted.)
         let ad = device.clone().autodiff();
         let batch_ad = batch.to_device(&ad);
-        let tf_ad: Vec<Tensor<3>> = transforms(false, false).into_iter().map(|t| Tensor::from_data(t.into_data(), &ad)).collect();
+        let tf_ad: Vec<Tensor<3>> = transforms(false, false)
+            .into_iter()
+            .map(|t| Tensor::from_data(t.into_data(), &ad))
+            .collect();
         let gt: Vec<f32> = samples
             .iter()
-            .flat_map(|s| scipad_data::depth_png::read_depth_png(ground_truth_path(dir.path(), &s.id).unwrap()).unwrap().data)
+            .flat_map(|s| {
+                scipad_data::depth_png::read_depth_png(
+                    ground_truth_path(dir.path(), &s.id).unwrap(),
+                )
+                .unwrap()
+                .data
+            })
             .collect();
         let abs_rel = |disp: &[f32]| -> f64 {
-            let depth: Vec<f32> = disp.iter().map(|&x| (1.0 / (1.0 / max_d + (1.0 / min_d - 1.0 / max_d) * x as f64)) as f32).collect();
-            scipad_eval::depth::evaluate_depth_map(&depth, &gt, None, true).unwrap().0.abs_rel
+            let depth: Vec<f32> = disp
+                .iter()
+                .map(|&x| (1.0 / (1.0 / max_d + (1.0 / min_d - 1.0 / max_d) * x as f64)) as f32)
+                .collect();
+            scipad_eval::depth::evaluate_depth_map(&depth, &gt, None, true)
+                .unwrap()
+                .0
+                .abs_rel
         };
         let descend = |direction: f32| -> (f32, f64) {
             let mut disp_values = vec![0.01f32; 2 * GH * GW];
             let mut photometric = 0f32;
             for _ in 0..80 {
-                let x = Tensor::<4>::from_data(TensorData::new(disp_values.clone(), [2, 1, GH, GW]), &ad).require_grad();
+                let x = Tensor::<4>::from_data(
+                    TensorData::new(disp_values.clone(), [2, 1, GH, GW]),
+                    &ad,
+                )
+                .require_grad();
                 let out = objective(&batch_ad, x.clone(), tf_ad.clone());
                 photometric = out.photometric.clone().into_scalar();
                 let grads = out.total.backward();
@@ -183,7 +231,10 @@ mod ground_truth {
             "free disparity under the true motion: downhill photometric {down:.4} (abs rel {down_err:.3}), uphill {up:.4} (abs rel {up_err:.3}); truth {truth:.4}, flat start abs rel {:.3}",
             abs_rel(&vec![0.01f32; 2 * GH * GW])
         );
-        assert!(down < 1.6 * truth && down < 0.3 * up, "downhill {down}, uphill {up}, truth {truth}");
+        assert!(
+            down < 1.6 * truth && down < 0.3 * up,
+            "downhill {down}, uphill {up}, truth {truth}"
+        );
     }
 }
 
@@ -201,7 +252,12 @@ mod checkpoint {
     fn tiny(pose: &str) -> TrainConfig {
         TrainConfig::load(
             None,
-            &["model.size=tiny".into(), format!("model.pose_net={pose:?}"), "data.height=64".into(), "data.width=128".into()],
+            &[
+                "model.size=tiny".into(),
+                format!("model.pose_net={pose:?}"),
+                "data.height=64".into(),
+                "data.width=128".into(),
+            ],
         )
         .unwrap()
     }
@@ -211,24 +267,50 @@ mod checkpoint {
         let device = open_device(BackendKind::Flex).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let (trainer, _) = Trainer::new(tiny("scipad"), &device).unwrap();
-        let state = CheckpointState { step: 0, epoch: 0, batches_done: 0, learning_rate: 1e-4, last: Default::default() };
+        let state = CheckpointState {
+            step: 0,
+            epoch: 0,
+            batches_done: 0,
+            learning_rate: 1e-4,
+            last: Default::default(),
+        };
         let ck = dir.path().join("runs/x/checkpoints/0000000000");
         trainer.save_checkpoint(&ck, &state).unwrap();
-        assert!(!dir.path().join("runs/x/checkpoints/.0000000000.partial").exists());
+        assert!(!dir
+            .path()
+            .join("runs/x/checkpoints/.0000000000.partial")
+            .exists());
 
         let (config, loaded) = load_checkpoint(&ck, &device).unwrap();
         assert_eq!(&config, trainer.config());
-        let image: Vec<f32> = (0..3 * 64 * 128).map(|i| ((i * 7919) % 255) as f32 / 255.0).collect();
+        let image: Vec<f32> = (0..3 * 64 * 128)
+            .map(|i| ((i * 7919) % 255) as f32 / 255.0)
+            .collect();
         let image = Tensor::<4>::from_data(TensorData::new(image, [1, 3, 64, 128]), &device);
-        let a = trainer.model().valid().depth.forward(image.clone()).unwrap().disp[0].clone();
+        let a = trainer
+            .model()
+            .valid()
+            .depth
+            .forward(image.clone())
+            .unwrap()
+            .disp[0]
+            .clone();
         let b = loaded.valid().depth.forward(image).unwrap().disp[0].clone();
-        let (a, b): (Vec<f32>, Vec<f32>) = (a.into_data().iter().collect(), b.into_data().iter().collect());
+        let (a, b): (Vec<f32>, Vec<f32>) = (
+            a.into_data().iter().collect(),
+            b.into_data().iter().collect(),
+        );
         assert_eq!(a, b);
 
         // A corrupt weights file is an error naming it.
         std::fs::write(ck.join("model.bpk"), b"not a burnpack").unwrap();
-        let e = load_checkpoint(&ck, &device).err().expect("corrupt weights are refused");
-        assert!(matches!(&e, TrainError::Checkpoint { path, .. } if path.ends_with("model.bpk")), "{e}");
+        let e = load_checkpoint(&ck, &device)
+            .err()
+            .expect("corrupt weights are refused");
+        assert!(
+            matches!(&e, TrainError::Checkpoint { path, .. } if path.ends_with("model.bpk")),
+            "{e}"
+        );
     }
 
     #[test]
@@ -238,9 +320,20 @@ mod checkpoint {
         let blocker = dir.path().join("file");
         std::fs::write(&blocker, b"x").unwrap();
         let (trainer, _) = Trainer::new(tiny("baseline"), &device).unwrap();
-        let state = CheckpointState { step: 1, epoch: 0, batches_done: 1, learning_rate: 1e-4, last: Default::default() };
-        let e = trainer.save_checkpoint(&blocker.join("runs/0000000001"), &state).unwrap_err();
-        assert!(matches!(&e, TrainError::Checkpoint { path, .. } if path.starts_with(&blocker)), "{e}");
+        let state = CheckpointState {
+            step: 1,
+            epoch: 0,
+            batches_done: 1,
+            learning_rate: 1e-4,
+            last: Default::default(),
+        };
+        let e = trainer
+            .save_checkpoint(&blocker.join("runs/0000000001"), &state)
+            .unwrap_err();
+        assert!(
+            matches!(&e, TrainError::Checkpoint { path, .. } if path.starts_with(&blocker)),
+            "{e}"
+        );
     }
 }
 
@@ -262,7 +355,10 @@ mod overfit {
     const H: u32 = 64;
 
     fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
-        std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
+        std::env::var(name)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(default)
     }
 
     fn overfit(pose_net: &str, steps: usize, lr: f64) -> (Vec<f32>, f64, f64) {
@@ -288,7 +384,10 @@ mod overfit {
         ]
         .into();
         let config = TrainConfig::load(None, &overrides).unwrap();
-        assert_eq!(config.model.pose_net == PoseNetKind::Scipad, pose_net == "scipad");
+        assert_eq!(
+            config.model.pose_net == PoseNetKind::Scipad,
+            pose_net == "scipad"
+        );
         let loader = scipad_train::trainer::open_training_data(&config).unwrap();
         let loader: Arc<SnippetLoader> = loader;
         assert!(loader.len() >= n, "{}", loader.dataset().describe());
@@ -300,17 +399,31 @@ mod overfit {
         use burn::module::Module;
         let before = depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
         let mut photometric = Vec::new();
-        let every: usize = std::env::var("SCIPAD_OVERFIT_PROBE_EVERY").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
+        let every: usize = std::env::var("SCIPAD_OVERFIT_PROBE_EVERY")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0);
         for i in 0..steps {
             photometric.push(trainer.train_step(&batch, lr).unwrap().photometric);
             if every > 0 && (i + 1) % every == 0 {
-                let eval = depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
-                let train_bn = depth_errors(trainer.model(), &samples, dir.path(), trainer.device()).unwrap();
-                eprintln!("step {}: photometric {:.4} abs rel eval-BN {:.4} train-BN {:.4}", i + 1, photometric[i], eval.abs_rel, train_bn.abs_rel);
+                let eval =
+                    depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
+                let train_bn =
+                    depth_errors(trainer.model(), &samples, dir.path(), trainer.device()).unwrap();
+                eprintln!(
+                    "step {}: photometric {:.4} abs rel eval-BN {:.4} train-BN {:.4}",
+                    i + 1,
+                    photometric[i],
+                    eval.abs_rel,
+                    train_bn.abs_rel
+                );
             }
         }
         let after = depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
-        eprintln!("{pose_net}: photometric {photometric:?}\nabs rel {:.4} -> {:.4}, a1 {:.3} -> {:.3}", before.abs_rel, after.abs_rel, before.a1, after.a1);
+        eprintln!(
+            "{pose_net}: photometric {photometric:?}\nabs rel {:.4} -> {:.4}, a1 {:.3} -> {:.3}",
+            before.abs_rel, after.abs_rel, before.a1, after.a1
+        );
         (photometric, before.abs_rel, after.abs_rel)
     }
 
@@ -322,8 +435,14 @@ mod overfit {
     #[ignore = "diagnostic: SCIPAD_OVERFIT_POSE, _STEPS, _LR, _PROBE_EVERY"]
     fn overfit_diagnostic() {
         let pose = std::env::var("SCIPAD_OVERFIT_POSE").unwrap_or_else(|_| "baseline".into());
-        let steps: usize = std::env::var("SCIPAD_OVERFIT_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(100);
-        let lr: f64 = std::env::var("SCIPAD_OVERFIT_LR").ok().and_then(|s| s.parse().ok()).unwrap_or(1e-3);
+        let steps: usize = std::env::var("SCIPAD_OVERFIT_STEPS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(100);
+        let lr: f64 = std::env::var("SCIPAD_OVERFIT_LR")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(1e-3);
         overfit(&pose, steps, lr);
     }
 

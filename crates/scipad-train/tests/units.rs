@@ -20,20 +20,34 @@ mod config {
         assert_eq!(c.model.pose_net, PoseNetKind::Scipad);
         assert_eq!(c.run.backend, BackendKind::Flex);
         // What is saved with a checkpoint parses back to the same configuration.
-        assert_eq!(TrainConfig::from_toml_str(&c.to_toml(), "saved").unwrap(), c);
+        assert_eq!(
+            TrainConfig::from_toml_str(&c.to_toml(), "saved").unwrap(),
+            c
+        );
     }
 
     #[test]
     fn a_file_changes_only_its_keys_and_set_wins_over_the_file() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("run.toml");
-        std::fs::write(&path, "[optim]\nbatch_size = 12\nlr_milestones = [15]\n[model]\npose_net = \"baseline\"\n").unwrap();
-        let c = TrainConfig::load(Some(&path), &["optim.batch_size=4".into(), "run.name=abc".into()]).unwrap();
+        std::fs::write(
+            &path,
+            "[optim]\nbatch_size = 12\nlr_milestones = [15]\n[model]\npose_net = \"baseline\"\n",
+        )
+        .unwrap();
+        let c = TrainConfig::load(
+            Some(&path),
+            &["optim.batch_size=4".into(), "run.name=abc".into()],
+        )
+        .unwrap();
         assert_eq!(c.optim.batch_size, 4);
         assert_eq!(c.optim.lr_milestones, vec![15]);
         assert_eq!(c.model.pose_net, PoseNetKind::Baseline);
         assert_eq!(c.run.name, "abc", "a bare word is a string");
-        assert_eq!(c.optim.learning_rate, 1e-4, "untouched keys keep their defaults");
+        assert_eq!(
+            c.optim.learning_rate, 1e-4,
+            "untouched keys keep their defaults"
+        );
     }
 
     #[test]
@@ -42,35 +56,56 @@ mod config {
         let path = dir.path().join("run.toml");
         std::fs::write(&path, "[optim]\nbatch_size = 12\nlearnig_rate = 0.1\n").unwrap();
         let e = TrainConfig::load(Some(&path), &[]).unwrap_err().to_string();
-        assert!(e.contains("optim.learnig_rate") && e.contains("line 3") && e.contains("run.toml"), "{e}");
+        assert!(
+            e.contains("optim.learnig_rate") && e.contains("line 3") && e.contains("run.toml"),
+            "{e}"
+        );
 
         std::fs::write(&path, "[optimiser]\nbatch_size = 12\n").unwrap();
         let e = TrainConfig::load(Some(&path), &[]).unwrap_err().to_string();
         assert!(e.contains("`optimiser`") && e.contains("line 1"), "{e}");
 
-        let e = TrainConfig::load(None, &["optim.bach_size=3".into()]).unwrap_err().to_string();
+        let e = TrainConfig::load(None, &["optim.bach_size=3".into()])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("optim.bach_size"), "{e}");
-        let e = TrainConfig::load(None, &["optim=3".into()]).unwrap_err().to_string();
+        let e = TrainConfig::load(None, &["optim=3".into()])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("`optim`"), "{e}");
     }
 
     #[test]
     fn bad_values_name_the_key() {
         let e = TrainConfig::load(None, &["data.height=100".into()]).unwrap_err();
-        assert!(matches!(&e, TrainError::ConfigValue { key, .. } if key == "data.height"), "{e}");
-        let e = TrainConfig::load(None, &["optim.batch_size=\"eight\"".into()]).unwrap_err().to_string();
+        assert!(
+            matches!(&e, TrainError::ConfigValue { key, .. } if key == "data.height"),
+            "{e}"
+        );
+        let e = TrainConfig::load(None, &["optim.batch_size=\"eight\"".into()])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("batch_size"), "{e}");
-        let e = TrainConfig::load(None, &["run.backend=tpu".into()]).unwrap_err().to_string();
+        let e = TrainConfig::load(None, &["run.backend=tpu".into()])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("tpu"), "{e}");
-        let e = TrainConfig::load(None, &["model.ablation=\"no-such-row\"".into()]).unwrap_err().to_string();
-        assert!(e.contains("model.ablation") && e.contains("without-gating"), "{e}");
+        let e = TrainConfig::load(None, &["model.ablation=\"no-such-row\"".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("model.ablation") && e.contains("without-gating"),
+            "{e}"
+        );
 
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("broken.toml");
         std::fs::write(&path, "[optim]\nbatch_size = = 3\n").unwrap();
         let e = TrainConfig::load(Some(&path), &[]).unwrap_err().to_string();
         assert!(e.contains("broken.toml") && e.contains("line 2"), "{e}");
-        let e = TrainConfig::load(Some(&dir.path().join("missing.toml")), &[]).unwrap_err().to_string();
+        let e = TrainConfig::load(Some(&dir.path().join("missing.toml")), &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("missing.toml"), "{e}");
     }
 
@@ -80,7 +115,12 @@ mod config {
         // commented section.
         for line in DEFAULT_CONFIG_TOML.lines().filter(|l| l.contains(" = ")) {
             let key = line.split('=').next().unwrap().trim();
-            assert!(TrainConfig::default().to_toml().contains(&format!("{key} =")), "{key}");
+            assert!(
+                TrainConfig::default()
+                    .to_toml()
+                    .contains(&format!("{key} =")),
+                "{key}"
+            );
         }
     }
 }
@@ -91,7 +131,9 @@ mod sampler {
     use std::collections::HashSet;
 
     use scipad_train::batch::invert_4x4;
-    use scipad_train::sampler::{epoch_batches, epoch_permutation, shard, steps_per_epoch, Remainder};
+    use scipad_train::sampler::{
+        epoch_batches, epoch_permutation, shard, steps_per_epoch, Remainder,
+    };
     use scipad_train::schedule::learning_rate;
 
     #[test]
@@ -108,11 +150,15 @@ mod sampler {
     #[test]
     fn shards_are_disjoint_equal_and_cover_all_but_the_remainder() {
         let order = epoch_permutation(103, 1, 3);
-        let shares: Vec<Vec<usize>> = (0..4).map(|r| shard(&order, r, 4, Remainder::Drop)).collect();
+        let shares: Vec<Vec<usize>> = (0..4)
+            .map(|r| shard(&order, r, 4, Remainder::Drop))
+            .collect();
         assert!(shares.iter().all(|s| s.len() == 25));
         let all: HashSet<usize> = shares.iter().flatten().copied().collect();
         assert_eq!(all.len(), 100, "disjoint");
-        let padded: Vec<Vec<usize>> = (0..4).map(|r| shard(&order, r, 4, Remainder::Pad)).collect();
+        let padded: Vec<Vec<usize>> = (0..4)
+            .map(|r| shard(&order, r, 4, Remainder::Pad))
+            .collect();
         assert!(padded.iter().all(|s| s.len() == 26));
         let all: HashSet<usize> = padded.iter().flatten().copied().collect();
         assert_eq!(all.len(), 103, "padding covers every snippet");
@@ -135,11 +181,18 @@ mod sampler {
 
     #[test]
     fn invert_4x4_inverts_k_and_refuses_singular_matrices() {
-        let k = [[300.0, 0.0, 160.0, 0.0], [0.0, 200.0, 48.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0f32]];
+        let k = [
+            [300.0, 0.0, 160.0, 0.0],
+            [0.0, 200.0, 48.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0f32],
+        ];
         let inv = invert_4x4(&k).unwrap();
         for r in 0..4 {
             for c in 0..4 {
-                let v: f32 = (0..4).map(|i| k[r][i] as f64 * inv[i][c] as f64).sum::<f64>() as f32;
+                let v: f32 = (0..4)
+                    .map(|i| k[r][i] as f64 * inv[i][c] as f64)
+                    .sum::<f64>() as f32;
                 assert!((v - (r == c) as u8 as f32).abs() < 1e-4, "{v}"); // f32 inverse of entries up to 300
             }
         }

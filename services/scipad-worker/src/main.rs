@@ -129,7 +129,9 @@ impl<'a> MakeWriter<'a> for BarAwareStderr {
 fn init_logging(format: &str) -> anyhow::Result<()> {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(BarAwareStderr);
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(BarAwareStderr);
     match format {
         "human" => builder.init(),
         "json" => builder.json().init(),
@@ -161,10 +163,14 @@ impl TrainObserver for Progress {
             tracing::info!("no ImageNet weights given: every network starts from random weights");
         }
         if self.show_bar {
-            let bar = ProgressBar::with_draw_target(Some(info.total_steps), ProgressDrawTarget::stderr()).with_style(
-                ProgressStyle::with_template("{bar:30} step {pos}/{len} {msg} [{elapsed_precise} eta {eta}]")
-                    .expect("static template"),
-            );
+            let bar =
+                ProgressBar::with_draw_target(Some(info.total_steps), ProgressDrawTarget::stderr())
+                    .with_style(
+                        ProgressStyle::with_template(
+                            "{bar:30} step {pos}/{len} {msg} [{elapsed_precise} eta {eta}]",
+                        )
+                        .expect("static template"),
+                    );
             let _ = BAR.set(bar);
         }
     }
@@ -172,7 +178,10 @@ impl TrainObserver for Progress {
     fn on_step(&mut self, r: &StepReport) {
         if let Some(bar) = BAR.get() {
             bar.set_position(r.step);
-            bar.set_message(format!("loss {:.4} | {:.1} img/s", r.metrics.loss, r.images_per_second));
+            bar.set_message(format!(
+                "loss {:.4} | {:.1} img/s",
+                r.metrics.loss, r.images_per_second
+            ));
         }
         if r.step % self.log_every == 0 || r.step == r.total_steps {
             tracing::info!(
@@ -209,8 +218,12 @@ fn run(args: Args) -> anyhow::Result<()> {
     init_logging(&args.log_format)?;
     tracing::info!(config = %config.to_json(), "effective configuration");
     let compiled: Vec<&str> = compiled_backends().iter().map(|b| b.name()).collect();
-    let device = open_device(config.run.backend)
-        .with_context(|| format!("backends compiled into this binary: {}", compiled.join(", ")))?;
+    let device = open_device(config.run.backend).with_context(|| {
+        format!(
+            "backends compiled into this binary: {}",
+            compiled.join(", ")
+        )
+    })?;
     tracing::info!(backend = config.run.backend.name(), ?device, "device ready");
     let mut progress = Progress {
         show_bar: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),

@@ -15,7 +15,11 @@ fn worker(args: &[&str], cwd: &Path) -> Output {
 }
 
 fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
 }
 
 #[test]
@@ -28,15 +32,35 @@ fn trains_on_its_own_and_writes_a_checkpoint() {
     generate(&synth, &|_, _| {}).unwrap();
     let out = worker(
         &[
-            "--data", "synth", "--max-steps", "2", "--store", "store", "--batch-size", "2", "--name", "cli",
-            "--set", "model.size=tiny", "--set", "data.height=64", "--set", "data.width=192",
-            "--set", "data.intrinsics=calibration", "--set", "run.log_every=1",
+            "--data",
+            "synth",
+            "--max-steps",
+            "2",
+            "--store",
+            "store",
+            "--batch-size",
+            "2",
+            "--name",
+            "cli",
+            "--set",
+            "model.size=tiny",
+            "--set",
+            "data.height=64",
+            "--set",
+            "data.width=192",
+            "--set",
+            "data.intrinsics=calibration",
+            "--set",
+            "run.log_every=1",
         ],
         dir.path(),
     );
     let log = text(&out);
     assert!(out.status.success(), "{log}");
-    assert!(log.contains("training done") && log.contains("effective configuration"), "{log}");
+    assert!(
+        log.contains("training done") && log.contains("effective configuration"),
+        "{log}"
+    );
     let ck = dir.path().join("store/runs/cli/checkpoints/0000000002");
     for f in ["model.bpk", "optimizer.bin", "config.toml", "state.json"] {
         assert!(ck.join(f).is_file(), "{} missing; {log}", f);
@@ -50,10 +74,21 @@ fn trains_on_its_own_and_writes_a_checkpoint() {
 #[test]
 fn print_config_shows_the_effective_configuration() {
     let dir = tempfile::tempdir().unwrap();
-    let out = worker(&["--print-config", "--batch-size", "12", "--set", "optim.lr_milestones=[15]"], dir.path());
+    let out = worker(
+        &[
+            "--print-config",
+            "--batch-size",
+            "12",
+            "--set",
+            "optim.lr_milestones=[15]",
+        ],
+        dir.path(),
+    );
     let t = text(&out);
     assert!(out.status.success(), "{t}");
-    let c = scipad_train::TrainConfig::from_toml_str(&String::from_utf8_lossy(&out.stdout), "stdout").unwrap();
+    let c =
+        scipad_train::TrainConfig::from_toml_str(&String::from_utf8_lossy(&out.stdout), "stdout")
+            .unwrap();
     assert_eq!(c.optim.batch_size, 12);
     assert_eq!(c.optim.lr_milestones, vec![15]);
 }
@@ -64,7 +99,10 @@ fn bad_input_is_a_clear_error_not_a_panic() {
     std::fs::write(dir.path().join("bad.toml"), "[run]\nmax_step = 3\n").unwrap();
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec!["--config", "bad.toml"], "run.max_step"),
-        (vec!["--data", "no-such-folder", "--max-steps", "1"], "no-such-folder"),
+        (
+            vec!["--data", "no-such-folder", "--max-steps", "1"],
+            "no-such-folder",
+        ),
         (vec!["--backend", "tpu"], "tpu"),
         (vec!["--max-steps", "1"], "--data"),
     ];
@@ -72,13 +110,19 @@ fn bad_input_is_a_clear_error_not_a_panic() {
         let out = worker(&args, dir.path());
         let t = text(&out);
         assert_eq!(out.status.code(), Some(1), "{args:?}: {t}");
-        assert!(t.contains("scipad-worker: error:") && t.contains(needle), "{args:?}: {t}");
+        assert!(
+            t.contains("scipad-worker: error:") && t.contains(needle),
+            "{args:?}: {t}"
+        );
         assert!(!t.contains("panicked"), "{args:?}: {t}");
     }
     if !cfg!(feature = "cuda") {
         let out = worker(&["--backend", "cuda", "--data", "x"], dir.path());
         let t = text(&out);
         assert_eq!(out.status.code(), Some(1), "{t}");
-        assert!(t.contains("not compiled into this binary") && t.contains("flex, ndarray"), "{t}");
+        assert!(
+            t.contains("not compiled into this binary") && t.contains("flex, ndarray"),
+            "{t}"
+        );
     }
 }
