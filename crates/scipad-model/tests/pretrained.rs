@@ -412,9 +412,12 @@ fn six_channel_conv1_is_the_rgb_kernel_duplicated_and_halved() {
     );
     let a = rgb.forward(x.clone()).unwrap();
     let b = encoder.forward(Tensor::cat(vec![x.clone(), x], 1)).unwrap();
+    // 294 products of halved weights against 147 of whole ones, then batch norm over one
+    // image (which divides by a small spread): float32 rounding differs by up to ~2e-4
+    // relative on random inputs (1.5e-4 was seen in CI), so allow 1e-3.
     a[0].to_data().assert_approx_eq::<f32>(
         &b[0].to_data(),
-        burn::tensor::Tolerance::rel_abs(1e-4, 1e-5),
+        burn::tensor::Tolerance::rel_abs(1e-3, 1e-4),
     );
 }
 
