@@ -75,6 +75,9 @@ pub struct ModelConfig {
     pub resnet18_weights: String,
     /// torchvision ImageNet weights for ResNet-50, for SCIPaD's feature-flow branch.
     pub resnet50_weights: String,
+    /// How BatchNorm normalises while training: `batch` (batch statistics, each replica its
+    /// own, as PyTorch DDP) or `running` (the running statistics, as in evaluation mode).
+    pub batch_norm: BatchNormMode,
 }
 
 /// `[loss]`: the Monodepth2 objective (defaults are Monodepth2's).
@@ -95,6 +98,9 @@ pub struct LossConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OptimConfig {
+    /// `adam` (the paper) or `sgd` (plain SGD: the data-parallel equivalence check, where
+    /// Adam's normalisation would hide a wrongly scaled gradient).
+    pub optimizer: OptimizerKind,
     pub learning_rate: f64,
     pub epochs: u32,
     /// Epochs (0-based) at whose start the rate is multiplied by `lr_gamma`.
@@ -126,6 +132,28 @@ pub struct RunConfig {
     pub log_every: u64,
     /// Also checkpoint every this many steps (0 = only at epoch ends and at the end).
     pub checkpoint_every: u64,
+    /// Data-parallel runs: replicas compare a checksum of their parameters every this
+    /// many steps (0 = never).
+    pub checksum_every: u64,
+}
+
+/// The optimiser.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimizerKind {
+    Adam,
+    Sgd,
+}
+
+/// BatchNorm's behaviour during training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BatchNormMode {
+    /// Normalise with the batch's statistics and update the running ones.
+    Batch,
+    /// Normalise with the running statistics and leave them alone (evaluation mode);
+    /// gamma and beta still train.
+    Running,
 }
 
 /// Which dataset reader (`auto` detects it from the folder).

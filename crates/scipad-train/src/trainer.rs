@@ -9,14 +9,17 @@ use std::time::Instant;
 
 use burn::module::Module;
 use burn::optim::decay::WeightDecayConfig;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::module::{ModuleMapper, Param};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, SgdConfig};
 use burn::tensor::Device;
 use scipad_data::dataset::{open_dataset, Dataset, DatasetKind, DatasetOptions, IntrinsicsChoice};
 use scipad_data::snippet::{SnippetLoader, SnippetOptions};
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{HostBatch, Prefetcher};
-use crate::config::{DatasetKindConfig, IntrinsicsConfig, TrainConfig};
+use crate::config::{
+    BatchNormMode, DatasetKindConfig, IntrinsicsConfig, OptimizerKind, TrainConfig,
+};
 use crate::error::{Result, TrainError};
 use crate::model::{build_model, ScipadModel};
 use crate::sampler::{epoch_batches, steps_per_epoch};
@@ -43,22 +46,28 @@ impl Trainer {
     pub fn new(config: TrainConfig, device: &Device) -> Result<(Self, Vec<String>)> {
         let device = device.clone().autodiff();
         device.seed(config.run.seed);
-        let (model, loaded) = build_model(&config.model, &device)?;
-        let o = &config.optim;
-        let mut adam = AdamConfig::new()
-            .with_beta_1(o.beta_1 as f32)
-            .with_beta_2(o.beta_2 as f32)
-            .with_epsilon(o.epsilon as f32);
-        if o.weight_decay > 0.0 {
-            adam = adam.with_weight_decay(Some(WeightDecayConfig::new(o.weight_decay as f32)));
+        let (mut model, loaded) = build_model(&config.model, &device)?;
+        if config.model.batch_norm == BatchNormMode::Running {
+            model = model.map(&mut BatchNormToRunningStatistics::default());
         }
+        let o = &config.optim;
+        let decay = (o.weight_decay > 0.0).then(|| WeightDecayConfig::new(o.weight_decay as f32));
+        let optim = match o.optimizer {
+            OptimizerKind::Adam => AdamConfig::new()
+                .with_beta_1(o.beta_1 as f32)
+                .with_beta_2(o.beta_2 as f32)
+                .with_epsilon(o.epsilon as f32)
+                .with_weight_decay(decay)
+                .init(),
+            OptimizerKind::Sgd => SgdConfig::new().with_weight_decay(decay).init(),
+        };
         let step_fn = TrainStep::from_config(&config);
         Ok((
             Trainer {
                 config,
                 device,
                 model: Some(model),
-                optim: adam.init(),
+                optim,
                 step_fn,
                 step: 0,
             },
@@ -76,6 +85,15 @@ impl Trainer {
         self.model
             .as_ref()
             .expect("the model is only taken during a step")
+    }
+
+    /// Replaces the model by `f(model)` (e.g. weights received from a peer).
+    pub fn map_model(&mut self, f: impl FnOnce(ScipadModel) -> ScipadModel) {
+        let model = self
+            .model
+            .take()
+            .expect("the model is only taken during a step");
+        self.model = Some(f(model));
     }
 
     /// The configuration it was built with.
@@ -157,6 +175,31 @@ impl Trainer {
         let _ = std::fs::remove_dir_all(dir);
         std::fs::rename(&tmp, dir).map_err(|e| fail(dir, &e))?;
         Ok(())
+    }
+}
+
+/// Turns BatchNorm's `training` flags off, so it normalises with its running statistics
+/// (evaluation mode) while gamma and beta keep training.
+#[derive(Default)]
+struct BatchNormToRunningStatistics {
+    path: Vec<String>,
+}
+
+impl ModuleMapper for BatchNormToRunningStatistics {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn map_flag(&mut self, flag: Param<burn::module::Flag>) -> Param<burn::module::Flag> {
+        // The model has no dropout, so every `training` flag is a BatchNorm's.
+        match self.path.last().map(String::as_str) {
+            Some("training") => flag.with_value(false),
+            _ => flag,
+        }
     }
 }
 

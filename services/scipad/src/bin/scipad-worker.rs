@@ -1,5 +1,6 @@
-//! `scipad-worker`: trains SCIPaD. Without a coordinator it trains on its own, on a dataset
-//! path, and exits 0 when done.
+//! `scipad-worker`: trains SCIPaD. With `--coord ADDR` (or a launcher's `MASTER_ADDR`) it
+//! joins a data-parallel run; without, it trains on its own on a dataset path. Either way it
+//! exits 0 when the run is done.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -55,6 +56,26 @@ struct Args {
     /// No progress bar (log lines only).
     #[arg(long)]
     no_progress: bool,
+    /// Join the data-parallel run of the coordinator at HOST:PORT (default from the
+    /// launcher: MASTER_ADDR:MASTER_PORT, PET_MASTER_ADDR:PET_MASTER_PORT). The coordinator
+    /// sends the configuration; only --backend, --data and --store stay local.
+    #[arg(long, value_name = "HOST:PORT")]
+    coord: Option<String>,
+    /// Where this worker's all-reduce service listens [default: 127.0.0.1:0 for a loopback
+    /// coordinator, else 0.0.0.0:0; port 0 = any free port].
+    #[arg(long, value_name = "ADDR")]
+    listen: Option<std::net::SocketAddr>,
+    /// The HOST:PORT peers use to reach this worker [default: the listen address, or the
+    /// host name when listening on all interfaces].
+    #[arg(long, value_name = "HOST:PORT")]
+    advertise: Option<String>,
+    /// This worker's rank [default from the launcher: RANK, PET_NODE_RANK, SLURM_PROCID,
+    /// JOB_COMPLETION_INDEX; else the coordinator assigns one].
+    #[arg(long)]
+    rank: Option<u32>,
+    /// Seconds to keep retrying an unreachable coordinator or peer (with back-off).
+    #[arg(long, default_value_t = 60)]
+    connect_timeout: u64,
 }
 
 impl Args {
@@ -208,7 +229,59 @@ impl TrainObserver for Progress {
     }
 }
 
+/// Joins the coordinator's run.
+fn run_distributed(args: &Args, coordinator: String, launch: &scipad_dist::env::LaunchEnv) -> anyhow::Result<()> {
+    if !args.set.is_empty() || args.max_steps.is_some() || args.batch_size.is_some() || args.name.is_some() {
+        anyhow::bail!(
+            "--set, --max-steps, --batch-size and --name belong to the coordinator, which sends the run's \
+             configuration; give them to scipad-coord"
+        );
+    }
+    let backend = args.backend.as_deref().map(BackendKind::parse).transpose()?;
+    // A configuration file given to a worker must be the run's: compare digests at join.
+    let config_digest = match &args.config {
+        Some(path) => Some(scipad_dist::config_digest(&TrainConfig::load(Some(path), &[])?)),
+        None => None,
+    };
+    let loopback = coordinator.starts_with("127.") || coordinator.starts_with("localhost") || coordinator.starts_with("[::1]");
+    let listen = args.listen.unwrap_or_else(|| {
+        if loopback { "127.0.0.1:0".parse().unwrap() } else { "0.0.0.0:0".parse().unwrap() }
+    });
+    let options = scipad_dist::worker::WorkerOptions {
+        coordinator,
+        listen,
+        advertise: args.advertise.clone(),
+        backend,
+        data: args.data.clone(),
+        store: args.store.clone(),
+        rank: args.rank.or(launch.rank),
+        config_digest,
+        connect_patience: std::time::Duration::from_secs(args.connect_timeout),
+    };
+    let mut progress = Progress {
+        show_bar: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        log_every: 10,
+    };
+    let summary = scipad_dist::worker::run_worker(options, &mut progress)?;
+    if let Some(bar) = BAR.get() {
+        bar.finish_and_clear();
+    }
+    tracing::info!(
+        rank = summary.rank,
+        world = summary.world_size,
+        steps = summary.steps,
+        checksum = %summary.last_checksum,
+        "run done"
+    );
+    Ok(())
+}
+
 fn run(args: Args) -> anyhow::Result<()> {
+    let launch = scipad_dist::env::read_launch_env(|k| std::env::var(k).ok())?;
+    if let Some(coordinator) = args.coord.clone().or(launch.coordinator.clone()) {
+        init_logging(&args.log_format)?;
+        return run_distributed(&args, coordinator, &launch);
+    }
     let overrides = args.overrides()?;
     let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
     if args.print_config {

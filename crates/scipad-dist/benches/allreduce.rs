@@ -1,0 +1,131 @@
+//! Ring all-reduce bandwidth over loopback gRPC, next to raw loopback TCP.
+//!
+//! cargo bench -p scipad-dist --bench allreduce -- [--reps 5] [--json FILE]
+//!
+//! For the SCIPaD model's gradient (27.0 M float32, 108 MB) and a ResNet-18-sized one
+//! (11.7 M, 47 MB), with 2 and 4 ring members in this process (each with its own gRPC
+//! server and client on 127.0.0.1). Bus bandwidth is NCCL's definition:
+//! bytes × 2(N−1)/N / time, comparable with one link's bandwidth. Raw TCP: one std
+//! TcpStream pair on loopback moving 1 GiB in 1 MiB writes.
+
+use std::io::{Read, Write};
+use std::time::{Duration, Instant};
+
+use scipad_dist::ring::{RingInbox, RingMember};
+use tokio_stream::wrappers::TcpListenerStream;
+
+fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn raw_tcp_gbps() -> f64 {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    let total: usize = 1 << 30;
+    let reader = std::thread::spawn(move || {
+        let (mut s, _) = listener.accept().unwrap();
+        let mut buf = vec![0u8; 1 << 20];
+        let mut got = 0;
+        while got < total {
+            let n = s.read(&mut buf).unwrap();
+            assert!(n > 0);
+            got += n;
+        }
+    });
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_nodelay(true).unwrap();
+    let buf = vec![1u8; 1 << 20];
+    let t = Instant::now();
+    for _ in 0..(total >> 20) {
+        s.write_all(&buf).unwrap();
+    }
+    reader.join().unwrap();
+    total as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+async fn ring(world: usize) -> Vec<RingMember> {
+    let mut listeners = Vec::new();
+    let mut peers = Vec::new();
+    for _ in 0..world {
+        let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        peers.push(l.local_addr().unwrap().to_string());
+        listeners.push(l);
+    }
+    let mut rxs = Vec::new();
+    for l in listeners {
+        let (inbox, rx) = RingInbox::new();
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(inbox.into_service())
+                .serve_with_incoming(TcpListenerStream::new(l)),
+        );
+        rxs.push(rx);
+    }
+    let mut members = Vec::new();
+    for (rank, rx) in rxs.into_iter().enumerate() {
+        members.push(RingMember::connect(rank, world, 1, &peers, rx, Duration::from_secs(10)).await.unwrap());
+    }
+    members
+}
+
+/// Mean seconds per all-reduce of `len` floats over `reps` repetitions (after one warm-up).
+async fn time_all_reduce(world: usize, len: usize, reps: usize) -> f64 {
+    let members = ring(world).await;
+    let tasks: Vec<_> = members
+        .into_iter()
+        .map(|m| {
+            tokio::spawn(async move {
+                let mut data = vec![0.5f32; len];
+                let mut times = Vec::new();
+                for step in 0..=reps as u64 {
+                    let t = Instant::now();
+                    m.all_reduce_sum(step, &mut data).await.unwrap();
+                    if step > 0 {
+                        times.push(t.elapsed().as_secs_f64());
+                    }
+                }
+                times
+            })
+        })
+        .collect();
+    let mut worst = vec![0.0f64; reps];
+    for t in tasks {
+        for (w, x) in worst.iter_mut().zip(t.await.unwrap()) {
+            *w = w.max(x);
+        }
+    }
+    worst.iter().sum::<f64>() / reps as f64
+}
+
+fn main() {
+    let reps: usize = arg("--reps", 5);
+    let json: String = arg("--json", String::new());
+    let tcp = raw_tcp_gbps();
+    println!("raw loopback TCP (1 stream, 1 MiB writes): {tcp:.2} GB/s");
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
+    let mut rows = Vec::new();
+    for (name, len) in [("scipad gradient 27.0 M", 27_000_000usize), ("resnet-18-sized 11.7 M", 11_700_000)] {
+        for world in [2usize, 4] {
+            let secs = rt.block_on(time_all_reduce(world, len, reps));
+            let bytes = (len * 4) as f64;
+            let bus = bytes * 2.0 * (world - 1) as f64 / world as f64 / secs / 1e9;
+            println!(
+                "{name:>24} ({:.0} MB) world {world}: {:.1} ms/all-reduce, bus bandwidth {bus:.2} GB/s = {:.0} % of raw TCP",
+                bytes / 1e6,
+                secs * 1e3,
+                100.0 * bus / tcp
+            );
+            rows.push(serde_json::json!({"buffer": name, "megabytes": bytes / 1e6, "world": world,
+                "ms": secs * 1e3, "bus_gbps": bus, "fraction_of_tcp": bus / tcp}));
+        }
+    }
+    if !json.is_empty() {
+        let doc = serde_json::json!({"raw_tcp_gbps": tcp, "reps": reps, "rows": rows});
+        std::fs::write(&json, serde_json::to_vec_pretty(&doc).unwrap()).unwrap();
+    }
+}

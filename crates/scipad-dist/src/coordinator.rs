@@ -1,0 +1,578 @@
+//! The coordinator: rendezvous, data leases, the step commit, heartbeats, progress.
+//!
+//! One process per run. It indexes the dataset (to know the snippet count), builds the
+//! initial weights once (so every replica starts identical), waits for `workers` workers,
+//! and then serves leases and commits until the last step is committed.
+//!
+//! Leases follow PyTorch's `DistributedSampler` (see `scipad_train::sampler`): the epoch's
+//! permutation seeded by (seed, epoch), rank `r`'s share `r, r + N, ...`, the remainder
+//! (`len % N`) and an incomplete last batch dropped. A lease is only *used* once its step is
+//! committed, i.e. every rank has applied the step; the ledger records committed snippets
+//! per epoch, which is what the exactly-once checks read.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use burn::module::Module;
+use burn::tensor::Device;
+use bytes::Bytes;
+use scipad_proto::v1::coordinator_server::{Coordinator, CoordinatorServer};
+use scipad_proto::v1::*;
+use scipad_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use scipad_train::config::TrainConfig;
+use scipad_train::model::build_model;
+use scipad_train::sampler::{epoch_batches, steps_per_epoch};
+use scipad_train::schedule::learning_rate;
+use scipad_train::trainer::{open_training_data, run_dir};
+use serde::Serialize;
+use tokio::sync::Notify;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::{Request, Response, Status};
+
+use crate::error::{DistError, Result};
+use crate::{config_digest, CODE_VERSION};
+
+/// How the coordinator runs.
+#[derive(Debug, Clone)]
+pub struct CoordinatorOptions {
+    pub workers: usize,
+    pub config: TrainConfig,
+    pub listen: SocketAddr,
+    /// A worker silent for longer is lost.
+    pub heartbeat_timeout: Duration,
+}
+
+/// One committed step, as the coordinator aggregated it.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepRecord {
+    pub step: u64,
+    pub epoch: u32,
+    /// Means over the ranks.
+    pub loss: f64,
+    pub photometric: f64,
+    pub smoothness: f64,
+    /// Sum over the ranks.
+    pub images_per_second: f64,
+    /// Slowest rank's all-reduce time.
+    pub allreduce_seconds: f64,
+}
+
+/// What the run did, written to `<run>/coordinator.json` at the end.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    pub world_size: usize,
+    pub generation: u64,
+    pub snippets: usize,
+    pub batch_size: usize,
+    pub steps_per_epoch: u64,
+    pub total_steps: u64,
+    pub committed_steps: u64,
+    /// Per epoch, the snippet indices of committed steps in commit order (rank order within a step).
+    pub ledger: Vec<Vec<u64>>,
+    pub steps: Vec<StepRecord>,
+    pub seconds: f64,
+}
+
+struct Member {
+    address: String,
+    hostname: String,
+    backend: String,
+    last_heartbeat: Instant,
+}
+
+#[derive(Default)]
+struct State {
+    members: Vec<Option<Member>>,
+    committed: u64,
+    /// Commits received for step `committed + 1`, by rank.
+    pending: Vec<Option<CommitRequest>>,
+    leases: HashMap<(u64, u32), Vec<u64>>,
+    batches: HashMap<(u32, u32), Vec<Vec<usize>>>,
+    ledger: Vec<Vec<u64>>,
+    steps: Vec<StepRecord>,
+    failure: Option<String>,
+    finished: bool,
+}
+
+struct Shared {
+    world: usize,
+    generation: u64,
+    config: TrainConfig,
+    config_toml: String,
+    digest: String,
+    weights: Bytes,
+    snippets: usize,
+    per_epoch: u64,
+    total_steps: u64,
+    state: Mutex<State>,
+    changed: Notify,
+    started: Instant,
+}
+
+impl Shared {
+    fn fail(&self, message: String) {
+        let mut s = self.state.lock().unwrap();
+        if s.failure.is_none() && !s.finished {
+            tracing::error!(%message, "run failed");
+            s.failure = Some(message);
+        }
+        drop(s);
+        self.changed.notify_waiters();
+    }
+
+    fn check_member(&self, generation: u64, rank: u32) -> std::result::Result<(), Status> {
+        if generation != self.generation {
+            return Err(Status::failed_precondition(format!(
+                "generation {generation} is not the run's generation {}",
+                self.generation
+            )));
+        }
+        if rank as usize >= self.world {
+            return Err(Status::invalid_argument(format!("rank {rank} is outside the world of {}", self.world)));
+        }
+        let s = self.state.lock().unwrap();
+        if let Some(f) = &s.failure {
+            return Err(Status::aborted(f.clone()));
+        }
+        Ok(())
+    }
+
+    /// Waits until `done(state)` returns a value; a failure ends the wait with `ABORTED`.
+    async fn wait_for<T>(&self, mut done: impl FnMut(&mut State) -> Option<T>) -> std::result::Result<T, Status> {
+        loop {
+            let notified = self.changed.notified();
+            {
+                let mut s = self.state.lock().unwrap();
+                if let Some(f) = &s.failure {
+                    return Err(Status::aborted(f.clone()));
+                }
+                if let Some(v) = done(&mut s) {
+                    return Ok(v);
+                }
+            }
+            notified.await;
+        }
+    }
+
+    fn batches_of(&self, s: &mut State, epoch: u32, rank: u32) -> Vec<Vec<usize>> {
+        let c = &self.config;
+        s.batches
+            .entry((epoch, rank))
+            .or_insert_with(|| {
+                epoch_batches(
+                    self.snippets,
+                    c.run.seed,
+                    epoch as u64,
+                    rank as usize,
+                    self.world,
+                    c.optim.batch_size,
+                )
+            })
+            .clone()
+    }
+
+    fn epoch_of(&self, step: u64) -> u32 {
+        ((step - 1) / self.per_epoch) as u32
+    }
+}
+
+struct Service(Arc<Shared>);
+
+#[tonic::async_trait]
+impl Coordinator for Service {
+    async fn join(&self, request: Request<JoinRequest>) -> std::result::Result<Response<JoinReply>, Status> {
+        let sh = &self.0;
+        let r = request.into_inner();
+        if r.protocol_version != PROTOCOL_VERSION {
+            return Err(Status::invalid_argument(format!(
+                "worker speaks protocol version {}, this coordinator {PROTOCOL_VERSION}",
+                r.protocol_version
+            )));
+        }
+        if r.code_version != CODE_VERSION {
+            return Err(Status::invalid_argument(format!(
+                "worker runs scipad {}, this coordinator {CODE_VERSION}: run the same build everywhere",
+                r.code_version
+            )));
+        }
+        if !r.config_digest.is_empty() && r.config_digest != sh.digest {
+            return Err(Status::invalid_argument(format!(
+                "worker {} was given a configuration (digest {}) that differs from the run's (digest {}); \
+                 start workers without --config, they receive the coordinator's",
+                r.hostname, r.config_digest, sh.digest
+            )));
+        }
+        let rank = {
+            let mut s = sh.state.lock().unwrap();
+            if s.members.iter().all(Option::is_some) {
+                return Err(Status::failed_precondition(format!(
+                    "the world of {} workers is complete; this run takes no more",
+                    sh.world
+                )));
+            }
+            let rank = if r.requested_rank >= 0 {
+                let want = r.requested_rank as usize;
+                if want >= sh.world {
+                    return Err(Status::invalid_argument(format!(
+                        "requested rank {want} is outside the world of {} (--workers)",
+                        sh.world
+                    )));
+                }
+                if let Some(m) = &s.members[want] {
+                    return Err(Status::already_exists(format!(
+                        "rank {want} is already taken by {} at {}",
+                        m.hostname, m.address
+                    )));
+                }
+                want
+            } else {
+                s.members.iter().position(Option::is_none).expect("a free rank")
+            };
+            tracing::info!(rank, host = %r.hostname, address = %r.collective_address, backend = %r.backend, "worker joined");
+            s.members[rank] = Some(Member {
+                address: r.collective_address.clone(),
+                hostname: r.hostname.clone(),
+                backend: r.backend.clone(),
+                last_heartbeat: Instant::now(),
+            });
+            rank
+        };
+        sh.changed.notify_waiters();
+        let peers = sh
+            .wait_for(|s| {
+                s.members
+                    .iter()
+                    .map(|m| m.as_ref().map(|m| m.address.clone()))
+                    .collect::<Option<Vec<_>>>()
+            })
+            .await?;
+        if rank == 0 {
+            tracing::info!(world = sh.world, generation = sh.generation, "rendezvous complete");
+        }
+        Ok(Response::new(JoinReply {
+            rank: rank as u32,
+            world_size: sh.world as u32,
+            generation: sh.generation,
+            config_toml: sh.config_toml.clone(),
+            config_digest: sh.digest.clone(),
+            peers,
+            weights_bytes: sh.weights.len() as u64,
+            dataset_snippets: sh.snippets as u64,
+            total_steps: sh.total_steps,
+        }))
+    }
+
+    type InitialWeightsStream = tokio_stream::Iter<std::vec::IntoIter<std::result::Result<Chunk, Status>>>;
+
+    async fn initial_weights(
+        &self,
+        request: Request<WeightsRequest>,
+    ) -> std::result::Result<Response<Self::InitialWeightsStream>, Status> {
+        let r = request.into_inner();
+        self.0.check_member(r.generation, r.rank)?;
+        let w = &self.0.weights;
+        let chunks: Vec<_> = (0..w.len())
+            .step_by(4 << 20)
+            .map(|lo| Ok(Chunk { data: w.slice(lo..(lo + (4 << 20)).min(w.len())) }))
+            .collect();
+        Ok(Response::new(tokio_stream::iter(chunks)))
+    }
+
+    async fn lease(&self, request: Request<LeaseRequest>) -> std::result::Result<Response<LeaseReply>, Status> {
+        let sh = &self.0;
+        let r = request.into_inner();
+        sh.check_member(r.generation, r.rank)?;
+        if r.step == 0 {
+            return Err(Status::invalid_argument("steps count from 1"));
+        }
+        if r.step > sh.total_steps {
+            return Ok(Response::new(LeaseReply { step: r.step, done: true, ..Default::default() }));
+        }
+        let epoch = sh.epoch_of(r.step);
+        let index = ((r.step - 1) % sh.per_epoch) as usize;
+        let mut s = sh.state.lock().unwrap();
+        let batches = sh.batches_of(&mut s, epoch, r.rank);
+        let snippets: Vec<u64> = batches[index].iter().map(|&i| i as u64).collect();
+        s.leases.insert((r.step, r.rank), snippets.clone());
+        let c = &sh.config;
+        let every = c.run.checkpoint_every;
+        let checkpoint =
+            (every > 0 && r.step % every == 0) || r.step % sh.per_epoch == 0 || r.step == sh.total_steps;
+        Ok(Response::new(LeaseReply {
+            step: r.step,
+            epoch,
+            snippets,
+            learning_rate: learning_rate(c.optim.learning_rate, &c.optim.lr_milestones, c.optim.lr_gamma, epoch),
+            done: false,
+            checkpoint,
+        }))
+    }
+
+    async fn commit(&self, request: Request<CommitRequest>) -> std::result::Result<Response<CommitReply>, Status> {
+        let sh = self.0.clone();
+        let r = request.into_inner();
+        sh.check_member(r.generation, r.rank)?;
+        let step = r.step;
+        {
+            let mut s = sh.state.lock().unwrap();
+            if step != s.committed + 1 {
+                return Err(Status::failed_precondition(format!(
+                    "rank {} commits step {step}, but the next step is {}",
+                    r.rank,
+                    s.committed + 1
+                )));
+            }
+            if !s.leases.contains_key(&(step, r.rank)) {
+                return Err(Status::failed_precondition(format!("rank {} commits step {step} without its lease", r.rank)));
+            }
+            let rank = r.rank as usize;
+            s.pending[rank] = Some(r);
+            if s.pending.iter().all(Option::is_some) {
+                let commits: Vec<CommitRequest> = s.pending.iter_mut().map(|c| c.take().unwrap()).collect();
+                if let Err(message) = complete_step(&sh, &mut s, step, &commits) {
+                    drop(s);
+                    sh.fail(message);
+                    return Err(Status::aborted("parameter checksums differ between replicas"));
+                }
+            }
+        }
+        sh.changed.notify_waiters();
+        let total = sh.total_steps;
+        sh.wait_for(|s| (s.committed >= step).then_some(())).await?;
+        Ok(Response::new(CommitReply { committed_step: step, stop: step >= total }))
+    }
+
+    async fn heartbeat(&self, request: Request<HeartbeatRequest>) -> std::result::Result<Response<HeartbeatReply>, Status> {
+        let sh = &self.0;
+        let r = request.into_inner();
+        if r.generation != sh.generation || r.rank as usize >= sh.world {
+            return Err(Status::failed_precondition("heartbeat from another generation"));
+        }
+        let mut s = sh.state.lock().unwrap();
+        if let Some(m) = s.members[r.rank as usize].as_mut() {
+            m.last_heartbeat = Instant::now();
+        }
+        Ok(Response::new(HeartbeatReply {
+            running: !s.finished && s.failure.is_none(),
+            error: s.failure.clone().unwrap_or_default(),
+        }))
+    }
+
+    async fn abort(&self, request: Request<AbortRequest>) -> std::result::Result<Response<AbortReply>, Status> {
+        let r = request.into_inner();
+        let host = {
+            let s = self.0.state.lock().unwrap();
+            s.members
+                .get(r.rank as usize)
+                .and_then(|m| m.as_ref())
+                .map(|m| m.hostname.clone())
+                .unwrap_or_default()
+        };
+        self.0.fail(format!("worker rank {} ({host}) failed: {}", r.rank, r.message));
+        Ok(Response::new(AbortReply {}))
+    }
+}
+
+/// Every rank has applied `step`: check the checksums, record the ledger and progress.
+fn complete_step(sh: &Shared, s: &mut State, step: u64, commits: &[CommitRequest]) -> std::result::Result<(), String> {
+    let sums: Vec<&Option<String>> = commits.iter().map(|c| &c.parameter_checksum).collect();
+    if sums.iter().any(|c| c.is_some()) && sums.windows(2).any(|w| w[0] != w[1]) {
+        let listed: Vec<String> = commits
+            .iter()
+            .map(|c| format!("rank {}: {}", c.rank, c.parameter_checksum.as_deref().unwrap_or("none")))
+            .collect();
+        return Err(format!(
+            "parameter checksums differ after step {step} ({}): the replicas diverged",
+            listed.join(", ")
+        ));
+    }
+    let epoch = sh.epoch_of(step);
+    if s.ledger.len() <= epoch as usize {
+        s.ledger.resize(epoch as usize + 1, Vec::new());
+    }
+    for rank in 0..sh.world as u32 {
+        let lease = s.leases.remove(&(step, rank)).unwrap_or_default();
+        s.ledger[epoch as usize].extend(lease);
+    }
+    let n = commits.len() as f64;
+    let mean = |f: &dyn Fn(&StepMetrics) -> f64| {
+        commits.iter().map(|c| c.metrics.as_ref().map(f).unwrap_or(f64::NAN)).sum::<f64>() / n
+    };
+    let record = StepRecord {
+        step,
+        epoch,
+        loss: mean(&|m| m.loss),
+        photometric: mean(&|m| m.photometric),
+        smoothness: mean(&|m| m.smoothness),
+        images_per_second: commits.iter().map(|c| c.images_per_second).sum(),
+        allreduce_seconds: commits.iter().map(|c| c.allreduce_seconds).fold(0.0, f64::max),
+    };
+    let every = sh.config.run.log_every.max(1);
+    if step % every == 0 || step == 1 || step == sh.total_steps {
+        let per_worker: Vec<String> = commits.iter().map(|c| format!("{:.2}", c.images_per_second)).collect();
+        tracing::info!(
+            step,
+            total = sh.total_steps,
+            epoch,
+            loss = record.loss,
+            photometric = record.photometric,
+            smoothness = record.smoothness,
+            images_per_second = record.images_per_second,
+            per_worker = %per_worker.join(" "),
+            allreduce_s = record.allreduce_seconds,
+            "step committed"
+        );
+    }
+    s.steps.push(record);
+    s.committed = step;
+    if step >= sh.total_steps {
+        s.finished = true;
+    }
+    Ok(())
+}
+
+/// The digest workers compare their own configuration file against.
+fn weights_of(config: &TrainConfig) -> Result<Bytes> {
+    let device = Device::flex();
+    device.seed(config.run.seed);
+    let (model, loaded) = build_model(&config.model, &device)?;
+    for line in loaded {
+        tracing::info!(%line, "pretrained weights");
+    }
+    let bytes = model
+        .into_record()
+        .into_bytes()
+        .map_err(|e| DistError::Io(format!("cannot serialise the initial weights: {e:?}")))?;
+    Ok(Bytes::from(bytes.to_vec()))
+}
+
+/// Runs the coordinator until the run is committed to its last step (or fails).
+///
+/// # Errors
+/// The dataset or model cannot be prepared, the address cannot be bound, a worker is lost
+/// or reports an error, replicas diverge.
+pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
+    let config = options.config.clone();
+    config.validate()?;
+    let loader = open_training_data(&config)?;
+    let snippets = loader.len();
+    drop(loader);
+    let world = options.workers;
+    if world == 0 {
+        return Err(DistError::Environment("--workers must be at least 1".into()));
+    }
+    let batch = config.optim.batch_size;
+    let per_epoch = steps_per_epoch(snippets, world, batch);
+    if per_epoch == 0 {
+        return Err(DistError::Train(scipad_train::error::TrainError::ConfigValue {
+            key: "optim.batch_size".into(),
+            message: format!("{world} workers × batch {batch} is more than the {snippets} snippets of the dataset"),
+        }));
+    }
+    let planned = per_epoch * config.optim.epochs as u64;
+    let total_steps = if config.run.max_steps > 0 { config.run.max_steps.min(planned) } else { planned };
+    let weights = weights_of(&config)?;
+    let config_toml = config.to_toml();
+    let generation = 1;
+    let shared = Arc::new(Shared {
+        world,
+        generation,
+        digest: config_digest(&config),
+        config_toml,
+        config: config.clone(),
+        weights,
+        snippets,
+        per_epoch,
+        total_steps,
+        state: Mutex::new(State {
+            members: (0..world).map(|_| None).collect(),
+            pending: (0..world).map(|_| None).collect(),
+            ..Default::default()
+        }),
+        changed: Notify::new(),
+        started: Instant::now(),
+    });
+
+    let listener = tokio::net::TcpListener::bind(options.listen)
+        .await
+        .map_err(|e| DistError::Listen { address: options.listen.to_string(), message: e.to_string() })?;
+    let address = listener.local_addr().map_err(|e| DistError::Io(e.to_string()))?;
+    tracing::info!(%address, workers = world, snippets, steps_per_epoch = per_epoch, total_steps, "coordinator listening");
+    println!("scipad-coord: listening on {address}");
+
+    // The watchdog: a joined worker that stops sending heartbeats is lost.
+    let watchdog = {
+        let sh = shared.clone();
+        let timeout = options.heartbeat_timeout;
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_millis(250)).await;
+                let lost = {
+                    let s = sh.state.lock().unwrap();
+                    if s.finished || s.failure.is_some() {
+                        return;
+                    }
+                    s.members.iter().enumerate().find_map(|(rank, m)| {
+                        m.as_ref()
+                            .filter(|m| m.last_heartbeat.elapsed() > timeout)
+                            .map(|m| format!(
+                                "worker rank {rank} ({} at {}, {}) sent no heartbeat for {:.0} s",
+                                m.hostname, m.address, m.backend, timeout.as_secs_f64()
+                            ))
+                    })
+                };
+                if let Some(message) = lost {
+                    sh.fail(message);
+                    return;
+                }
+            }
+        })
+    };
+
+    let service = CoordinatorServer::new(Service(shared.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let ended = {
+        let sh = shared.clone();
+        async move {
+            let _ = sh.wait_for(|s| s.finished.then_some(())).await;
+            // Let the last replies reach the workers before the server goes away.
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
+    };
+    tonic::transport::Server::builder()
+        .add_service(service)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), ended)
+        .await
+        .map_err(|e| DistError::Io(format!("gRPC server: {e}")))?;
+    watchdog.abort();
+
+    let s = shared.state.lock().unwrap();
+    if let Some(f) = &s.failure {
+        return Err(DistError::RunFailed(f.clone()));
+    }
+    let report = RunReport {
+        world_size: world,
+        generation,
+        snippets,
+        batch_size: batch,
+        steps_per_epoch: per_epoch,
+        total_steps,
+        committed_steps: s.committed,
+        ledger: s.ledger.clone(),
+        steps: s.steps.clone(),
+        seconds: shared.started.elapsed().as_secs_f64(),
+    };
+    drop(s);
+    let path: PathBuf = run_dir(&config).join("coordinator.json");
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| DistError::Io(format!("{}: {e}", parent.display())))?;
+    }
+    std::fs::write(&path, serde_json::to_vec_pretty(&report).expect("report serialises"))
+        .map_err(|e| DistError::Io(format!("{}: {e}", path.display())))?;
+    tracing::info!(path = %path.display(), steps = report.committed_steps, "run complete");
+    Ok(report)
+}

@@ -1,0 +1,275 @@
+//! Ring all-reduce of a flat `f32` buffer between the workers, over gRPC streams.
+//!
+//! Rank `r` streams to rank `r + 1` (mod N) and receives from rank `r − 1`. The buffer is
+//! cut into N near-equal segments. Reduce-scatter: in phase `p` (0 ≤ p < N−1) rank `r` sends
+//! segment `(r − p) mod N` and adds the received segment `(r − p − 1) mod N` into its own.
+//! After N−1 phases rank `r` holds the complete sum of segment `(r + 1) mod N`. All-gather:
+//! N−1 more phases pass the complete segments around, each overwriting the receiver's copy.
+//! Every rank sends 2(N−1)/N of the buffer, the bandwidth-optimal amount.
+//!
+//! The reduction order is fixed: segment `j` is summed along the ring starting at rank `j`, the same on every replica, and the all-gather copies the bits, so all replicas end
+//! with identical values (not merely close ones).
+//!
+//! Segments travel in chunks of [`CHUNK_ELEMENTS`] (1 MiB), interleaved send / receive, so a
+//! chunk is on the wire while the previous one is being added.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use scipad_proto::v1::collective_client::CollectiveClient;
+use scipad_proto::v1::collective_server::{Collective, CollectiveServer};
+use scipad_proto::v1::{RingAck, RingChunk};
+use scipad_proto::MAX_MESSAGE_BYTES;
+use tokio::sync::{mpsc, Mutex};
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::StreamExt;
+use tonic::transport::Channel;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::error::{DistError, Result};
+
+/// Elements per chunk: 1 MiB of float32.
+pub const CHUNK_ELEMENTS: usize = 1 << 18;
+
+/// The receiving half: the gRPC service that puts the previous rank's chunks in an inbox.
+#[derive(Clone)]
+pub struct RingInbox {
+    tx: mpsc::UnboundedSender<RingChunk>,
+}
+
+#[tonic::async_trait]
+impl Collective for RingInbox {
+    async fn ring(&self, request: Request<Streaming<RingChunk>>) -> std::result::Result<Response<RingAck>, Status> {
+        let mut stream = request.into_inner();
+        let mut chunks = 0u64;
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk?;
+            chunks += 1;
+            // The inbox is unbounded so the sender is never blocked by a slow reducer: a
+            // step's traffic is at most twice the buffer.
+            if self.tx.send(chunk).is_err() {
+                return Err(Status::unavailable("this worker is shutting down"));
+            }
+        }
+        Ok(Response::new(RingAck { chunks }))
+    }
+}
+
+impl RingInbox {
+    /// A new inbox and the receiver the ring member reads from.
+    pub fn new() -> (Self, mpsc::UnboundedReceiver<RingChunk>) {
+        let (tx, rx) = mpsc::unbounded_channel();
+        (RingInbox { tx }, rx)
+    }
+
+    /// The tonic service, with scipad's message size limits.
+    pub fn into_service(self) -> CollectiveServer<Self> {
+        CollectiveServer::new(self)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES)
+    }
+}
+
+/// What one all-reduce cost.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct AllReduceStats {
+    pub seconds: f64,
+    /// Bytes this rank sent.
+    pub bytes_sent: u64,
+}
+
+/// One rank's end of the ring.
+pub struct RingMember {
+    pub rank: usize,
+    pub world: usize,
+    pub generation: u64,
+    next: Option<CollectiveClient<Channel>>,
+    next_address: String,
+    inbox: Arc<Mutex<mpsc::UnboundedReceiver<RingChunk>>>,
+    /// How long to wait for the previous rank's next chunk before giving up.
+    pub receive_timeout: Duration,
+}
+
+/// Connects to `address` (a `host:port`), retrying with back-off for up to `patience`.
+pub async fn connect_channel(address: &str, patience: Duration) -> Result<Channel> {
+    let url = if address.starts_with("http") {
+        address.to_string()
+    } else {
+        format!("http://{address}")
+    };
+    let endpoint = tonic::transport::Endpoint::from_shared(url.clone())
+        .map_err(|e| DistError::Connect {
+            address: address.to_string(),
+            message: e.to_string(),
+        })?
+        .connect_timeout(Duration::from_secs(5))
+        .tcp_nodelay(true);
+    let started = Instant::now();
+    let mut wait = Duration::from_millis(100);
+    loop {
+        match endpoint.connect().await {
+            Ok(ch) => return Ok(ch),
+            Err(e) if started.elapsed() < patience => {
+                tracing::debug!(address, error = %e, retry_in_ms = wait.as_millis() as u64, "connect failed, retrying");
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(Duration::from_secs(2));
+            }
+            Err(e) => {
+                return Err(DistError::Connect {
+                    address: address.to_string(),
+                    message: format!("{e} (after {:.0} s of retries)", started.elapsed().as_secs_f64()),
+                })
+            }
+        }
+    }
+}
+
+impl RingMember {
+    /// Joins the ring: connects to the next rank's Collective service (`peers[rank + 1]`).
+    pub async fn connect(
+        rank: usize,
+        world: usize,
+        generation: u64,
+        peers: &[String],
+        inbox: mpsc::UnboundedReceiver<RingChunk>,
+        patience: Duration,
+    ) -> Result<Self> {
+        assert_eq!(peers.len(), world, "one collective address per rank");
+        let next_address = peers[(rank + 1) % world].clone();
+        let next = if world > 1 {
+            let ch = connect_channel(&next_address, patience).await?;
+            Some(
+                CollectiveClient::new(ch)
+                    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                    .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            )
+        } else {
+            None
+        };
+        Ok(RingMember {
+            rank,
+            world,
+            generation,
+            next,
+            next_address,
+            inbox: Arc::new(Mutex::new(inbox)),
+            receive_timeout: Duration::from_secs(120),
+        })
+    }
+
+    /// Sums `data` over all ranks in place (every rank passes a buffer of the same length).
+    /// `step` tags the traffic, so chunks of another step are an error, never mixed in.
+    pub async fn all_reduce_sum(&self, step: u64, data: &mut [f32]) -> Result<AllReduceStats> {
+        let started = Instant::now();
+        let n = self.world;
+        if n == 1 {
+            return Ok(AllReduceStats::default());
+        }
+        let r = self.rank;
+        let len = data.len();
+        let segment = |j: usize| (j * len / n)..((j + 1) * len / n);
+        let (tx, rx) = mpsc::channel::<RingChunk>(4);
+        let mut client = self.next.clone().expect("world > 1 has a next rank");
+        let call = tokio::spawn(async move { client.ring(ReceiverStream::new(rx)).await });
+        let mut inbox = self.inbox.lock().await;
+        let mut bytes_sent = 0u64;
+        let prev = (r + n - 1) % n;
+        for phase in 0..2 * (n - 1) {
+            let reduce = phase < n - 1;
+            // Reduce-scatter sends (r − p), all-gather sends (r + 1 − p'), p' = phase − (n − 1).
+            let k = if reduce { phase } else { phase - (n - 1) };
+            let (send_seg, recv_seg) = if reduce {
+                ((r + n - k) % n, (r + 2 * n - k - 1) % n)
+            } else {
+                ((r + 1 + n - k) % n, (r + n - k) % n)
+            };
+            let send = segment(send_seg);
+            let recv = segment(recv_seg);
+            let send_chunks = send.len().div_ceil(CHUNK_ELEMENTS);
+            let recv_chunks = recv.len().div_ceil(CHUNK_ELEMENTS);
+            for c in 0..send_chunks.max(recv_chunks) {
+                if c < send_chunks {
+                    let lo = send.start + c * CHUNK_ELEMENTS;
+                    let hi = (lo + CHUNK_ELEMENTS).min(send.end);
+                    let payload = Bytes::copy_from_slice(bytemuck::cast_slice::<f32, u8>(&data[lo..hi]));
+                    bytes_sent += payload.len() as u64;
+                    let chunk = RingChunk {
+                        generation: self.generation,
+                        from_rank: r as u32,
+                        step,
+                        phase: phase as u32,
+                        offset: lo as u64,
+                        data: payload,
+                    };
+                    if tx.send(chunk).await.is_err() {
+                        return Err(self.send_failed(call.await));
+                    }
+                }
+                if c < recv_chunks {
+                    let lo = recv.start + c * CHUNK_ELEMENTS;
+                    let hi = (lo + CHUNK_ELEMENTS).min(recv.end);
+                    let chunk = match tokio::time::timeout(self.receive_timeout, inbox.recv()).await {
+                        Ok(Some(chunk)) => chunk,
+                        Ok(None) => return Err(DistError::Ring(format!("rank {r}: the inbox closed"))),
+                        Err(_) => {
+                            return Err(DistError::Ring(format!(
+                                "rank {r}: no ring traffic from rank {prev} for {} s (step {step}, phase {phase})",
+                                self.receive_timeout.as_secs()
+                            )))
+                        }
+                    };
+                    self.check(&chunk, step, phase, lo, hi - lo, prev)?;
+                    let dst = &mut data[lo..hi];
+                    if reduce {
+                        for (d, b) in dst.iter_mut().zip(chunk.data.chunks_exact(4)) {
+                            *d += f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                        }
+                    } else {
+                        for (d, b) in dst.iter_mut().zip(chunk.data.chunks_exact(4)) {
+                            *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                        }
+                    }
+                }
+            }
+        }
+        drop(tx);
+        match call.await {
+            Ok(Ok(_)) => {}
+            other => return Err(self.send_failed(other)),
+        }
+        Ok(AllReduceStats {
+            seconds: started.elapsed().as_secs_f64(),
+            bytes_sent,
+        })
+    }
+
+    fn check(&self, c: &RingChunk, step: u64, phase: usize, offset: usize, len: usize, prev: usize) -> Result<()> {
+        let expected = (self.generation, prev as u32, step, phase as u32, offset as u64, len * 4);
+        let got = (c.generation, c.from_rank, c.step, c.phase, c.offset, c.data.len());
+        if expected != got {
+            return Err(DistError::Ring(format!(
+                "rank {}: unexpected ring chunk (generation, from, step, phase, offset, bytes) = {got:?}, expected {expected:?}",
+                self.rank
+            )));
+        }
+        Ok(())
+    }
+
+    fn send_failed(
+        &self,
+        outcome: std::result::Result<std::result::Result<Response<RingAck>, Status>, tokio::task::JoinError>,
+    ) -> DistError {
+        let why = match outcome {
+            Ok(Err(status)) => status.message().to_string(),
+            Ok(Ok(_)) => "the stream ended early".to_string(),
+            Err(e) => e.to_string(),
+        };
+        DistError::Ring(format!(
+            "rank {}: sending to rank {} at {} failed: {why}",
+            self.rank,
+            (self.rank + 1) % self.world,
+            self.next_address
+        ))
+    }
+}

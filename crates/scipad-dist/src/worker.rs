@@ -1,0 +1,372 @@
+//! A worker under the coordinator: join, receive the run, train with averaged gradients.
+//!
+//! Per step: the lease (fetched ahead on a loader thread together with its batch, so data
+//! preparation overlaps the compute and the all-reduce), forward and backward, the flat
+//! gradient through the ring all-reduce (divided by the world size), the optimiser step on
+//! every replica, rank 0's BatchNorm statistics set everywhere, rank 0's checkpoint when the
+//! lease asks for one, then the commit, which returns when every replica has applied the step.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::sync_channel;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use burn::module::Module;
+use burn::store::ModuleRecord;
+use rayon::prelude::*;
+use scipad_proto::v1::coordinator_client::CoordinatorClient;
+use scipad_proto::v1::*;
+use scipad_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use scipad_train::backend::open_device;
+use scipad_train::batch::HostBatch;
+use scipad_train::config::{BackendKind, TrainConfig};
+use scipad_train::error::TrainError;
+use scipad_train::trainer::{checkpoint_dir, open_training_data, CheckpointState, RunInfo, StepReport, TrainObserver, Trainer};
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_stream::StreamExt;
+use tonic::transport::Channel;
+
+use crate::error::{DistError, Result};
+use crate::flat::{flatten, gradient_device, parameter_checksum, set_running_statistics, sync_running_statistics, unflatten};
+use crate::ring::{connect_channel, RingInbox, RingMember};
+use crate::CODE_VERSION;
+
+/// How a worker joins a run.
+#[derive(Debug, Clone)]
+pub struct WorkerOptions {
+    /// `host:port` of the coordinator.
+    pub coordinator: String,
+    /// Where this worker's collective service listens (port 0 = any free port).
+    pub listen: std::net::SocketAddr,
+    /// The address peers use to reach it; default: the listen address, or the host name
+    /// when listening on all interfaces.
+    pub advertise: Option<String>,
+    /// Worker-local settings that override the run's configuration.
+    pub backend: Option<BackendKind>,
+    pub data: Option<String>,
+    pub store: Option<String>,
+    /// A rank from the launcher, or the coordinator chooses.
+    pub rank: Option<u32>,
+    /// Digest of a configuration file given to this worker ([`crate::config_digest`]).
+    pub config_digest: Option<String>,
+    /// How long to keep retrying the coordinator.
+    pub connect_patience: Duration,
+}
+
+/// What a worker did.
+#[derive(Debug, Clone)]
+pub struct WorkerSummary {
+    pub rank: u32,
+    pub world_size: u32,
+    pub steps: u64,
+    pub last_checksum: String,
+}
+
+fn hostname() -> String {
+    std::env::var("HOSTNAME")
+        .ok()
+        .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "localhost".into())
+}
+
+fn client(ch: Channel) -> CoordinatorClient<Channel> {
+    CoordinatorClient::new(ch)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+/// Joins the coordinator at `options.coordinator` and trains until the run ends.
+///
+/// # Errors
+/// The coordinator is unreachable (after retries with back-off) or refuses the worker;
+/// the backend, data or model fail; a peer is lost; the run fails elsewhere.
+pub fn run_worker(options: WorkerOptions, observer: &mut dyn TrainObserver) -> Result<WorkerSummary> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("scipad-grpc")
+        .build()
+        .map_err(|e| DistError::Io(format!("cannot start the async runtime: {e}")))?;
+
+    // The collective service listens before joining, so peers can reach it at once.
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind(options.listen))
+        .map_err(|e| DistError::Listen { address: options.listen.to_string(), message: e.to_string() })?;
+    let local = listener.local_addr().map_err(|e| DistError::Io(e.to_string()))?;
+    let advertise = options.advertise.clone().unwrap_or_else(|| {
+        if local.ip().is_unspecified() {
+            format!("{}:{}", hostname(), local.port())
+        } else {
+            local.to_string()
+        }
+    });
+    let (inbox, inbox_rx) = RingInbox::new();
+    let server = rt.spawn(
+        tonic::transport::Server::builder()
+            .add_service(inbox.into_service())
+            .serve_with_incoming(TcpListenerStream::new(listener)),
+    );
+
+    let channel = rt.block_on(connect_channel(&options.coordinator, options.connect_patience))?;
+    let mut coord = client(channel);
+    let backend = options.backend.map(|b| b.name().to_string()).unwrap_or_default();
+    let joined = rt
+        .block_on(coord.join(JoinRequest {
+            protocol_version: PROTOCOL_VERSION,
+            code_version: CODE_VERSION.to_string(),
+            requested_rank: options.rank.map(|r| r as i32).unwrap_or(-1),
+            collective_address: advertise.clone(),
+            config_digest: options.config_digest.clone().unwrap_or_default(),
+            hostname: hostname(),
+            backend: backend.clone(),
+        }))?
+        .into_inner();
+    let (rank, world, generation) = (joined.rank, joined.world_size, joined.generation);
+    tracing::info!(rank, world, generation, collective = %advertise, "joined the run");
+
+    let result = train_under_coordinator(&rt, &mut coord, &options, &joined, inbox_rx, observer);
+    if let Err(e) = &result {
+        // Best effort: tell the coordinator, so the others stop at once.
+        let _ = rt.block_on(coord.abort(AbortRequest { generation, rank, message: e.to_string() }));
+    }
+    server.abort();
+    rt.shutdown_timeout(Duration::from_secs(1));
+    result
+}
+
+fn train_under_coordinator(
+    rt: &tokio::runtime::Runtime,
+    coord: &mut CoordinatorClient<Channel>,
+    options: &WorkerOptions,
+    joined: &JoinReply,
+    inbox_rx: tokio::sync::mpsc::UnboundedReceiver<RingChunk>,
+    observer: &mut dyn TrainObserver,
+) -> Result<WorkerSummary> {
+    let (rank, world, generation) = (joined.rank, joined.world_size, joined.generation);
+    let mut config = TrainConfig::from_toml_str(&joined.config_toml, "the coordinator's configuration")?;
+    if let Some(b) = options.backend {
+        config.run.backend = b;
+    }
+    if let Some(d) = &options.data {
+        config.data.path = d.clone();
+    }
+    if let Some(s) = &options.store {
+        config.run.store = s.clone();
+    }
+
+    // The initial weights, so every replica starts identical.
+    let mut weights = Vec::with_capacity(joined.weights_bytes as usize);
+    let mut stream = rt.block_on(coord.initial_weights(WeightsRequest { generation, rank }))?.into_inner();
+    while let Some(chunk) = rt.block_on(stream.next()) {
+        weights.extend_from_slice(&chunk?.data);
+    }
+    if weights.len() as u64 != joined.weights_bytes {
+        return Err(DistError::RunFailed(format!(
+            "received {} bytes of initial weights, expected {}",
+            weights.len(),
+            joined.weights_bytes
+        )));
+    }
+    let device = open_device(config.run.backend)?;
+    let mut local = config.clone();
+    // The initial weights hold every weight: the ImageNet files are only read by the coordinator.
+    local.model.resnet18_weights.clear();
+    local.model.resnet50_weights.clear();
+    let (mut trainer, _) = Trainer::new(local, &device)?;
+    let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
+        .map_err(|e| DistError::RunFailed(format!("the initial weights do not load: {e:?}")))?;
+    let mut load_error = None;
+    trainer.map_model(|m| match m.clone().try_load_record(record) {
+        Ok(m) => m,
+        Err(e) => {
+            load_error = Some(format!("{e:?}"));
+            m
+        }
+    });
+    if let Some(e) = load_error {
+        return Err(DistError::RunFailed(format!("the initial weights do not fit this model: {e}")));
+    }
+
+    let loader = open_training_data(&config)?;
+    if loader.len() as u64 != joined.dataset_snippets {
+        return Err(DistError::RunFailed(format!(
+            "the dataset at {} has {} snippets, the coordinator's has {}: every worker needs the same data",
+            config.data.path,
+            loader.len(),
+            joined.dataset_snippets
+        )));
+    }
+    let ring = rt.block_on(RingMember::connect(
+        rank as usize,
+        world as usize,
+        generation,
+        &joined.peers,
+        inbox_rx,
+        options.connect_patience,
+    ))?;
+
+    // Heartbeats on the runtime; a coordinator that says the run is over stops the loop.
+    let stopped = Arc::new(AtomicBool::new(false));
+    let heartbeat = {
+        let mut c = coord.clone();
+        let stopped = stopped.clone();
+        rt.spawn(async move {
+            loop {
+                let reply = c.heartbeat(HeartbeatRequest { generation, rank, step: 0 }).await;
+                if let Ok(r) = reply {
+                    if !r.get_ref().running {
+                        stopped.store(true, Ordering::SeqCst);
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+        })
+    };
+
+    observer.on_start(&RunInfo {
+        dataset: loader.dataset().describe(),
+        snippets: loader.len(),
+        steps_per_epoch: 0,
+        total_steps: joined.total_steps,
+        run_dir: scipad_train::trainer::run_dir(&config),
+        pretrained: Vec::new(),
+    });
+
+    // Leases and their batches, fetched ahead on a loader thread.
+    let (tx, rx) = sync_channel::<Result<(LeaseReply, Option<HostBatch>)>>(config.data.prefetch_batches.max(1));
+    let prefetch = {
+        let mut c = coord.clone();
+        let handle = rt.handle().clone();
+        let loader = loader.clone();
+        let threads = config.data.loader_threads;
+        std::thread::Builder::new()
+            .name("scipad-lease".into())
+            .spawn(move || {
+                let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
+                    Ok(p) => p,
+                    Err(e) => {
+                        let _ = tx.send(Err(DistError::Io(format!("cannot start loader threads: {e}"))));
+                        return;
+                    }
+                };
+                for step in 1.. {
+                    let lease = match handle.block_on(c.lease(LeaseRequest { generation, rank, step })) {
+                        Ok(r) => r.into_inner(),
+                        Err(s) => {
+                            let _ = tx.send(Err(s.into()));
+                            return;
+                        }
+                    };
+                    if lease.done {
+                        let _ = tx.send(Ok((lease, None)));
+                        return;
+                    }
+                    let batch = pool.install(|| {
+                        lease
+                            .snippets
+                            .par_iter()
+                            .map(|&i| loader.load(i as usize).map_err(TrainError::from))
+                            .collect::<std::result::Result<Vec<_>, _>>()
+                            .and_then(|samples| HostBatch::from_samples(&samples))
+                    });
+                    let item = batch.map(|b| (lease, Some(b))).map_err(DistError::from);
+                    let failed = item.is_err();
+                    if tx.send(item).is_err() || failed {
+                        return;
+                    }
+                }
+            })
+            .map_err(|e| DistError::Io(format!("cannot start the lease thread: {e}")))?
+    };
+
+    let checksum_every = config.run.checksum_every;
+    let mut last_checksum = String::new();
+    let mut steps = 0u64;
+    let result = (|| -> Result<()> {
+        loop {
+            let t0 = Instant::now();
+            let (lease, batch) = match rx.recv() {
+                Ok(item) => item?,
+                Err(_) => return Err(DistError::RunFailed("the lease thread ended".into())),
+            };
+            let Some(batch) = batch else { return Ok(()) };
+            if stopped.load(Ordering::SeqCst) {
+                return Err(DistError::RunFailed("the coordinator ended the run".into()));
+            }
+            let waited = t0.elapsed().as_secs_f64();
+            let step = lease.step;
+            let (grads, metrics) = trainer.gradients(&batch)?;
+            let model = trainer.model();
+            sync_running_statistics(model);
+            let device = gradient_device(model, &grads)
+                .ok_or_else(|| DistError::RunFailed("the backward pass produced no gradient".into()))?;
+            let mut flat = flatten(model, &grads, rank == 0);
+            drop(grads);
+            let stats = rt.block_on(ring.all_reduce_sum(step, &mut flat.values))?;
+            let scale = 1.0 / world as f32;
+            flat.values[..flat.gradient_len].iter_mut().for_each(|g| *g *= scale);
+            let grads = unflatten(trainer.model(), &flat, &device);
+            trainer.apply(grads, lease.learning_rate);
+            trainer.map_model(|m| set_running_statistics(m, &flat));
+            steps += 1;
+            if lease.checkpoint && rank == 0 {
+                let dir = checkpoint_dir(&config, step);
+                trainer.save_checkpoint(
+                    &dir,
+                    &CheckpointState {
+                        step,
+                        epoch: lease.epoch,
+                        batches_done: 0,
+                        learning_rate: lease.learning_rate,
+                        last: metrics,
+                    },
+                )?;
+                observer.on_checkpoint(&dir, step);
+            }
+            let checksum = (checksum_every > 0 && step % checksum_every == 0 || step == joined.total_steps)
+                .then(|| parameter_checksum(trainer.model()));
+            if let Some(c) = &checksum {
+                last_checksum = c.clone();
+            }
+            let secs = t0.elapsed().as_secs_f64();
+            let images_per_second = batch.indices.len() as f64 / secs.max(1e-9);
+            let reply = rt
+                .block_on(coord.commit(CommitRequest {
+                    generation,
+                    rank,
+                    step,
+                    metrics: Some(scipad_proto::v1::StepMetrics {
+                        loss: metrics.loss as f64,
+                        photometric: metrics.photometric as f64,
+                        smoothness: metrics.smoothness as f64,
+                    }),
+                    step_seconds: secs,
+                    allreduce_seconds: stats.seconds,
+                    data_wait_seconds: waited,
+                    images_per_second,
+                    parameter_checksum: checksum,
+                }))?
+                .into_inner();
+            observer.on_step(&StepReport {
+                step,
+                total_steps: joined.total_steps,
+                epoch: lease.epoch,
+                learning_rate: lease.learning_rate,
+                metrics,
+                step_seconds: secs,
+                data_wait_seconds: waited,
+                images_per_second,
+            });
+            if reply.stop {
+                return Ok(());
+            }
+        }
+    })();
+    drop(rx);
+    let _ = prefetch.join();
+    heartbeat.abort();
+    result?;
+    Ok(WorkerSummary { rank, world_size: world, steps, last_checksum })
+}

@@ -1,0 +1,144 @@
+//! The ring all-reduce over real gRPC on loopback, the flat gradient layout, the launcher
+//! environment contracts.
+
+use std::time::Duration;
+
+use scipad_dist::env::read_launch_env;
+use scipad_dist::ring::{RingInbox, RingMember, CHUNK_ELEMENTS};
+use tokio_stream::wrappers::TcpListenerStream;
+
+/// Starts `world` ring members on loopback, each with its own gRPC server.
+async fn ring(world: usize) -> Vec<RingMember> {
+    let mut listeners = Vec::new();
+    let mut peers = Vec::new();
+    for _ in 0..world {
+        let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        peers.push(l.local_addr().unwrap().to_string());
+        listeners.push(l);
+    }
+    let mut inboxes = Vec::new();
+    for l in listeners {
+        let (inbox, rx) = RingInbox::new();
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(inbox.into_service())
+                .serve_with_incoming(TcpListenerStream::new(l)),
+        );
+        inboxes.push(rx);
+    }
+    let mut members = Vec::new();
+    for (rank, rx) in inboxes.into_iter().enumerate() {
+        members.push(
+            RingMember::connect(rank, world, 7, &peers, rx, Duration::from_secs(10))
+                .await
+                .unwrap(),
+        );
+    }
+    members
+}
+
+fn input(rank: usize, len: usize) -> Vec<f32> {
+    (0..len)
+        .map(|i| ((i * 7919 + rank * 104_729) % 1000) as f32 * 0.001 - 0.37 * rank as f32)
+        .collect()
+}
+
+async fn reduce_all(members: Vec<RingMember>, len: usize, step: u64) -> Vec<Vec<f32>> {
+    let tasks: Vec<_> = members
+        .into_iter()
+        .enumerate()
+        .map(|(rank, m)| {
+            tokio::spawn(async move {
+                let mut data = input(rank, len);
+                let stats = m.all_reduce_sum(step, &mut data).await.unwrap();
+                (data, stats, m)
+            })
+        })
+        .collect();
+    let mut out = Vec::new();
+    for t in tasks {
+        out.push(t.await.unwrap().0);
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn ring_all_reduce_sums_and_every_replica_gets_the_same_bits() {
+    // Lengths that do not divide by the world or the chunk size, and one smaller than the world.
+    for (world, len) in [(2, 2 * CHUNK_ELEMENTS + 13), (3, 100_003), (4, 3), (1, 10)] {
+        let members = ring(world).await;
+        let out = reduce_all(members, len, 1).await;
+        let inputs: Vec<Vec<f32>> = (0..world).map(|r| input(r, len)).collect();
+        let expected: Vec<f64> = (0..len)
+            .map(|i| inputs.iter().map(|x| x[i] as f64).sum())
+            .collect();
+        for (rank, got) in out.iter().enumerate() {
+            assert_eq!(got.len(), len);
+            for i in 0..len {
+                assert!(
+                    (got[i] as f64 - expected[i]).abs() <= 1e-5 * (1.0 + expected[i].abs()),
+                    "world {world} rank {rank} element {i}: {} vs {}",
+                    got[i],
+                    expected[i]
+                );
+            }
+            // Bitwise identical on every replica: the fixed reduction order.
+            assert!(
+                got.iter().zip(&out[0]).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "world {world}: rank {rank} differs from rank 0"
+            );
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn ring_refuses_traffic_of_another_step() {
+    let members = ring(2).await;
+    let mut it = members.into_iter();
+    let (a, b) = (it.next().unwrap(), it.next().unwrap());
+    let ta = tokio::spawn(async move {
+        let mut d = vec![1.0f32; 1000];
+        a.all_reduce_sum(1, &mut d).await
+    });
+    let tb = tokio::spawn(async move {
+        let mut d = vec![1.0f32; 1000];
+        b.all_reduce_sum(2, &mut d).await
+    });
+    let (ra, rb) = (ta.await.unwrap(), tb.await.unwrap());
+    let err = ra.err().or(rb.err()).expect("mismatched steps must fail").to_string();
+    assert!(err.contains("unexpected ring chunk"), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unreachable_peer_is_a_clear_error() {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let dead = l.local_addr().unwrap().to_string();
+    drop(l);
+    let (_inbox, rx) = RingInbox::new();
+    let peers = vec!["127.0.0.1:1".to_string(), dead.clone()];
+    let err = RingMember::connect(0, 2, 1, &peers, rx, Duration::from_millis(500))
+        .await
+        .err()
+        .expect("nobody listens there")
+        .to_string();
+    assert!(err.contains(&dead) && err.contains("cannot reach"), "{err}");
+}
+
+#[test]
+fn launcher_environments() {
+    let env = |pairs: &'static [(&'static str, &'static str)]| {
+        move |k: &str| pairs.iter().find(|(n, _)| *n == k).map(|(_, v)| v.to_string())
+    };
+    let torchrun = read_launch_env(env(&[("RANK", "3"), ("WORLD_SIZE", "8"), ("MASTER_ADDR", "10.0.0.1"), ("MASTER_PORT", "29500")])).unwrap();
+    assert_eq!((torchrun.rank, torchrun.world_size), (Some(3), Some(8)));
+    assert_eq!(torchrun.coordinator.as_deref(), Some("10.0.0.1:29500"));
+    let kubeflow = read_launch_env(env(&[("PET_NODE_RANK", "1"), ("PET_NNODES", "2"), ("PET_MASTER_ADDR", "job-0"), ("PET_MASTER_PORT", "23456")])).unwrap();
+    assert_eq!((kubeflow.rank, kubeflow.world_size), (Some(1), Some(2)));
+    assert_eq!(kubeflow.coordinator.as_deref(), Some("job-0:23456"));
+    let slurm = read_launch_env(env(&[("SLURM_PROCID", "5"), ("SLURM_NTASKS", "6")])).unwrap();
+    assert_eq!((slurm.rank, slurm.world_size, slurm.coordinator), (Some(5), Some(6), None));
+    let indexed = read_launch_env(env(&[("JOB_COMPLETION_INDEX", "2")])).unwrap();
+    assert_eq!(indexed.rank, Some(2));
+    let bad = read_launch_env(env(&[("RANK", "two")])).unwrap_err().to_string();
+    assert!(bad.contains("RANK") && bad.contains("two"), "{bad}");
+}

@@ -1,0 +1,110 @@
+//! `scipad-coord`: the coordinator of a data-parallel run. Waits for `--workers` workers,
+//! hands them the configuration, the initial weights and their peers, serves the data leases
+//! and commits every step; exits 0 when the last step is committed.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Parser;
+use scipad_train::TrainConfig;
+
+/// Coordinate a data-parallel SCIPaD training run over gRPC.
+///
+/// Workers join with `scipad-worker --coord HOST:PORT --backend B`. The run's configuration
+/// is the same TOML as scipad-worker's (`scipad-worker --print-config` lists every key);
+/// `optim.batch_size` is per worker.
+#[derive(Parser, Debug)]
+#[command(name = "scipad-coord", version)]
+struct Args {
+    /// Number of workers in the run [default from the launcher: WORLD_SIZE, PET_NNODES,
+    /// SLURM_NTASKS; else 1].
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Dataset the run trains on (the workers need the same data at their --data) [config: data.path].
+    #[arg(long)]
+    data: Option<String>,
+    /// Address to listen on [default: 0.0.0.0:MASTER_PORT, or 0.0.0.0:29400].
+    #[arg(long)]
+    listen: Option<SocketAddr>,
+    /// Stop after this many steps; 0 = all epochs [config: run.max_steps].
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Checkpoint folder shared with the workers [config: run.store].
+    #[arg(long)]
+    store: Option<String>,
+    /// Configuration file (TOML).
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// Override one key, e.g. `--set optim.batch_size=4` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Seconds without a heartbeat after which a worker counts as lost.
+    #[arg(long, default_value_t = 30)]
+    heartbeat_timeout: u64,
+    /// Log format on stderr: human or json.
+    #[arg(long, default_value = "human")]
+    log_format: String,
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match args.log_format.as_str() {
+        "human" => builder.init(),
+        "json" => builder.json().init(),
+        other => anyhow::bail!("--log-format: unknown format `{other}` (expected human or json)"),
+    }
+    let launch = scipad_dist::env::read_launch_env(|k| std::env::var(k).ok())?;
+    let mut overrides = args.set.clone();
+    if let Some(d) = &args.data {
+        overrides.push(format!("data.path={}", toml::Value::String(d.clone())));
+    }
+    if let Some(s) = &args.store {
+        overrides.push(format!("run.store={}", toml::Value::String(s.clone())));
+    }
+    if let Some(n) = args.max_steps {
+        overrides.push(format!("run.max_steps={n}"));
+    }
+    let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
+    tracing::info!(config = %config.to_json(), "effective configuration");
+    let workers = args.workers.or(launch.world_size.map(|w| w as usize)).unwrap_or(1);
+    let listen = match args.listen {
+        Some(a) => a,
+        None => {
+            let port = std::env::var("MASTER_PORT")
+                .ok()
+                .and_then(|p| p.parse().ok())
+                .unwrap_or(scipad_dist::DEFAULT_PORT);
+            SocketAddr::from(([0, 0, 0, 0], port))
+        }
+    };
+    let options = scipad_dist::coordinator::CoordinatorOptions {
+        workers,
+        config,
+        listen,
+        heartbeat_timeout: Duration::from_secs(args.heartbeat_timeout),
+    };
+    let rt = tokio::runtime::Runtime::new()?;
+    let report = rt.block_on(scipad_dist::coordinator::run_coordinator(options))?;
+    let last = report.steps.last();
+    tracing::info!(
+        steps = report.committed_steps,
+        workers = report.world_size,
+        seconds = format!("{:.1}", report.seconds),
+        last_loss = last.map(|s| s.loss).unwrap_or(f64::NAN),
+        "run done"
+    );
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    match run(Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("scipad-coord: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,320 @@
+//! `scipad-coord` and `scipad-worker` as separate processes on loopback: a real gRPC
+//! coordinator, real ring all-reduce between the workers, real files.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use burn::tensor::Device;
+use scipad_synth::{generate, SynthOptions};
+
+/// The run shared by the tests: the tiny model at 64×192 on the synthetic set.
+const TINY: [&str; 10] = [
+    "--set",
+    "model.size=tiny",
+    "--set",
+    "data.height=64",
+    "--set",
+    "data.width=192",
+    "--set",
+    "data.intrinsics=calibration",
+    "--set",
+    "run.log_every=1",
+];
+
+fn synth(dir: &Path, frames: usize) -> PathBuf {
+    let mut synth = SynthOptions::new(dir.join("synth"));
+    synth.drives = 1;
+    synth.frames_per_drive = frames;
+    synth.size = Some((192, 64));
+    generate(&synth, &|_, _| {}).unwrap();
+    dir.join("synth")
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn spawn(bin: &str, args: &[String], cwd: &Path) -> Child {
+    Command::new(bin)
+        .args(args)
+        .current_dir(cwd)
+        .env("RUST_LOG", "info")
+        .env_remove("RANK")
+        .env_remove("WORLD_SIZE")
+        .env_remove("MASTER_ADDR")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("binary starts")
+}
+
+fn coord(args: &[&str], port: u16, cwd: &Path) -> Child {
+    let mut all: Vec<String> = vec!["--listen".into(), format!("127.0.0.1:{port}")];
+    all.extend(args.iter().map(|s| s.to_string()));
+    spawn(env!("CARGO_BIN_EXE_scipad-coord"), &all, cwd)
+}
+
+fn worker(args: &[&str], port: u16, cwd: &Path) -> Child {
+    let mut all: Vec<String> = vec![
+        "--coord".into(),
+        format!("127.0.0.1:{port}"),
+        "--no-progress".into(),
+    ];
+    all.extend(args.iter().map(|s| s.to_string()));
+    spawn(env!("CARGO_BIN_EXE_scipad-worker"), &all, cwd)
+}
+
+/// Waits for a child with a deadline (a hung run fails the test instead of hanging CI).
+fn finish(child: Child, what: &str, limit: Duration) -> Output {
+    let started = Instant::now();
+    let mut child = child;
+    loop {
+        if child.try_wait().unwrap().is_some() {
+            return child.wait_with_output().unwrap();
+        }
+        if started.elapsed() > limit {
+            let _ = child.kill();
+            let out = child.wait_with_output().unwrap();
+            panic!("{what} did not finish in {limit:?}:\n{}", text(&out));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn args<'a>(extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v: Vec<&str> = TINY.to_vec();
+    v.extend_from_slice(extra);
+    v
+}
+
+const LIMIT: Duration = Duration::from_secs(600);
+
+#[test]
+fn two_workers_train_two_epochs_using_every_snippet_once_per_epoch() {
+    let dir = tempfile::tempdir().unwrap();
+    // 8 frames make 6 snippets: 2 workers × batch 1 → 3 steps per epoch.
+    synth(dir.path(), 8);
+    let port = free_port();
+    let c = coord(
+        &args(&[
+            "--workers", "2", "--data", "synth", "--store", "store",
+            "--set", "optim.batch_size=1", "--set", "optim.epochs=3",
+            "--set", "optim.learning_rate=0.001", "--set", "run.name=dp",
+            "--set", "run.checksum_every=1",
+        ]),
+        port,
+        dir.path(),
+    );
+    let w0 = worker(&["--data", "synth", "--store", "store"], port, dir.path());
+    let w1 = worker(&["--data", "synth", "--store", "store", "--backend", "flex"], port, dir.path());
+    let (o0, o1) = (finish(w0, "worker", LIMIT), finish(w1, "worker", LIMIT));
+    let oc = finish(c, "coordinator", LIMIT);
+    assert!(o0.status.success(), "worker:\n{}", text(&o0));
+    assert!(o1.status.success(), "worker:\n{}", text(&o1));
+    assert!(oc.status.success(), "coordinator:\n{}", text(&oc));
+
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("store/runs/dp/coordinator.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(report["world_size"], 2);
+    let snippets = report["snippets"].as_u64().unwrap();
+    assert_eq!(snippets, 6);
+    assert_eq!(report["committed_steps"], 9);
+    // The ledger: every snippet exactly once in each epoch.
+    let ledger = report["ledger"].as_array().unwrap();
+    assert_eq!(ledger.len(), 3);
+    for (epoch, used) in ledger.iter().enumerate() {
+        let mut used: Vec<u64> = used.as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        used.sort();
+        assert_eq!(used, (0..snippets).collect::<Vec<_>>(), "epoch {epoch}");
+    }
+    // Losses fall: the last epoch's mean photometric error is below the first's.
+    let steps = report["steps"].as_array().unwrap();
+    let mean = |epoch: u64| {
+        let v: Vec<f64> = steps
+            .iter()
+            .filter(|s| s["epoch"].as_u64() == Some(epoch))
+            .map(|s| s["photometric"].as_f64().unwrap())
+            .collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    assert!(mean(2) < mean(0), "photometric {} -> {}", mean(0), mean(2));
+    // Rank 0 checkpointed each epoch end; checksums agreed at every step (else the run fails).
+    for step in [3, 6, 9] {
+        let ck = dir.path().join(format!("store/runs/dp/checkpoints/{step:010}/model.bpk"));
+        assert!(ck.is_file(), "{} missing", ck.display());
+    }
+    assert!(text(&oc).contains("step committed"), "{}", text(&oc));
+}
+
+/// Parameters of the checkpoint at `step` of run `name`.
+fn parameters(store: &Path, name: &str, step: u64) -> Vec<f32> {
+    let dir = store.join(format!("runs/{name}/checkpoints/{step:010}"));
+    let (_, model) = scipad_train::probe::load_checkpoint(&dir, &Device::flex()).unwrap();
+    scipad_dist::flat::parameter_values(&model)
+}
+
+#[test]
+fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 10);
+    // SGD (Adam would hide a wrongly scaled gradient), BatchNorm on its running statistics,
+    // no augmentation and no tie-breaking noise: the only difference is how the batch is split.
+    let common = [
+        "--data", "synth", "--store", "store", "--max-steps", "3",
+        "--set", "optim.optimizer=\"sgd\"", "--set", "optim.learning_rate=0.05",
+        "--set", "model.batch_norm=\"running\"", "--set", "data.augment=false",
+        "--set", "loss.automask_noise=0.0",
+    ];
+    let mut runs = Vec::new();
+    for (name, workers, batch) in [("split", 2, "2"), ("whole", 1, "4")] {
+        let port = free_port();
+        let workers_s = workers.to_string();
+        let batch_set = format!("optim.batch_size={batch}");
+        let name_set = format!("run.name=\"{name}\"");
+        let mut a = args(&common);
+        a.extend(["--workers", workers_s.as_str(), "--set", batch_set.as_str(), "--set", name_set.as_str()]);
+        let c = coord(&a, port, dir.path());
+        let ws: Vec<Child> = (0..workers)
+            .map(|_| worker(&["--data", "synth", "--store", "store"], port, dir.path()))
+            .collect();
+        runs.push((c, ws));
+    }
+    for (c, ws) in runs {
+        for w in ws {
+            let o = finish(w, "worker", LIMIT);
+            assert!(o.status.success(), "worker:\n{}", text(&o));
+        }
+        let o = finish(c, "coordinator", LIMIT);
+        assert!(o.status.success(), "coordinator:\n{}", text(&o));
+    }
+    let store = dir.path().join("store");
+    let split = parameters(&store, "split", 3);
+    let whole = parameters(&store, "whole", 3);
+    // Step 2 ends the first epoch (8 snippets / 4 per step), so it is checkpointed too: how far
+    // one SGD step moved the weights sets the scale the difference is measured against.
+    let whole_before = parameters(&store, "whole", 2);
+    assert_eq!(split.len(), whole.len());
+    let max_diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (*x as f64 - *y as f64).abs())
+            .fold(0.0f64, f64::max)
+    };
+    let moved = max_diff(&whole, &whole_before);
+    let differ = max_diff(&split, &whole);
+    eprintln!("largest change in one step {moved:e}; largest split-vs-whole difference {differ:e}");
+    assert!(moved > 1e-4, "SGD barely moved the weights ({moved:e}): the check would be vacuous");
+    assert!(differ < 1e-3 * moved, "split {differ:e} vs one-step motion {moved:e}");
+}
+
+#[test]
+fn bad_joins_are_refused_with_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 6);
+    // No coordinator: the worker retries, then names the address.
+    let port = free_port();
+    let o = finish(
+        worker(&["--data", "synth", "--connect-timeout", "1"], port, dir.path()),
+        "worker",
+        LIMIT,
+    );
+    assert!(!o.status.success());
+    let log = text(&o);
+    assert!(log.contains(&format!("127.0.0.1:{port}")) && log.contains("cannot reach"), "{log}");
+
+    // A worker given its own, different configuration; then a rank collision.
+    let port = free_port();
+    let c = coord(
+        &args(&["--workers", "2", "--data", "synth", "--store", "store", "--set", "optim.batch_size=1", "--heartbeat-timeout", "5"]),
+        port,
+        dir.path(),
+    );
+    std::fs::write(dir.path().join("other.toml"), "[optim]\nlearning_rate = 0.5\n").unwrap();
+    let o = finish(
+        worker(&["--data", "synth", "--config", "other.toml"], port, dir.path()),
+        "worker",
+        LIMIT,
+    );
+    assert!(!o.status.success());
+    let log = text(&o);
+    assert!(log.contains("differs from the run's"), "{log}");
+
+    let first = worker(&["--data", "synth", "--rank", "1"], port, dir.path());
+    std::thread::sleep(Duration::from_millis(1500));
+    let o = finish(worker(&["--data", "synth", "--rank", "1"], port, dir.path()), "worker", LIMIT);
+    assert!(!o.status.success());
+    let log = text(&o);
+    assert!(log.contains("rank 1 is already taken"), "{log}");
+
+    // The first worker is stopped: the coordinator notices the lost heartbeat and fails.
+    let mut first = first;
+    first.kill().unwrap();
+    let _ = first.wait();
+    let o = finish(c, "coordinator", LIMIT);
+    assert!(!o.status.success());
+    let log = text(&o);
+    assert!(log.contains("sent no heartbeat") && log.contains("rank 1"), "{log}");
+}
+
+#[test]
+fn one_step_on_ndarray() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 6);
+    let port = free_port();
+    let c = coord(
+        &args(&["--workers", "2", "--data", "synth", "--store", "store", "--max-steps", "1", "--set", "optim.batch_size=1"]),
+        port,
+        dir.path(),
+    );
+    let ws = [
+        worker(&["--data", "synth", "--backend", "ndarray"], port, dir.path()),
+        worker(&["--data", "synth", "--backend", "ndarray"], port, dir.path()),
+    ];
+    for w in ws {
+        let o = finish(w, "worker", LIMIT);
+        assert!(o.status.success(), "{}", text(&o));
+    }
+    let o = finish(c, "coordinator", LIMIT);
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+/// burn's wgpu backend segfaults in the first compute pipeline of Debian 12's lavapipe
+/// (../shared/STACK.md), so this cannot pass on CI's machines; it is a known failure, kept
+/// visible. Run it where a Vulkan GPU exists:
+/// `cargo test -p scipad --features wgpu --test distributed -- --ignored one_step_on_wgpu`.
+#[test]
+#[ignore = "known failure: burn-wgpu crashes in Debian 12's lavapipe; needs a Vulkan GPU and --features wgpu"]
+fn one_step_on_wgpu() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 6);
+    let port = free_port();
+    let c = coord(
+        &args(&["--workers", "2", "--data", "synth", "--store", "store", "--max-steps", "1", "--set", "optim.batch_size=1"]),
+        port,
+        dir.path(),
+    );
+    let ws = [
+        worker(&["--data", "synth", "--backend", "wgpu"], port, dir.path()),
+        worker(&["--data", "synth", "--backend", "wgpu"], port, dir.path()),
+    ];
+    for w in ws {
+        let o = finish(w, "worker", LIMIT);
+        assert!(o.status.success(), "{}", text(&o));
+    }
+    assert!(finish(c, "coordinator", LIMIT).status.success());
+}
