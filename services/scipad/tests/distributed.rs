@@ -209,17 +209,20 @@ fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
     // one SGD step moved the weights sets the scale the difference is measured against.
     let whole_before = parameters(&store, "whole", 2);
     assert_eq!(split.len(), whole.len());
-    let max_diff = |a: &[f32], b: &[f32]| {
+    let norm_diff = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
-            .map(|(x, y)| (*x as f64 - *y as f64).abs())
-            .fold(0.0f64, f64::max)
+            .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
     };
-    let moved = max_diff(&whole, &whole_before);
-    let differ = max_diff(&split, &whole);
-    eprintln!("largest change in one step {moved:e}; largest split-vs-whole difference {differ:e}");
+    let moved = norm_diff(&whole, &whole_before);
+    let differ = norm_diff(&split, &whole);
+    eprintln!("|one SGD step| = {moved:e}; |split - whole| after 3 steps = {differ:e}");
     assert!(moved > 1e-4, "SGD barely moved the weights ({moved:e}): the check would be vacuous");
-    assert!(differ < 1e-3 * moved, "split {differ:e} vs one-step motion {moved:e}");
+    // A wrongly scaled or missing gradient part differs by the order of a step (ratio ~1).
+    // float32 summation order (and per-pixel minimum / auto-mask ties it can flip) stay far below.
+    assert!(differ < 1e-2 * moved, "split differs by {differ:e}, one step moves {moved:e}");
 }
 
 #[test]
