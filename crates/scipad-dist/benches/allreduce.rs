@@ -68,7 +68,11 @@ async fn ring(world: usize) -> Vec<RingMember> {
     }
     let mut members = Vec::new();
     for (rank, rx) in rxs.into_iter().enumerate() {
-        members.push(RingMember::connect(rank, world, 1, &peers, rx, Duration::from_secs(10)).await.unwrap());
+        members.push(
+            RingMember::connect(rank, world, 1, &peers, rx, Duration::from_secs(10))
+                .await
+                .unwrap(),
+        );
     }
     members
 }
@@ -107,9 +111,15 @@ fn main() {
     let json: String = arg("--json", String::new());
     let tcp = raw_tcp_gbps();
     println!("raw loopback TCP (1 stream, 1 MiB writes): {tcp:.2} GB/s");
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .unwrap();
     let mut rows = Vec::new();
-    for (name, len) in [("scipad gradient 27.0 M", 27_000_000usize), ("resnet-18-sized 11.7 M", 11_700_000)] {
+    for (name, len) in [
+        ("scipad gradient 27.0 M", 27_000_000usize),
+        ("resnet-18-sized 11.7 M", 11_700_000),
+    ] {
         for world in [2usize, 4] {
             let secs = rt.block_on(time_all_reduce(world, len, reps));
             let bytes = (len * 4) as f64;
@@ -120,8 +130,10 @@ fn main() {
                 secs * 1e3,
                 100.0 * bus / tcp
             );
-            rows.push(serde_json::json!({"buffer": name, "megabytes": bytes / 1e6, "world": world,
-                "ms": secs * 1e3, "bus_gbps": bus, "fraction_of_tcp": bus / tcp}));
+            rows.push(
+                serde_json::json!({"buffer": name, "megabytes": bytes / 1e6, "world": world,
+                "ms": secs * 1e3, "bus_gbps": bus, "fraction_of_tcp": bus / tcp}),
+            );
         }
     }
     if !json.is_empty() {

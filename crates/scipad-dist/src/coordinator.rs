@@ -131,7 +131,10 @@ impl Shared {
             )));
         }
         if rank as usize >= self.world {
-            return Err(Status::invalid_argument(format!("rank {rank} is outside the world of {}", self.world)));
+            return Err(Status::invalid_argument(format!(
+                "rank {rank} is outside the world of {}",
+                self.world
+            )));
         }
         let s = self.state.lock().unwrap();
         if let Some(f) = &s.failure {
@@ -141,7 +144,10 @@ impl Shared {
     }
 
     /// Waits until `done(state)` returns a value; a failure ends the wait with `ABORTED`.
-    async fn wait_for<T>(&self, mut done: impl FnMut(&mut State) -> Option<T>) -> std::result::Result<T, Status> {
+    async fn wait_for<T>(
+        &self,
+        mut done: impl FnMut(&mut State) -> Option<T>,
+    ) -> std::result::Result<T, Status> {
         loop {
             let notified = self.changed.notified();
             {
@@ -183,7 +189,10 @@ struct Service(Arc<Shared>);
 
 #[tonic::async_trait]
 impl Coordinator for Service {
-    async fn join(&self, request: Request<JoinRequest>) -> std::result::Result<Response<JoinReply>, Status> {
+    async fn join(
+        &self,
+        request: Request<JoinRequest>,
+    ) -> std::result::Result<Response<JoinReply>, Status> {
         let sh = &self.0;
         let r = request.into_inner();
         if r.protocol_version != PROTOCOL_VERSION {
@@ -229,7 +238,10 @@ impl Coordinator for Service {
                 }
                 want
             } else {
-                s.members.iter().position(Option::is_none).expect("a free rank")
+                s.members
+                    .iter()
+                    .position(Option::is_none)
+                    .expect("a free rank")
             };
             tracing::info!(rank, host = %r.hostname, address = %r.collective_address, backend = %r.backend, "worker joined");
             s.members[rank] = Some(Member {
@@ -250,7 +262,11 @@ impl Coordinator for Service {
             })
             .await?;
         if rank == 0 {
-            tracing::info!(world = sh.world, generation = sh.generation, "rendezvous complete");
+            tracing::info!(
+                world = sh.world,
+                generation = sh.generation,
+                "rendezvous complete"
+            );
         }
         Ok(Response::new(JoinReply {
             rank: rank as u32,
@@ -265,7 +281,8 @@ impl Coordinator for Service {
         }))
     }
 
-    type InitialWeightsStream = tokio_stream::Iter<std::vec::IntoIter<std::result::Result<Chunk, Status>>>;
+    type InitialWeightsStream =
+        tokio_stream::Iter<std::vec::IntoIter<std::result::Result<Chunk, Status>>>;
 
     async fn initial_weights(
         &self,
@@ -276,12 +293,19 @@ impl Coordinator for Service {
         let w = &self.0.weights;
         let chunks: Vec<_> = (0..w.len())
             .step_by(4 << 20)
-            .map(|lo| Ok(Chunk { data: w.slice(lo..(lo + (4 << 20)).min(w.len())) }))
+            .map(|lo| {
+                Ok(Chunk {
+                    data: w.slice(lo..(lo + (4 << 20)).min(w.len())),
+                })
+            })
             .collect();
         Ok(Response::new(tokio_stream::iter(chunks)))
     }
 
-    async fn lease(&self, request: Request<LeaseRequest>) -> std::result::Result<Response<LeaseReply>, Status> {
+    async fn lease(
+        &self,
+        request: Request<LeaseRequest>,
+    ) -> std::result::Result<Response<LeaseReply>, Status> {
         let sh = &self.0;
         let r = request.into_inner();
         sh.check_member(r.generation, r.rank)?;
@@ -289,7 +313,11 @@ impl Coordinator for Service {
             return Err(Status::invalid_argument("steps count from 1"));
         }
         if r.step > sh.total_steps {
-            return Ok(Response::new(LeaseReply { step: r.step, done: true, ..Default::default() }));
+            return Ok(Response::new(LeaseReply {
+                step: r.step,
+                done: true,
+                ..Default::default()
+            }));
         }
         let epoch = sh.epoch_of(r.step);
         let index = ((r.step - 1) % sh.per_epoch) as usize;
@@ -299,19 +327,28 @@ impl Coordinator for Service {
         s.leases.insert((r.step, r.rank), snippets.clone());
         let c = &sh.config;
         let every = c.run.checkpoint_every;
-        let checkpoint =
-            (every > 0 && r.step % every == 0) || r.step % sh.per_epoch == 0 || r.step == sh.total_steps;
+        let checkpoint = (every > 0 && r.step % every == 0)
+            || r.step % sh.per_epoch == 0
+            || r.step == sh.total_steps;
         Ok(Response::new(LeaseReply {
             step: r.step,
             epoch,
             snippets,
-            learning_rate: learning_rate(c.optim.learning_rate, &c.optim.lr_milestones, c.optim.lr_gamma, epoch),
+            learning_rate: learning_rate(
+                c.optim.learning_rate,
+                &c.optim.lr_milestones,
+                c.optim.lr_gamma,
+                epoch,
+            ),
             done: false,
             checkpoint,
         }))
     }
 
-    async fn commit(&self, request: Request<CommitRequest>) -> std::result::Result<Response<CommitReply>, Status> {
+    async fn commit(
+        &self,
+        request: Request<CommitRequest>,
+    ) -> std::result::Result<Response<CommitReply>, Status> {
         let sh = self.0.clone();
         let r = request.into_inner();
         sh.check_member(r.generation, r.rank)?;
@@ -326,30 +363,44 @@ impl Coordinator for Service {
                 )));
             }
             if !s.leases.contains_key(&(step, r.rank)) {
-                return Err(Status::failed_precondition(format!("rank {} commits step {step} without its lease", r.rank)));
+                return Err(Status::failed_precondition(format!(
+                    "rank {} commits step {step} without its lease",
+                    r.rank
+                )));
             }
             let rank = r.rank as usize;
             s.pending[rank] = Some(r);
             if s.pending.iter().all(Option::is_some) {
-                let commits: Vec<CommitRequest> = s.pending.iter_mut().map(|c| c.take().unwrap()).collect();
+                let commits: Vec<CommitRequest> =
+                    s.pending.iter_mut().map(|c| c.take().unwrap()).collect();
                 if let Err(message) = complete_step(&sh, &mut s, step, &commits) {
                     drop(s);
                     sh.fail(message);
-                    return Err(Status::aborted("parameter checksums differ between replicas"));
+                    return Err(Status::aborted(
+                        "parameter checksums differ between replicas",
+                    ));
                 }
             }
         }
         sh.changed.notify_waiters();
         let total = sh.total_steps;
         sh.wait_for(|s| (s.committed >= step).then_some(())).await?;
-        Ok(Response::new(CommitReply { committed_step: step, stop: step >= total }))
+        Ok(Response::new(CommitReply {
+            committed_step: step,
+            stop: step >= total,
+        }))
     }
 
-    async fn heartbeat(&self, request: Request<HeartbeatRequest>) -> std::result::Result<Response<HeartbeatReply>, Status> {
+    async fn heartbeat(
+        &self,
+        request: Request<HeartbeatRequest>,
+    ) -> std::result::Result<Response<HeartbeatReply>, Status> {
         let sh = &self.0;
         let r = request.into_inner();
         if r.generation != sh.generation || r.rank as usize >= sh.world {
-            return Err(Status::failed_precondition("heartbeat from another generation"));
+            return Err(Status::failed_precondition(
+                "heartbeat from another generation",
+            ));
         }
         let mut s = sh.state.lock().unwrap();
         if let Some(m) = s.members[r.rank as usize].as_mut() {
@@ -361,7 +412,10 @@ impl Coordinator for Service {
         }))
     }
 
-    async fn abort(&self, request: Request<AbortRequest>) -> std::result::Result<Response<AbortReply>, Status> {
+    async fn abort(
+        &self,
+        request: Request<AbortRequest>,
+    ) -> std::result::Result<Response<AbortReply>, Status> {
         let r = request.into_inner();
         let host = {
             let s = self.0.state.lock().unwrap();
@@ -371,18 +425,32 @@ impl Coordinator for Service {
                 .map(|m| m.hostname.clone())
                 .unwrap_or_default()
         };
-        self.0.fail(format!("worker rank {} ({host}) failed: {}", r.rank, r.message));
+        self.0.fail(format!(
+            "worker rank {} ({host}) failed: {}",
+            r.rank, r.message
+        ));
         Ok(Response::new(AbortReply {}))
     }
 }
 
 /// Every rank has applied `step`: check the checksums, record the ledger and progress.
-fn complete_step(sh: &Shared, s: &mut State, step: u64, commits: &[CommitRequest]) -> std::result::Result<(), String> {
+fn complete_step(
+    sh: &Shared,
+    s: &mut State,
+    step: u64,
+    commits: &[CommitRequest],
+) -> std::result::Result<(), String> {
     let sums: Vec<&Option<String>> = commits.iter().map(|c| &c.parameter_checksum).collect();
     if sums.iter().any(|c| c.is_some()) && sums.windows(2).any(|w| w[0] != w[1]) {
         let listed: Vec<String> = commits
             .iter()
-            .map(|c| format!("rank {}: {}", c.rank, c.parameter_checksum.as_deref().unwrap_or("none")))
+            .map(|c| {
+                format!(
+                    "rank {}: {}",
+                    c.rank,
+                    c.parameter_checksum.as_deref().unwrap_or("none")
+                )
+            })
             .collect();
         return Err(format!(
             "parameter checksums differ after step {step} ({}): the replicas diverged",
@@ -399,7 +467,11 @@ fn complete_step(sh: &Shared, s: &mut State, step: u64, commits: &[CommitRequest
     }
     let n = commits.len() as f64;
     let mean = |f: &dyn Fn(&StepMetrics) -> f64| {
-        commits.iter().map(|c| c.metrics.as_ref().map(f).unwrap_or(f64::NAN)).sum::<f64>() / n
+        commits
+            .iter()
+            .map(|c| c.metrics.as_ref().map(f).unwrap_or(f64::NAN))
+            .sum::<f64>()
+            / n
     };
     let record = StepRecord {
         step,
@@ -408,11 +480,17 @@ fn complete_step(sh: &Shared, s: &mut State, step: u64, commits: &[CommitRequest
         photometric: mean(&|m| m.photometric),
         smoothness: mean(&|m| m.smoothness),
         images_per_second: commits.iter().map(|c| c.images_per_second).sum(),
-        allreduce_seconds: commits.iter().map(|c| c.allreduce_seconds).fold(0.0, f64::max),
+        allreduce_seconds: commits
+            .iter()
+            .map(|c| c.allreduce_seconds)
+            .fold(0.0, f64::max),
     };
     let every = sh.config.run.log_every.max(1);
     if step % every == 0 || step == 1 || step == sh.total_steps {
-        let per_worker: Vec<String> = commits.iter().map(|c| format!("{:.2}", c.images_per_second)).collect();
+        let per_worker: Vec<String> = commits
+            .iter()
+            .map(|c| format!("{:.2}", c.images_per_second))
+            .collect();
         tracing::info!(
             step,
             total = sh.total_steps,
@@ -462,7 +540,9 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     drop(loader);
     let world = options.workers;
     if world == 0 {
-        return Err(DistError::Environment("--workers must be at least 1".into()));
+        return Err(DistError::Environment(
+            "--workers must be at least 1".into(),
+        ));
     }
     let batch = config.optim.batch_size;
     let per_epoch = steps_per_epoch(snippets, world, batch);
@@ -473,7 +553,11 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         }));
     }
     let planned = per_epoch * config.optim.epochs as u64;
-    let total_steps = if config.run.max_steps > 0 { config.run.max_steps.min(planned) } else { planned };
+    let total_steps = if config.run.max_steps > 0 {
+        config.run.max_steps.min(planned)
+    } else {
+        planned
+    };
     let weights = weights_of(&config)?;
     let config_toml = config.to_toml();
     let generation = 1;
@@ -498,8 +582,13 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
 
     let listener = tokio::net::TcpListener::bind(options.listen)
         .await
-        .map_err(|e| DistError::Listen { address: options.listen.to_string(), message: e.to_string() })?;
-    let address = listener.local_addr().map_err(|e| DistError::Io(e.to_string()))?;
+        .map_err(|e| DistError::Listen {
+            address: options.listen.to_string(),
+            message: e.to_string(),
+        })?;
+    let address = listener
+        .local_addr()
+        .map_err(|e| DistError::Io(e.to_string()))?;
     tracing::info!(%address, workers = world, snippets, steps_per_epoch = per_epoch, total_steps, "coordinator listening");
     println!("scipad-coord: listening on {address}");
 
@@ -518,10 +607,12 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
                     s.members.iter().enumerate().find_map(|(rank, m)| {
                         m.as_ref()
                             .filter(|m| m.last_heartbeat.elapsed() > timeout)
-                            .map(|m| format!(
+                            .map(|m| {
+                                format!(
                                 "worker rank {rank} ({} at {}, {}) sent no heartbeat for {:.0} s",
                                 m.hostname, m.address, m.backend, timeout.as_secs_f64()
-                            ))
+                            )
+                            })
                     })
                 };
                 if let Some(message) = lost {
@@ -569,10 +660,14 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     drop(s);
     let path: PathBuf = run_dir(&config).join("coordinator.json");
     if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent).map_err(|e| DistError::Io(format!("{}: {e}", parent.display())))?;
+        std::fs::create_dir_all(parent)
+            .map_err(|e| DistError::Io(format!("{}: {e}", parent.display())))?;
     }
-    std::fs::write(&path, serde_json::to_vec_pretty(&report).expect("report serialises"))
-        .map_err(|e| DistError::Io(format!("{}: {e}", path.display())))?;
+    std::fs::write(
+        &path,
+        serde_json::to_vec_pretty(&report).expect("report serialises"),
+    )
+    .map_err(|e| DistError::Io(format!("{}: {e}", path.display())))?;
     tracing::info!(path = %path.display(), steps = report.committed_steps, "run complete");
     Ok(report)
 }

@@ -20,7 +20,12 @@ pub struct LaunchEnv {
     pub coordinator: Option<String>,
 }
 
-const RANK_VARS: [&str; 4] = ["RANK", "PET_NODE_RANK", "SLURM_PROCID", "JOB_COMPLETION_INDEX"];
+const RANK_VARS: [&str; 4] = [
+    "RANK",
+    "PET_NODE_RANK",
+    "SLURM_PROCID",
+    "JOB_COMPLETION_INDEX",
+];
 const WORLD_VARS: [&str; 3] = ["WORLD_SIZE", "PET_NNODES", "SLURM_NTASKS"];
 
 /// Reads the contracts through `get` (e.g. `|k| std::env::var(k).ok()`).
@@ -41,7 +46,10 @@ pub fn read_launch_env(get: impl Fn(&str) -> Option<String>) -> Result<LaunchEnv
     let rank = number(&RANK_VARS)?;
     let world_size = number(&WORLD_VARS)?;
     let mut coordinator = None;
-    for (host, port) in [("MASTER_ADDR", "MASTER_PORT"), ("PET_MASTER_ADDR", "PET_MASTER_PORT")] {
+    for (host, port) in [
+        ("MASTER_ADDR", "MASTER_PORT"),
+        ("PET_MASTER_ADDR", "PET_MASTER_PORT"),
+    ] {
         if let Some(h) = get(host).filter(|h| !h.is_empty()) {
             let p = get(port).unwrap_or_else(|| crate::DEFAULT_PORT.to_string());
             coordinator = Some(format!("{h}:{p}"));

@@ -27,9 +27,9 @@ pub type Result<T> = std::result::Result<T, DistError>;
 impl From<tonic::Status> for DistError {
     fn from(s: tonic::Status) -> Self {
         match s.code() {
-            tonic::Code::InvalidArgument | tonic::Code::AlreadyExists | tonic::Code::FailedPrecondition => {
-                DistError::Refused(s.message().to_string())
-            }
+            tonic::Code::InvalidArgument
+            | tonic::Code::AlreadyExists
+            | tonic::Code::FailedPrecondition => DistError::Refused(s.message().to_string()),
             _ => DistError::RunFailed(s.message().to_string()),
         }
     }

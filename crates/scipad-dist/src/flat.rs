@@ -153,7 +153,10 @@ pub fn unflatten<M: Module>(model: &M, flat: &FlatGradients, device: &Device) ->
         grads: GradientsParams::new(),
     };
     model.visit(&mut v);
-    assert_eq!(v.offset, flat.gradient_len, "flat gradient of another model");
+    assert_eq!(
+        v.offset, flat.gradient_len,
+        "flat gradient of another model"
+    );
     v.grads
 }
 
@@ -172,7 +175,10 @@ pub fn gradient_device<M: Module>(model: &M, grads: &GradientsParams) -> Option<
             }
         }
     }
-    let mut f = Find { grads, device: None };
+    let mut f = Find {
+        grads,
+        device: None,
+    };
     model.visit(&mut f);
     f.device
 }

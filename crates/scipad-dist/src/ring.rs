@@ -40,7 +40,10 @@ pub struct RingInbox {
 
 #[tonic::async_trait]
 impl Collective for RingInbox {
-    async fn ring(&self, request: Request<Streaming<RingChunk>>) -> std::result::Result<Response<RingAck>, Status> {
+    async fn ring(
+        &self,
+        request: Request<Streaming<RingChunk>>,
+    ) -> std::result::Result<Response<RingAck>, Status> {
         let mut stream = request.into_inner();
         let mut chunks = 0u64;
         while let Some(chunk) = stream.next().await {
@@ -118,7 +121,10 @@ pub async fn connect_channel(address: &str, patience: Duration) -> Result<Channe
             Err(e) => {
                 return Err(DistError::Connect {
                     address: address.to_string(),
-                    message: format!("{e} (after {:.0} s of retries)", started.elapsed().as_secs_f64()),
+                    message: format!(
+                        "{e} (after {:.0} s of retries)",
+                        started.elapsed().as_secs_f64()
+                    ),
                 })
             }
         }
@@ -192,7 +198,8 @@ impl RingMember {
                 if c < send_chunks {
                     let lo = send.start + c * CHUNK_ELEMENTS;
                     let hi = (lo + CHUNK_ELEMENTS).min(send.end);
-                    let payload = Bytes::copy_from_slice(bytemuck::cast_slice::<f32, u8>(&data[lo..hi]));
+                    let payload =
+                        Bytes::copy_from_slice(bytemuck::cast_slice::<f32, u8>(&data[lo..hi]));
                     bytes_sent += payload.len() as u64;
                     let chunk = RingChunk {
                         generation: self.generation,
@@ -244,9 +251,31 @@ impl RingMember {
         })
     }
 
-    fn check(&self, c: &RingChunk, step: u64, phase: usize, offset: usize, len: usize, prev: usize) -> Result<()> {
-        let expected = (self.generation, prev as u32, step, phase as u32, offset as u64, len * 4);
-        let got = (c.generation, c.from_rank, c.step, c.phase, c.offset, c.data.len());
+    fn check(
+        &self,
+        c: &RingChunk,
+        step: u64,
+        phase: usize,
+        offset: usize,
+        len: usize,
+        prev: usize,
+    ) -> Result<()> {
+        let expected = (
+            self.generation,
+            prev as u32,
+            step,
+            phase as u32,
+            offset as u64,
+            len * 4,
+        );
+        let got = (
+            c.generation,
+            c.from_rank,
+            c.step,
+            c.phase,
+            c.offset,
+            c.data.len(),
+        );
         if expected != got {
             return Err(DistError::Ring(format!(
                 "rank {}: unexpected ring chunk (generation, from, step, phase, offset, bytes) = {got:?}, expected {expected:?}",
@@ -258,7 +287,10 @@ impl RingMember {
 
     fn send_failed(
         &self,
-        outcome: std::result::Result<std::result::Result<Response<RingAck>, Status>, tokio::task::JoinError>,
+        outcome: std::result::Result<
+            std::result::Result<Response<RingAck>, Status>,
+            tokio::task::JoinError,
+        >,
     ) -> DistError {
         let why = match outcome {
             Ok(Err(status)) => status.message().to_string(),

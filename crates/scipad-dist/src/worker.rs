@@ -21,13 +21,19 @@ use scipad_train::backend::open_device;
 use scipad_train::batch::HostBatch;
 use scipad_train::config::{BackendKind, TrainConfig};
 use scipad_train::error::TrainError;
-use scipad_train::trainer::{checkpoint_dir, open_training_data, CheckpointState, RunInfo, StepReport, TrainObserver, Trainer};
+use scipad_train::trainer::{
+    checkpoint_dir, open_training_data, CheckpointState, RunInfo, StepReport, TrainObserver,
+    Trainer,
+};
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 
 use crate::error::{DistError, Result};
-use crate::flat::{flatten, gradient_device, parameter_checksum, set_running_statistics, sync_running_statistics, unflatten};
+use crate::flat::{
+    flatten, gradient_device, parameter_checksum, set_running_statistics, sync_running_statistics,
+    unflatten,
+};
 use crate::ring::{connect_channel, RingInbox, RingMember};
 use crate::CODE_VERSION;
 
@@ -82,7 +88,10 @@ fn client(ch: Channel) -> CoordinatorClient<Channel> {
 /// # Errors
 /// The coordinator is unreachable (after retries with back-off) or refuses the worker;
 /// the backend, data or model fail; a peer is lost; the run fails elsewhere.
-pub fn run_worker(options: WorkerOptions, observer: &mut dyn TrainObserver) -> Result<WorkerSummary> {
+pub fn run_worker(
+    options: WorkerOptions,
+    observer: &mut dyn TrainObserver,
+) -> Result<WorkerSummary> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -93,8 +102,13 @@ pub fn run_worker(options: WorkerOptions, observer: &mut dyn TrainObserver) -> R
     // The collective service listens before joining, so peers can reach it at once.
     let listener = rt
         .block_on(tokio::net::TcpListener::bind(options.listen))
-        .map_err(|e| DistError::Listen { address: options.listen.to_string(), message: e.to_string() })?;
-    let local = listener.local_addr().map_err(|e| DistError::Io(e.to_string()))?;
+        .map_err(|e| DistError::Listen {
+            address: options.listen.to_string(),
+            message: e.to_string(),
+        })?;
+    let local = listener
+        .local_addr()
+        .map_err(|e| DistError::Io(e.to_string()))?;
     let advertise = options.advertise.clone().unwrap_or_else(|| {
         if local.ip().is_unspecified() {
             format!("{}:{}", hostname(), local.port())
@@ -109,9 +123,15 @@ pub fn run_worker(options: WorkerOptions, observer: &mut dyn TrainObserver) -> R
             .serve_with_incoming(TcpListenerStream::new(listener)),
     );
 
-    let channel = rt.block_on(connect_channel(&options.coordinator, options.connect_patience))?;
+    let channel = rt.block_on(connect_channel(
+        &options.coordinator,
+        options.connect_patience,
+    ))?;
     let mut coord = client(channel);
-    let backend = options.backend.map(|b| b.name().to_string()).unwrap_or_default();
+    let backend = options
+        .backend
+        .map(|b| b.name().to_string())
+        .unwrap_or_default();
     let joined = rt
         .block_on(coord.join(JoinRequest {
             protocol_version: PROTOCOL_VERSION,
@@ -129,7 +149,11 @@ pub fn run_worker(options: WorkerOptions, observer: &mut dyn TrainObserver) -> R
     let result = train_under_coordinator(&rt, &mut coord, &options, &joined, inbox_rx, observer);
     if let Err(e) = &result {
         // Best effort: tell the coordinator, so the others stop at once.
-        let _ = rt.block_on(coord.abort(AbortRequest { generation, rank, message: e.to_string() }));
+        let _ = rt.block_on(coord.abort(AbortRequest {
+            generation,
+            rank,
+            message: e.to_string(),
+        }));
     }
     server.abort();
     rt.shutdown_timeout(Duration::from_secs(1));
@@ -145,7 +169,8 @@ fn train_under_coordinator(
     observer: &mut dyn TrainObserver,
 ) -> Result<WorkerSummary> {
     let (rank, world, generation) = (joined.rank, joined.world_size, joined.generation);
-    let mut config = TrainConfig::from_toml_str(&joined.config_toml, "the coordinator's configuration")?;
+    let mut config =
+        TrainConfig::from_toml_str(&joined.config_toml, "the coordinator's configuration")?;
     if let Some(b) = options.backend {
         config.run.backend = b;
     }
@@ -158,7 +183,9 @@ fn train_under_coordinator(
 
     // The initial weights, so every replica starts identical.
     let mut weights = Vec::with_capacity(joined.weights_bytes as usize);
-    let mut stream = rt.block_on(coord.initial_weights(WeightsRequest { generation, rank }))?.into_inner();
+    let mut stream = rt
+        .block_on(coord.initial_weights(WeightsRequest { generation, rank }))?
+        .into_inner();
     while let Some(chunk) = rt.block_on(stream.next()) {
         weights.extend_from_slice(&chunk?.data);
     }
@@ -186,7 +213,9 @@ fn train_under_coordinator(
         }
     });
     if let Some(e) = load_error {
-        return Err(DistError::RunFailed(format!("the initial weights do not fit this model: {e}")));
+        return Err(DistError::RunFailed(format!(
+            "the initial weights do not fit this model: {e}"
+        )));
     }
 
     let loader = open_training_data(&config)?;
@@ -214,7 +243,13 @@ fn train_under_coordinator(
         let stopped = stopped.clone();
         rt.spawn(async move {
             loop {
-                let reply = c.heartbeat(HeartbeatRequest { generation, rank, step: 0 }).await;
+                let reply = c
+                    .heartbeat(HeartbeatRequest {
+                        generation,
+                        rank,
+                        step: 0,
+                    })
+                    .await;
                 if let Ok(r) = reply {
                     if !r.get_ref().running {
                         stopped.store(true, Ordering::SeqCst);
@@ -235,7 +270,9 @@ fn train_under_coordinator(
     });
 
     // Leases and their batches, fetched ahead on a loader thread.
-    let (tx, rx) = sync_channel::<Result<(LeaseReply, Option<HostBatch>)>>(config.data.prefetch_batches.max(1));
+    let (tx, rx) = sync_channel::<Result<(LeaseReply, Option<HostBatch>)>>(
+        config.data.prefetch_batches.max(1),
+    );
     let prefetch = {
         let mut c = coord.clone();
         let handle = rt.handle().clone();
@@ -247,12 +284,18 @@ fn train_under_coordinator(
                 let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
                     Ok(p) => p,
                     Err(e) => {
-                        let _ = tx.send(Err(DistError::Io(format!("cannot start loader threads: {e}"))));
+                        let _ = tx.send(Err(DistError::Io(format!(
+                            "cannot start loader threads: {e}"
+                        ))));
                         return;
                     }
                 };
                 for step in 1.. {
-                    let lease = match handle.block_on(c.lease(LeaseRequest { generation, rank, step })) {
+                    let lease = match handle.block_on(c.lease(LeaseRequest {
+                        generation,
+                        rank,
+                        step,
+                    })) {
                         Ok(r) => r.into_inner(),
                         Err(s) => {
                             let _ = tx.send(Err(s.into()));
@@ -300,13 +343,16 @@ fn train_under_coordinator(
             let (grads, metrics) = trainer.gradients(&batch)?;
             let model = trainer.model();
             sync_running_statistics(model);
-            let device = gradient_device(model, &grads)
-                .ok_or_else(|| DistError::RunFailed("the backward pass produced no gradient".into()))?;
+            let device = gradient_device(model, &grads).ok_or_else(|| {
+                DistError::RunFailed("the backward pass produced no gradient".into())
+            })?;
             let mut flat = flatten(model, &grads, rank == 0);
             drop(grads);
             let stats = rt.block_on(ring.all_reduce_sum(step, &mut flat.values))?;
             let scale = 1.0 / world as f32;
-            flat.values[..flat.gradient_len].iter_mut().for_each(|g| *g *= scale);
+            flat.values[..flat.gradient_len]
+                .iter_mut()
+                .for_each(|g| *g *= scale);
             let grads = unflatten(trainer.model(), &flat, &device);
             trainer.apply(grads, lease.learning_rate);
             trainer.map_model(|m| set_running_statistics(m, &flat));
@@ -325,7 +371,8 @@ fn train_under_coordinator(
                 )?;
                 observer.on_checkpoint(&dir, step);
             }
-            let checksum = (checksum_every > 0 && step % checksum_every == 0 || step == joined.total_steps)
+            let checksum = (checksum_every > 0 && step % checksum_every == 0
+                || step == joined.total_steps)
                 .then(|| parameter_checksum(trainer.model()));
             if let Some(c) = &checksum {
                 last_checksum = c.clone();
@@ -368,5 +415,10 @@ fn train_under_coordinator(
     let _ = prefetch.join();
     heartbeat.abort();
     result?;
-    Ok(WorkerSummary { rank, world_size: world, steps, last_checksum })
+    Ok(WorkerSummary {
+        rank,
+        world_size: world,
+        steps,
+        last_checksum,
+    })
 }

@@ -84,7 +84,9 @@ async fn ring_all_reduce_sums_and_every_replica_gets_the_same_bits() {
             }
             // Bitwise identical on every replica: the fixed reduction order.
             assert!(
-                got.iter().zip(&out[0]).all(|(a, b)| a.to_bits() == b.to_bits()),
+                got.iter()
+                    .zip(&out[0])
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
                 "world {world}: rank {rank} differs from rank 0"
             );
         }
@@ -105,7 +107,11 @@ async fn ring_refuses_traffic_of_another_step() {
         b.all_reduce_sum(2, &mut d).await
     });
     let (ra, rb) = (ta.await.unwrap(), tb.await.unwrap());
-    let err = ra.err().or(rb.err()).expect("mismatched steps must fail").to_string();
+    let err = ra
+        .err()
+        .or(rb.err())
+        .expect("mismatched steps must fail")
+        .to_string();
     assert!(err.contains("unexpected ring chunk"), "{err}");
 }
 
@@ -127,18 +133,138 @@ async fn an_unreachable_peer_is_a_clear_error() {
 #[test]
 fn launcher_environments() {
     let env = |pairs: &'static [(&'static str, &'static str)]| {
-        move |k: &str| pairs.iter().find(|(n, _)| *n == k).map(|(_, v)| v.to_string())
+        move |k: &str| {
+            pairs
+                .iter()
+                .find(|(n, _)| *n == k)
+                .map(|(_, v)| v.to_string())
+        }
     };
-    let torchrun = read_launch_env(env(&[("RANK", "3"), ("WORLD_SIZE", "8"), ("MASTER_ADDR", "10.0.0.1"), ("MASTER_PORT", "29500")])).unwrap();
+    let torchrun = read_launch_env(env(&[
+        ("RANK", "3"),
+        ("WORLD_SIZE", "8"),
+        ("MASTER_ADDR", "10.0.0.1"),
+        ("MASTER_PORT", "29500"),
+    ]))
+    .unwrap();
     assert_eq!((torchrun.rank, torchrun.world_size), (Some(3), Some(8)));
     assert_eq!(torchrun.coordinator.as_deref(), Some("10.0.0.1:29500"));
-    let kubeflow = read_launch_env(env(&[("PET_NODE_RANK", "1"), ("PET_NNODES", "2"), ("PET_MASTER_ADDR", "job-0"), ("PET_MASTER_PORT", "23456")])).unwrap();
+    let kubeflow = read_launch_env(env(&[
+        ("PET_NODE_RANK", "1"),
+        ("PET_NNODES", "2"),
+        ("PET_MASTER_ADDR", "job-0"),
+        ("PET_MASTER_PORT", "23456"),
+    ]))
+    .unwrap();
     assert_eq!((kubeflow.rank, kubeflow.world_size), (Some(1), Some(2)));
     assert_eq!(kubeflow.coordinator.as_deref(), Some("job-0:23456"));
     let slurm = read_launch_env(env(&[("SLURM_PROCID", "5"), ("SLURM_NTASKS", "6")])).unwrap();
-    assert_eq!((slurm.rank, slurm.world_size, slurm.coordinator), (Some(5), Some(6), None));
+    assert_eq!(
+        (slurm.rank, slurm.world_size, slurm.coordinator),
+        (Some(5), Some(6), None)
+    );
     let indexed = read_launch_env(env(&[("JOB_COMPLETION_INDEX", "2")])).unwrap();
     assert_eq!(indexed.rank, Some(2));
-    let bad = read_launch_env(env(&[("RANK", "two")])).unwrap_err().to_string();
+    let bad = read_launch_env(env(&[("RANK", "two")]))
+        .unwrap_err()
+        .to_string();
     assert!(bad.contains("RANK") && bad.contains("two"), "{bad}");
+}
+
+mod batch_norm_policy {
+    use burn::module::Module;
+    use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
+    use burn::optim::GradientsParams;
+    use burn::tensor::{Device, Distribution, Tensor};
+    use scipad_dist::flat::{
+        flatten, gradient_device, set_running_statistics, sync_running_statistics, unflatten,
+    };
+
+    #[derive(Module, Debug)]
+    struct Net {
+        linear: Linear,
+        norm: BatchNorm,
+    }
+
+    fn replica(seed: u64, device: &Device) -> Net {
+        device.seed(seed);
+        Net {
+            linear: LinearConfig::new(3, 4).init(device),
+            norm: BatchNormConfig::new(4).init(device),
+        }
+    }
+
+    fn step(net: &Net, device: &Device, seed: u64) -> GradientsParams {
+        device.seed(seed);
+        let x = Tensor::<2>::random([6, 3], Distribution::Normal(0.0, 1.0), device);
+        let y = net
+            .norm
+            .forward(net.linear.forward(x).reshape([6, 4, 1]))
+            .sum();
+        GradientsParams::from_grads(y.backward(), net)
+    }
+
+    fn running_mean(net: &Net) -> Vec<f32> {
+        net.norm
+            .running_mean
+            .value()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    }
+
+    /// Replicas see different batches, so their running statistics drift apart; after the
+    /// buffer section of the all-reduce (rank 0's values, zeros from the others) every replica
+    /// holds rank 0's statistics exactly, and the gradient section is the plain sum.
+    #[test]
+    fn rank_zero_running_statistics_reach_every_replica() {
+        let device = Device::flex().autodiff();
+        let nets = [replica(1, &device), replica(1, &device)];
+        let grads = [step(&nets[0], &device, 10), step(&nets[1], &device, 20)];
+        for n in &nets {
+            sync_running_statistics(n);
+        }
+        let rank0_stats = running_mean(&nets[0]);
+        assert_ne!(
+            rank0_stats,
+            running_mean(&nets[1]),
+            "different batches, different statistics"
+        );
+        let flats = [
+            flatten(&nets[0], &grads[0], true),
+            flatten(&nets[1], &grads[1], false),
+        ];
+        assert_eq!(flats[0].gradient_len, flats[1].gradient_len);
+        assert_eq!(
+            flats[0].gradient_len,
+            3 * 4 + 4 + 4 + 4,
+            "linear weight+bias, gamma, beta"
+        );
+        assert!(flats[1].values[flats[1].gradient_len..]
+            .iter()
+            .all(|v| *v == 0.0));
+        let mut sum = flats[0].clone();
+        for (s, o) in sum.values.iter_mut().zip(&flats[1].values) {
+            *s += o;
+        }
+        let weight_grad = |g: &GradientsParams, net: &Net| {
+            g.get::<2>(net.linear.weight.id)
+                .unwrap()
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+        };
+        let expected: Vec<f32> = weight_grad(&grads[0], &nets[0])
+            .iter()
+            .zip(weight_grad(&grads[1], &nets[1]))
+            .map(|(a, b)| a + b)
+            .collect();
+        for (net, grads) in nets.into_iter().zip(&grads) {
+            let inner = gradient_device(&net, grads).unwrap();
+            let back = unflatten(&net, &sum, &inner);
+            assert_eq!(weight_grad(&back, &net), expected);
+            let net = set_running_statistics(net, &sum);
+            assert_eq!(running_mean(&net), rank0_stats);
+        }
+    }
 }

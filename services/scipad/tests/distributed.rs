@@ -110,16 +110,32 @@ fn two_workers_train_two_epochs_using_every_snippet_once_per_epoch() {
     let port = free_port();
     let c = coord(
         &args(&[
-            "--workers", "2", "--data", "synth", "--store", "store",
-            "--set", "optim.batch_size=1", "--set", "optim.epochs=3",
-            "--set", "optim.learning_rate=0.001", "--set", "run.name=dp",
-            "--set", "run.checksum_every=1",
+            "--workers",
+            "2",
+            "--data",
+            "synth",
+            "--store",
+            "store",
+            "--set",
+            "optim.batch_size=1",
+            "--set",
+            "optim.epochs=3",
+            "--set",
+            "optim.learning_rate=0.001",
+            "--set",
+            "run.name=dp",
+            "--set",
+            "run.checksum_every=1",
         ]),
         port,
         dir.path(),
     );
     let w0 = worker(&["--data", "synth", "--store", "store"], port, dir.path());
-    let w1 = worker(&["--data", "synth", "--store", "store", "--backend", "flex"], port, dir.path());
+    let w1 = worker(
+        &["--data", "synth", "--store", "store", "--backend", "flex"],
+        port,
+        dir.path(),
+    );
     let (o0, o1) = (finish(w0, "worker", LIMIT), finish(w1, "worker", LIMIT));
     let oc = finish(c, "coordinator", LIMIT);
     assert!(o0.status.success(), "worker:\n{}", text(&o0));
@@ -138,7 +154,12 @@ fn two_workers_train_two_epochs_using_every_snippet_once_per_epoch() {
     let ledger = report["ledger"].as_array().unwrap();
     assert_eq!(ledger.len(), 3);
     for (epoch, used) in ledger.iter().enumerate() {
-        let mut used: Vec<u64> = used.as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        let mut used: Vec<u64> = used
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
         used.sort();
         assert_eq!(used, (0..snippets).collect::<Vec<_>>(), "epoch {epoch}");
     }
@@ -155,7 +176,9 @@ fn two_workers_train_two_epochs_using_every_snippet_once_per_epoch() {
     assert!(mean(2) < mean(0), "photometric {} -> {}", mean(0), mean(2));
     // Rank 0 checkpointed each epoch end; checksums agreed at every step (else the run fails).
     for step in [3, 6, 9] {
-        let ck = dir.path().join(format!("store/runs/dp/checkpoints/{step:010}/model.bpk"));
+        let ck = dir
+            .path()
+            .join(format!("store/runs/dp/checkpoints/{step:010}/model.bpk"));
         assert!(ck.is_file(), "{} missing", ck.display());
     }
     assert!(text(&oc).contains("step committed"), "{}", text(&oc));
@@ -173,12 +196,27 @@ fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
     let dir = tempfile::tempdir().unwrap();
     synth(dir.path(), 10);
     // SGD (Adam would hide a wrongly scaled gradient), BatchNorm on its running statistics,
-    // no augmentation and no tie-breaking noise: the only difference is how the batch is split.
+    // no augmentation, and the loss without its per-pixel discontinuities (minimum over
+    // sources, auto-mask ties), so float32 summation order is the only other difference.
     let common = [
-        "--data", "synth", "--store", "store", "--max-steps", "3",
-        "--set", "optim.optimizer=\"sgd\"", "--set", "optim.learning_rate=0.05",
-        "--set", "model.batch_norm=\"running\"", "--set", "data.augment=false",
-        "--set", "loss.automask_noise=0.0",
+        "--data",
+        "synth",
+        "--store",
+        "store",
+        "--max-steps",
+        "3",
+        "--set",
+        "optim.optimizer=\"sgd\"",
+        "--set",
+        "optim.learning_rate=0.05",
+        "--set",
+        "model.batch_norm=\"running\"",
+        "--set",
+        "data.augment=false",
+        "--set",
+        "loss.automask=false",
+        "--set",
+        "loss.avg_reprojection=true",
     ];
     let mut runs = Vec::new();
     for (name, workers, batch) in [("split", 2, "2"), ("whole", 1, "4")] {
@@ -187,7 +225,14 @@ fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
         let batch_set = format!("optim.batch_size={batch}");
         let name_set = format!("run.name=\"{name}\"");
         let mut a = args(&common);
-        a.extend(["--workers", workers_s.as_str(), "--set", batch_set.as_str(), "--set", name_set.as_str()]);
+        a.extend([
+            "--workers",
+            workers_s.as_str(),
+            "--set",
+            batch_set.as_str(),
+            "--set",
+            name_set.as_str(),
+        ]);
         let c = coord(&a, port, dir.path());
         let ws: Vec<Child> = (0..workers)
             .map(|_| worker(&["--data", "synth", "--store", "store"], port, dir.path()))
@@ -219,10 +264,16 @@ fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
     let moved = norm_diff(&whole, &whole_before);
     let differ = norm_diff(&split, &whole);
     eprintln!("|one SGD step| = {moved:e}; |split - whole| after 3 steps = {differ:e}");
-    assert!(moved > 1e-4, "SGD barely moved the weights ({moved:e}): the check would be vacuous");
+    assert!(
+        moved > 1e-4,
+        "SGD barely moved the weights ({moved:e}): the check would be vacuous"
+    );
     // A wrongly scaled or missing gradient part differs by the order of a step (ratio ~1).
     // float32 summation order (and per-pixel minimum / auto-mask ties it can flip) stay far below.
-    assert!(differ < 1e-2 * moved, "split differs by {differ:e}, one step moves {moved:e}");
+    assert!(
+        differ < 1e-3 * moved,
+        "split differs by {differ:e}, one step moves {moved:e}"
+    );
 }
 
 #[test]
@@ -232,24 +283,50 @@ fn bad_joins_are_refused_with_clear_errors() {
     // No coordinator: the worker retries, then names the address.
     let port = free_port();
     let o = finish(
-        worker(&["--data", "synth", "--connect-timeout", "1"], port, dir.path()),
+        worker(
+            &["--data", "synth", "--connect-timeout", "1"],
+            port,
+            dir.path(),
+        ),
         "worker",
         LIMIT,
     );
     assert!(!o.status.success());
     let log = text(&o);
-    assert!(log.contains(&format!("127.0.0.1:{port}")) && log.contains("cannot reach"), "{log}");
+    assert!(
+        log.contains(&format!("127.0.0.1:{port}")) && log.contains("cannot reach"),
+        "{log}"
+    );
 
     // A worker given its own, different configuration; then a rank collision.
     let port = free_port();
     let c = coord(
-        &args(&["--workers", "2", "--data", "synth", "--store", "store", "--set", "optim.batch_size=1", "--heartbeat-timeout", "5"]),
+        &args(&[
+            "--workers",
+            "2",
+            "--data",
+            "synth",
+            "--store",
+            "store",
+            "--set",
+            "optim.batch_size=1",
+            "--heartbeat-timeout",
+            "5",
+        ]),
         port,
         dir.path(),
     );
-    std::fs::write(dir.path().join("other.toml"), "[optim]\nlearning_rate = 0.5\n").unwrap();
+    std::fs::write(
+        dir.path().join("other.toml"),
+        "[optim]\nlearning_rate = 0.5\n",
+    )
+    .unwrap();
     let o = finish(
-        worker(&["--data", "synth", "--config", "other.toml"], port, dir.path()),
+        worker(
+            &["--data", "synth", "--config", "other.toml"],
+            port,
+            dir.path(),
+        ),
         "worker",
         LIMIT,
     );
@@ -259,7 +336,11 @@ fn bad_joins_are_refused_with_clear_errors() {
 
     let first = worker(&["--data", "synth", "--rank", "1"], port, dir.path());
     std::thread::sleep(Duration::from_millis(1500));
-    let o = finish(worker(&["--data", "synth", "--rank", "1"], port, dir.path()), "worker", LIMIT);
+    let o = finish(
+        worker(&["--data", "synth", "--rank", "1"], port, dir.path()),
+        "worker",
+        LIMIT,
+    );
     assert!(!o.status.success());
     let log = text(&o);
     assert!(log.contains("rank 1 is already taken"), "{log}");
@@ -271,7 +352,10 @@ fn bad_joins_are_refused_with_clear_errors() {
     let o = finish(c, "coordinator", LIMIT);
     assert!(!o.status.success());
     let log = text(&o);
-    assert!(log.contains("sent no heartbeat") && log.contains("rank 1"), "{log}");
+    assert!(
+        log.contains("sent no heartbeat") && log.contains("rank 1"),
+        "{log}"
+    );
 }
 
 #[test]
@@ -280,13 +364,32 @@ fn one_step_on_ndarray() {
     synth(dir.path(), 6);
     let port = free_port();
     let c = coord(
-        &args(&["--workers", "2", "--data", "synth", "--store", "store", "--max-steps", "1", "--set", "optim.batch_size=1"]),
+        &args(&[
+            "--workers",
+            "2",
+            "--data",
+            "synth",
+            "--store",
+            "store",
+            "--max-steps",
+            "1",
+            "--set",
+            "optim.batch_size=1",
+        ]),
         port,
         dir.path(),
     );
     let ws = [
-        worker(&["--data", "synth", "--backend", "ndarray"], port, dir.path()),
-        worker(&["--data", "synth", "--backend", "ndarray"], port, dir.path()),
+        worker(
+            &["--data", "synth", "--backend", "ndarray"],
+            port,
+            dir.path(),
+        ),
+        worker(
+            &["--data", "synth", "--backend", "ndarray"],
+            port,
+            dir.path(),
+        ),
     ];
     for w in ws {
         let o = finish(w, "worker", LIMIT);
@@ -307,7 +410,18 @@ fn one_step_on_wgpu() {
     synth(dir.path(), 6);
     let port = free_port();
     let c = coord(
-        &args(&["--workers", "2", "--data", "synth", "--store", "store", "--max-steps", "1", "--set", "optim.batch_size=1"]),
+        &args(&[
+            "--workers",
+            "2",
+            "--data",
+            "synth",
+            "--store",
+            "store",
+            "--max-steps",
+            "1",
+            "--set",
+            "optim.batch_size=1",
+        ]),
         port,
         dir.path(),
     );

@@ -50,7 +50,9 @@ struct Args {
 fn run(args: Args) -> anyhow::Result<()> {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
     match args.log_format.as_str() {
         "human" => builder.init(),
         "json" => builder.json().init(),
@@ -69,7 +71,10 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
     tracing::info!(config = %config.to_json(), "effective configuration");
-    let workers = args.workers.or(launch.world_size.map(|w| w as usize)).unwrap_or(1);
+    let workers = args
+        .workers
+        .or(launch.world_size.map(|w| w as usize))
+        .unwrap_or(1);
     let listen = match args.listen {
         Some(a) => a,
         None => {

@@ -230,22 +230,43 @@ impl TrainObserver for Progress {
 }
 
 /// Joins the coordinator's run.
-fn run_distributed(args: &Args, coordinator: String, launch: &scipad_dist::env::LaunchEnv) -> anyhow::Result<()> {
-    if !args.set.is_empty() || args.max_steps.is_some() || args.batch_size.is_some() || args.name.is_some() {
+fn run_distributed(
+    args: &Args,
+    coordinator: String,
+    launch: &scipad_dist::env::LaunchEnv,
+) -> anyhow::Result<()> {
+    if !args.set.is_empty()
+        || args.max_steps.is_some()
+        || args.batch_size.is_some()
+        || args.name.is_some()
+    {
         anyhow::bail!(
             "--set, --max-steps, --batch-size and --name belong to the coordinator, which sends the run's \
              configuration; give them to scipad-coord"
         );
     }
-    let backend = args.backend.as_deref().map(BackendKind::parse).transpose()?;
+    let backend = args
+        .backend
+        .as_deref()
+        .map(BackendKind::parse)
+        .transpose()?;
     // A configuration file given to a worker must be the run's: compare digests at join.
     let config_digest = match &args.config {
-        Some(path) => Some(scipad_dist::config_digest(&TrainConfig::load(Some(path), &[])?)),
+        Some(path) => Some(scipad_dist::config_digest(&TrainConfig::load(
+            Some(path),
+            &[],
+        )?)),
         None => None,
     };
-    let loopback = coordinator.starts_with("127.") || coordinator.starts_with("localhost") || coordinator.starts_with("[::1]");
+    let loopback = coordinator.starts_with("127.")
+        || coordinator.starts_with("localhost")
+        || coordinator.starts_with("[::1]");
     let listen = args.listen.unwrap_or_else(|| {
-        if loopback { "127.0.0.1:0".parse().unwrap() } else { "0.0.0.0:0".parse().unwrap() }
+        if loopback {
+            "127.0.0.1:0".parse().unwrap()
+        } else {
+            "0.0.0.0:0".parse().unwrap()
+        }
     });
     let options = scipad_dist::worker::WorkerOptions {
         coordinator,
