@@ -60,7 +60,7 @@ async fn ring(world: usize) -> Vec<RingMember> {
     for l in listeners {
         let (inbox, rx) = RingInbox::new();
         tokio::spawn(
-            tonic::transport::Server::builder()
+            scipad_dist::ring::server_builder()
                 .add_service(inbox.into_service())
                 .serve_with_incoming(TcpListenerStream::new(l)),
         );

@@ -634,7 +634,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             tokio::time::sleep(Duration::from_millis(500)).await;
         }
     };
-    tonic::transport::Server::builder()
+    crate::ring::server_builder()
         .add_service(service)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), ended)
         .await

@@ -32,6 +32,22 @@ use crate::error::{DistError, Result};
 /// Elements per chunk: 1 MiB of float32.
 pub const CHUNK_ELEMENTS: usize = 1 << 18;
 
+/// HTTP/2 flow-control windows. The 64 KiB default caps a stream at one window per round
+/// trip (~30 MB/s on loopback); megabytes in flight keep the link busy.
+pub const HTTP2_STREAM_WINDOW: u32 = 16 << 20;
+pub const HTTP2_CONNECTION_WINDOW: u32 = 32 << 20;
+/// Frames of 1 MiB instead of HTTP/2's 16 KiB default: fewer frames per chunk.
+pub const HTTP2_MAX_FRAME: u32 = 1 << 20;
+
+/// A tonic server builder with scipad's HTTP/2 windows (use it for every scipad server).
+pub fn server_builder() -> tonic::transport::Server {
+    tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .initial_stream_window_size(Some(HTTP2_STREAM_WINDOW))
+        .initial_connection_window_size(Some(HTTP2_CONNECTION_WINDOW))
+        .max_frame_size(HTTP2_MAX_FRAME)
+}
+
 /// The receiving half: the gRPC service that puts the previous rank's chunks in an inbox.
 #[derive(Clone)]
 pub struct RingInbox {
@@ -107,7 +123,10 @@ pub async fn connect_channel(address: &str, patience: Duration) -> Result<Channe
             message: e.to_string(),
         })?
         .connect_timeout(Duration::from_secs(5))
-        .tcp_nodelay(true);
+        .tcp_nodelay(true)
+        .initial_stream_window_size(Some(HTTP2_STREAM_WINDOW))
+        .initial_connection_window_size(Some(HTTP2_CONNECTION_WINDOW))
+        .max_frame_size(HTTP2_MAX_FRAME);
     let started = Instant::now();
     let mut wait = Duration::from_millis(100);
     loop {

@@ -118,7 +118,7 @@ pub fn run_worker(
     });
     let (inbox, inbox_rx) = RingInbox::new();
     let server = rt.spawn(
-        tonic::transport::Server::builder()
+        crate::ring::server_builder()
             .add_service(inbox.into_service())
             .serve_with_incoming(TcpListenerStream::new(listener)),
     );
