@@ -41,8 +41,10 @@ pub struct CoordinatorOptions {
     pub workers: usize,
     pub config: TrainConfig,
     pub listen: SocketAddr,
-    /// A worker silent for longer is lost.
+    /// A worker silent for longer (once the world is complete) is lost.
     pub heartbeat_timeout: Duration,
+    /// The world must be complete this long after the coordinator starts.
+    pub join_timeout: Duration,
 }
 
 /// One committed step, as the coordinator aggregated it.
@@ -86,6 +88,8 @@ struct Member {
 #[derive(Default)]
 struct State {
     members: Vec<Option<Member>>,
+    /// Every rank joined (the rendezvous is over; ranks are fixed from here on).
+    complete: bool,
     committed: u64,
     /// Commits received for step `committed + 1`, by rank.
     pending: Vec<Option<CommitRequest>>,
@@ -187,6 +191,23 @@ impl Shared {
 
 struct Service(Arc<Shared>);
 
+/// Frees a rank whose Join was cancelled before the world was complete.
+struct FreeRankOnDrop {
+    shared: Arc<Shared>,
+    rank: usize,
+}
+
+impl Drop for FreeRankOnDrop {
+    fn drop(&mut self) {
+        let mut s = self.shared.state.lock().unwrap();
+        if !s.complete {
+            if let Some(m) = s.members[self.rank].take() {
+                tracing::warn!(rank = self.rank, host = %m.hostname, "worker left before the world was complete; its rank is free again");
+            }
+        }
+    }
+}
+
 #[tonic::async_trait]
 impl Coordinator for Service {
     async fn join(
@@ -216,7 +237,7 @@ impl Coordinator for Service {
         }
         let rank = {
             let mut s = sh.state.lock().unwrap();
-            if s.members.iter().all(Option::is_some) {
+            if s.complete {
                 return Err(Status::failed_precondition(format!(
                     "the world of {} workers is complete; this run takes no more",
                     sh.world
@@ -250,17 +271,32 @@ impl Coordinator for Service {
                 backend: r.backend.clone(),
                 last_heartbeat: Instant::now(),
             });
+            if s.members.iter().all(Option::is_some) {
+                s.complete = true;
+                // Silence counts from here: workers start their heartbeats when Join returns.
+                for m in s.members.iter_mut().flatten() {
+                    m.last_heartbeat = Instant::now();
+                }
+            }
             rank
         };
         sh.changed.notify_waiters();
+        // A worker that goes away while waiting (its Join is cancelled) frees its rank.
+        let guard = FreeRankOnDrop {
+            shared: sh.clone(),
+            rank,
+        };
         let peers = sh
             .wait_for(|s| {
-                s.members
-                    .iter()
-                    .map(|m| m.as_ref().map(|m| m.address.clone()))
-                    .collect::<Option<Vec<_>>>()
+                s.complete.then(|| {
+                    s.members
+                        .iter()
+                        .map(|m| m.as_ref().map(|m| m.address.clone()).unwrap_or_default())
+                        .collect::<Vec<_>>()
+                })
             })
             .await?;
+        std::mem::forget(guard);
         if rank == 0 {
             tracing::info!(
                 world = sh.world,
@@ -596,6 +632,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     let watchdog = {
         let sh = shared.clone();
         let timeout = options.heartbeat_timeout;
+        let join_timeout = options.join_timeout;
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(Duration::from_millis(250)).await;
@@ -604,16 +641,29 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
                     if s.finished || s.failure.is_some() {
                         return;
                     }
-                    s.members.iter().enumerate().find_map(|(rank, m)| {
-                        m.as_ref()
-                            .filter(|m| m.last_heartbeat.elapsed() > timeout)
-                            .map(|m| {
-                                format!(
+                    if !s.complete {
+                        if sh.started.elapsed() > join_timeout {
+                            let joined = s.members.iter().filter(|m| m.is_some()).count();
+                            Some(format!(
+                                "only {joined} of {} workers joined within {:.0} s (--join-timeout)",
+                                sh.world,
+                                join_timeout.as_secs_f64()
+                            ))
+                        } else {
+                            None
+                        }
+                    } else {
+                        s.members.iter().enumerate().find_map(|(rank, m)| {
+                            m.as_ref()
+                                .filter(|m| m.last_heartbeat.elapsed() > timeout)
+                                .map(|m| {
+                                    format!(
                                 "worker rank {rank} ({} at {}, {}) sent no heartbeat for {:.0} s",
                                 m.hostname, m.address, m.backend, timeout.as_secs_f64()
                             )
-                            })
-                    })
+                                })
+                        })
+                    }
                 };
                 if let Some(message) = lost {
                     sh.fail(message);

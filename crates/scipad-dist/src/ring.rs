@@ -13,6 +13,7 @@
 //! Segments travel in chunks of [`CHUNK_ELEMENTS`] (1 MiB), interleaved send / receive, so a
 //! chunk is on the wire while the previous one is being added.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -108,6 +109,9 @@ pub struct RingMember {
     inbox: Arc<Mutex<mpsc::UnboundedReceiver<RingChunk>>>,
     /// How long to wait for the previous rank's next chunk before giving up.
     pub receive_timeout: Duration,
+    /// Set when the run is over elsewhere (the coordinator said so): a waiting receive
+    /// gives up within a second instead of waiting out `receive_timeout`.
+    pub abort: Arc<AtomicBool>,
 }
 
 /// Connects to `address` (a `host:port`), retrying with back-off for up to `patience`.
@@ -180,6 +184,7 @@ impl RingMember {
             next_address,
             inbox: Arc::new(Mutex::new(inbox)),
             receive_timeout: Duration::from_secs(120),
+            abort: Arc::new(AtomicBool::new(false)),
         })
     }
 
@@ -235,14 +240,25 @@ impl RingMember {
                 if c < recv_chunks {
                     let lo = recv.start + c * CHUNK_ELEMENTS;
                     let hi = (lo + CHUNK_ELEMENTS).min(recv.end);
-                    let chunk = match tokio::time::timeout(self.receive_timeout, inbox.recv()).await {
-                        Ok(Some(chunk)) => chunk,
-                        Ok(None) => return Err(DistError::Ring(format!("rank {r}: the inbox closed"))),
-                        Err(_) => {
-                            return Err(DistError::Ring(format!(
-                                "rank {r}: no ring traffic from rank {prev} for {} s (step {step}, phase {phase})",
-                                self.receive_timeout.as_secs()
-                            )))
+                    let waiting = Instant::now();
+                    let chunk = loop {
+                        match tokio::time::timeout(Duration::from_secs(1), inbox.recv()).await {
+                            Ok(Some(chunk)) => break chunk,
+                            Ok(None) => {
+                                return Err(DistError::Ring(format!("rank {r}: the inbox closed")))
+                            }
+                            Err(_) if self.abort.load(Ordering::SeqCst) => {
+                                return Err(DistError::RunFailed(format!(
+                                    "rank {r}: the run ended elsewhere during the all-reduce of step {step}"
+                                )))
+                            }
+                            Err(_) if waiting.elapsed() >= self.receive_timeout => {
+                                return Err(DistError::Ring(format!(
+                                    "rank {r}: no ring traffic from rank {prev} for {} s (step {step}, phase {phase})",
+                                    self.receive_timeout.as_secs()
+                                )))
+                            }
+                            Err(_) => {}
                         }
                     };
                     self.check(&chunk, step, phase, lo, hi - lo, prev)?;

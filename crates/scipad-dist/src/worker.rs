@@ -181,6 +181,32 @@ fn train_under_coordinator(
         config.run.store = s.clone();
     }
 
+    // Heartbeats start at once: loading the weights, the model and the dataset can take a
+    // while, and the coordinator counts silence from the moment the world is complete.
+    // A coordinator that says the run is over stops the loop.
+    let stopped = Arc::new(AtomicBool::new(false));
+    let heartbeat = {
+        let mut c = coord.clone();
+        let stopped = stopped.clone();
+        rt.spawn(async move {
+            loop {
+                let reply = c
+                    .heartbeat(HeartbeatRequest {
+                        generation,
+                        rank,
+                        step: 0,
+                    })
+                    .await;
+                if let Ok(r) = reply {
+                    if !r.get_ref().running {
+                        stopped.store(true, Ordering::SeqCst);
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+        })
+    };
+
     // The initial weights, so every replica starts identical.
     let mut weights = Vec::with_capacity(joined.weights_bytes as usize);
     let mut stream = rt
@@ -227,7 +253,7 @@ fn train_under_coordinator(
             joined.dataset_snippets
         )));
     }
-    let ring = rt.block_on(RingMember::connect(
+    let mut ring = rt.block_on(RingMember::connect(
         rank as usize,
         world as usize,
         generation,
@@ -235,30 +261,7 @@ fn train_under_coordinator(
         inbox_rx,
         options.connect_patience,
     ))?;
-
-    // Heartbeats on the runtime; a coordinator that says the run is over stops the loop.
-    let stopped = Arc::new(AtomicBool::new(false));
-    let heartbeat = {
-        let mut c = coord.clone();
-        let stopped = stopped.clone();
-        rt.spawn(async move {
-            loop {
-                let reply = c
-                    .heartbeat(HeartbeatRequest {
-                        generation,
-                        rank,
-                        step: 0,
-                    })
-                    .await;
-                if let Ok(r) = reply {
-                    if !r.get_ref().running {
-                        stopped.store(true, Ordering::SeqCst);
-                    }
-                }
-                tokio::time::sleep(Duration::from_millis(500)).await;
-            }
-        })
-    };
+    ring.abort = stopped.clone();
 
     observer.on_start(&RunInfo {
         dataset: loader.dataset().describe(),

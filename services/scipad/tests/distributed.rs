@@ -311,7 +311,7 @@ fn bad_joins_are_refused_with_clear_errors() {
             "--set",
             "optim.batch_size=1",
             "--heartbeat-timeout",
-            "5",
+            "3",
         ]),
         port,
         dir.path(),
@@ -345,17 +345,48 @@ fn bad_joins_are_refused_with_clear_errors() {
     let log = text(&o);
     assert!(log.contains("rank 1 is already taken"), "{log}");
 
-    // The first worker is stopped: the coordinator notices the lost heartbeat and fails.
+    // A worker that dies while waiting for the others frees its rank: a new one takes it,
+    // the world completes and training starts.
     let mut first = first;
     first.kill().unwrap();
     let _ = first.wait();
+    std::thread::sleep(Duration::from_millis(500));
+    let mut w1 = worker(&["--data", "synth", "--rank", "1"], port, dir.path());
+    let mut w0 = worker(&["--data", "synth", "--rank", "0"], port, dir.path());
+    // Kill rank 0 once training is under way (step 2 ends the first epoch and is checkpointed): the coordinator notices the silence and fails
+    // the run, naming the worker; the survivor is told and exits with an error too.
+    let started = Instant::now();
+    let mut c = c;
+    while !dir
+        .path()
+        .join("store/runs/run-0/checkpoints/0000000002")
+        .exists()
+    {
+        let exited = [c.try_wait(), w0.try_wait(), w1.try_wait()];
+        if started.elapsed() > LIMIT || exited.iter().any(|e| matches!(e, Ok(Some(_)))) {
+            let _ = (c.kill(), w0.kill(), w1.kill());
+            let logs: Vec<String> = [c, w0, w1]
+                .into_iter()
+                .map(|p| text(&p.wait_with_output().unwrap()))
+                .collect();
+            panic!("no first checkpoint:\n{}", logs.join("\n----\n"));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    w0.kill().unwrap();
+    let _ = w0.wait();
     let o = finish(c, "coordinator", LIMIT);
     assert!(!o.status.success());
     let log = text(&o);
+    // Whichever notices first: the coordinator's watchdog (silence), or the survivor whose
+    // ring stream to rank 0 broke (it reports through Abort). Both name rank 0.
     assert!(
-        log.contains("sent no heartbeat") && log.contains("rank 1"),
+        log.contains("rank 0")
+            && (log.contains("sent no heartbeat") || log.contains("sending to rank 0")),
         "{log}"
     );
+    let o = finish(w1, "surviving worker", LIMIT);
+    assert!(!o.status.success(), "{}", text(&o));
 }
 
 #[test]

@@ -42,6 +42,9 @@ struct Args {
     /// Seconds without a heartbeat after which a worker counts as lost.
     #[arg(long, default_value_t = 30)]
     heartbeat_timeout: u64,
+    /// Seconds to wait for all workers to join before giving up.
+    #[arg(long, default_value_t = 600)]
+    join_timeout: u64,
     /// Log format on stderr: human or json.
     #[arg(long, default_value = "human")]
     log_format: String,
@@ -90,6 +93,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         config,
         listen,
         heartbeat_timeout: Duration::from_secs(args.heartbeat_timeout),
+        join_timeout: Duration::from_secs(args.join_timeout),
     };
     let rt = tokio::runtime::Runtime::new()?;
     let report = rt.block_on(scipad_dist::coordinator::run_coordinator(options))?;
