@@ -6,7 +6,9 @@
 //! (11.7 M, 47 MB), with 2 and 4 ring members in this process (each with its own gRPC
 //! server and client on 127.0.0.1). Bus bandwidth is NCCL's definition:
 //! bytes × 2(N−1)/N / time, comparable with one link's bandwidth. Raw TCP: one std
-//! TcpStream pair on loopback moving 1 GiB in 1 MiB writes.
+//! TcpStream pair on loopback moving 1 GiB in 1 MiB writes; and a raw TCP ring: the same
+//! per-rank traffic between N threads over plain sockets (what the cores allow with N
+//! members sharing them).
 
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};
@@ -46,6 +48,56 @@ fn raw_tcp_gbps() -> f64 {
     }
     reader.join().unwrap();
     total as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// The same ring traffic over plain loopback TCP, no gRPC and no arithmetic: `world` threads,
+/// each writing 2(N−1)/N of `bytes` to the next while a reader drains the previous. The
+/// upper bound for any ring all-reduce on this machine with `world` members sharing its cores.
+fn raw_tcp_ring_bus_gbps(world: usize, bytes: usize) -> f64 {
+    let per_rank = bytes * 2 * (world - 1) / world;
+    let listeners: Vec<_> = (0..world)
+        .map(|_| std::net::TcpListener::bind("127.0.0.1:0").unwrap())
+        .collect();
+    let addrs: Vec<_> = listeners.iter().map(|l| l.local_addr().unwrap()).collect();
+    let readers: Vec<_> = listeners
+        .into_iter()
+        .map(|l| {
+            std::thread::spawn(move || {
+                let (mut s, _) = l.accept().unwrap();
+                let mut buf = vec![0u8; 1 << 20];
+                let mut got = 0;
+                while got < per_rank {
+                    let n = s.read(&mut buf).unwrap();
+                    assert!(n > 0);
+                    got += n;
+                }
+            })
+        })
+        .collect();
+    let t = Instant::now();
+    let writers: Vec<_> = (0..world)
+        .map(|r| {
+            let to = addrs[(r + 1) % world];
+            std::thread::spawn(move || {
+                let mut s = std::net::TcpStream::connect(to).unwrap();
+                s.set_nodelay(true).unwrap();
+                let buf = vec![1u8; 1 << 20];
+                let mut sent = 0;
+                while sent < per_rank {
+                    let n = (per_rank - sent).min(buf.len());
+                    s.write_all(&buf[..n]).unwrap();
+                    sent += n;
+                }
+            })
+        })
+        .collect();
+    for w in writers {
+        w.join().unwrap();
+    }
+    for r in readers {
+        r.join().unwrap();
+    }
+    per_rank as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
 async fn ring(world: usize) -> Vec<RingMember> {
