@@ -176,16 +176,20 @@ fn main() {
             let secs = rt.block_on(time_all_reduce(world, len, reps));
             let bytes = (len * 4) as f64;
             let bus = bytes * 2.0 * (world - 1) as f64 / world as f64 / secs / 1e9;
+            let raw_ring = raw_tcp_ring_bus_gbps(world, len * 4);
             println!(
-                "{name:>24} ({:.0} MB) world {world}: {:.1} ms/all-reduce, bus bandwidth {bus:.2} GB/s = {:.0} % of raw TCP",
+                "{name:>24} ({:.0} MB) world {world}: {:.1} ms/all-reduce, bus bandwidth {bus:.2} GB/s \
+                 = {:.0} % of raw TCP, {:.0} % of a raw TCP ring ({raw_ring:.2} GB/s)",
                 bytes / 1e6,
                 secs * 1e3,
-                100.0 * bus / tcp
+                100.0 * bus / tcp,
+                100.0 * bus / raw_ring
             );
-            rows.push(
-                serde_json::json!({"buffer": name, "megabytes": bytes / 1e6, "world": world,
-                "ms": secs * 1e3, "bus_gbps": bus, "fraction_of_tcp": bus / tcp}),
-            );
+            rows.push(serde_json::json!({
+                "buffer": name, "megabytes": bytes / 1e6, "world": world, "ms": secs * 1e3,
+                "bus_gbps": bus, "fraction_of_tcp": bus / tcp,
+                "raw_tcp_ring_bus_gbps": raw_ring, "fraction_of_raw_ring": bus / raw_ring,
+            }));
         }
     }
     if !json.is_empty() {
