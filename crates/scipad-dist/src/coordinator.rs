@@ -314,6 +314,7 @@ impl Coordinator for Service {
             weights_bytes: sh.weights.len() as u64,
             dataset_snippets: sh.snippets as u64,
             total_steps: sh.total_steps,
+            steps_per_epoch: sh.per_epoch,
         }))
     }
 

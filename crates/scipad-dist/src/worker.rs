@@ -266,7 +266,7 @@ fn train_under_coordinator(
     observer.on_start(&RunInfo {
         dataset: loader.dataset().describe(),
         snippets: loader.len(),
-        steps_per_epoch: 0,
+        steps_per_epoch: joined.steps_per_epoch,
         total_steps: joined.total_steps,
         run_dir: scipad_train::trainer::run_dir(&config),
         pretrained: Vec::new(),
@@ -362,12 +362,20 @@ fn train_under_coordinator(
             steps += 1;
             if lease.checkpoint && rank == 0 {
                 let dir = checkpoint_dir(&config, step);
+                // The single-process loop's convention: at an epoch's end, the next epoch
+                // with nothing done; otherwise this epoch and the batches applied so far.
+                let done_in_epoch = (step - 1) % joined.steps_per_epoch.max(1) + 1;
+                let (epoch, batches_done) = if done_in_epoch == joined.steps_per_epoch {
+                    (lease.epoch + 1, 0)
+                } else {
+                    (lease.epoch, done_in_epoch)
+                };
                 trainer.save_checkpoint(
                     &dir,
                     &CheckpointState {
                         step,
-                        epoch: lease.epoch,
-                        batches_done: 0,
+                        epoch,
+                        batches_done,
                         learning_rate: lease.learning_rate,
                         last: metrics,
                     },

@@ -180,6 +180,13 @@ fn two_workers_train_two_epochs_using_every_snippet_once_per_epoch() {
             .path()
             .join(format!("store/runs/dp/checkpoints/{step:010}/model.bpk"));
         assert!(ck.is_file(), "{} missing", ck.display());
+        // The data cursor: an epoch's end checkpoints as "next epoch, nothing done yet".
+        let state: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(ck.with_file_name("state.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(state["epoch"], step / 3, "{state}");
+        assert_eq!(state["batches_done"], 0, "{state}");
     }
     assert!(text(&oc).contains("step committed"), "{}", text(&oc));
 }
