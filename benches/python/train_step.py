@@ -58,12 +58,15 @@ Known differences from the Rust bench (none changes the amount of work):
     0 / -2 / +2) but u comes from torch's generator, not the Rust xorshift;
   - weights are initialised by PyTorch (same distributions as burn, different numbers);
   - nearest x2 upsampling is F.interpolate (Rust: reshape + expand; same values/gradient);
-    bilinear resizes are F.interpolate (Rust: two matmuls with interpolation matrices).
+    bilinear resizes are F.interpolate (Rust: two matmuls with interpolation matrices);
+  - --dtype bf16 is torch.autocast (convs AND linears/matmuls in bf16, BN/activations then
+    run on bf16 tensors); the Rust bf16 mode (run.precision, scipad_model::precision) casts
+    only the convolutions and returns float32. --dtype bf16-conv reproduces the Rust mode.
 
 Usage: train_step.py [--pose scipad|baseline] [--height 192] [--width 640] [--batch 8]
                      [--warmup 3] [--steps 10] [--device cuda|cpu]
                      [--compile none|default|reduce-overhead|max-autotune] [--channels-last]
-                     [--tf32 on|off] [--dtype fp32|bf16] [--json FILE] [--check-learning]
+                     [--tf32 on|off] [--dtype fp32|bf16|bf16-conv] [--json FILE] [--check-learning]
 Needs only Python 3 and torch.
 """
 
@@ -94,9 +97,24 @@ POSE_OUTPUT_SCALE = 0.01
 NUM_SCALES = 4
 
 
+# ------------------------------------------------------- conv precision (precision.rs)
+CONV_DTYPE = None  # --dtype bf16-conv: every convolution in bf16, float32 in and out
+
+
+class Conv2d(nn.Conv2d):
+    """nn.Conv2d; with CONV_DTYPE set, input, weight and bias are cast to it and the output
+    back to float32 (scipad_model::precision::conv2d, the Rust `run.precision = "bf16"`)."""
+
+    def forward(self, x):
+        if CONV_DTYPE is None:
+            return super().forward(x)
+        bias = None if self.bias is None else self.bias.to(CONV_DTYPE)
+        return self._conv_forward(x.to(CONV_DTYPE), self.weight.to(CONV_DTYPE), bias).float()
+
+
 # ------------------------------------------------------------------ ResNet (resnet.rs)
 def conv_kxk(in_c, out_c, k, stride):
-    conv = nn.Conv2d(in_c, out_c, k, stride=stride, padding=k // 2, bias=False)
+    conv = Conv2d(in_c, out_c, k, stride=stride, padding=k // 2, bias=False)
     nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
     return conv
 
@@ -138,7 +156,7 @@ class ResnetEncoder(nn.Module):
     def __init__(self, resnet50=False, in_channels=3, base_width=64, num_layers=4):
         super().__init__()
         w = base_width
-        self.conv1 = nn.Conv2d(in_channels, w, 7, stride=2, padding=3, bias=False)
+        self.conv1 = Conv2d(in_channels, w, 7, stride=2, padding=3, bias=False)
         nn.init.kaiming_normal_(self.conv1.weight, mode="fan_out", nonlinearity="relu")
         self.bn1 = nn.BatchNorm2d(w)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
@@ -171,7 +189,7 @@ class ResnetEncoder(nn.Module):
 class ReflectConv3x3(nn.Module):
     def __init__(self, in_c, out_c):
         super().__init__()
-        self.conv = nn.Conv2d(in_c, out_c, 3)  # bias, no padding: the pad is explicit
+        self.conv = Conv2d(in_c, out_c, 3)  # bias, no padding: the pad is explicit
 
     def forward(self, x):
         return self.conv(F.pad(x, (1, 1, 1, 1), mode="reflect"))
@@ -226,10 +244,10 @@ def disp_to_depth(disp, min_depth=MIN_DEPTH, max_depth=MAX_DEPTH):
 class PoseDecoder(nn.Module):
     def __init__(self, enc_c=512, hidden=256):
         super().__init__()
-        self.squeeze = nn.Conv2d(enc_c, hidden, 1)
-        self.pose_0 = nn.Conv2d(hidden, hidden, 3, padding=1)
-        self.pose_1 = nn.Conv2d(hidden, hidden, 3, padding=1)
-        self.pose_2 = nn.Conv2d(hidden, 6, 1)
+        self.squeeze = Conv2d(enc_c, hidden, 1)
+        self.pose_0 = Conv2d(hidden, hidden, 3, padding=1)
+        self.pose_1 = Conv2d(hidden, hidden, 3, padding=1)
+        self.pose_2 = Conv2d(hidden, 6, 1)
 
     def forward(self, last):
         x = F.relu(self.squeeze(last))
@@ -347,9 +365,9 @@ def absolute_positions(h, w, device):
 class PositionEmbedding(nn.Module):
     def __init__(self, in_c, e):
         super().__init__()
-        self.conv1 = nn.Conv2d(in_c, e, 1)
+        self.conv1 = Conv2d(in_c, e, 1)
         self.norm = nn.BatchNorm2d(e)
-        self.conv2 = nn.Conv2d(e, e, 1)
+        self.conv2 = Conv2d(e, e, 1)
 
     def forward(self, x):
         return self.conv2(self.norm(F.relu(self.conv1(x))))
@@ -372,8 +390,8 @@ class Pca(nn.Module):
 class Hpei(nn.Module):
     def __init__(self, sem=(64, 128, 256, 512), e=96):
         super().__init__()
-        self.reduce = nn.ModuleList([nn.Conv2d(e, sem[i], 1) for i in range(3)])
-        self.convs = nn.ModuleList([nn.Conv2d(sem[i], sem[i + 1], 3, padding=1) for i in range(3)])
+        self.reduce = nn.ModuleList([Conv2d(e, sem[i], 1) for i in range(3)])
+        self.convs = nn.ModuleList([Conv2d(sem[i], sem[i + 1], 3, padding=1) for i in range(3)])
         self.gates = nn.Parameter(torch.zeros(3))
         self.down = nn.AvgPool2d(2)
 
@@ -392,7 +410,7 @@ class Hpei(nn.Module):
 class ScipadPoseDecoder(nn.Module):
     def __init__(self, in_c=512, squeeze=256, hidden=64):
         super().__init__()
-        self.squeeze = nn.Conv2d(in_c, squeeze, 1)
+        self.squeeze = Conv2d(in_c, squeeze, 1)
         self.fc1 = nn.Linear(squeeze, hidden)
         self.fc2 = nn.Linear(hidden, 6)
 
@@ -603,8 +621,10 @@ def main():
     ap.add_argument("--compile", choices=["none", "default", "reduce-overhead", "max-autotune"], default="none")
     ap.add_argument("--channels-last", action="store_true")
     ap.add_argument("--tf32", choices=["on", "off"], default="off")
-    ap.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32",
-                    help="bf16: torch.autocast around the networks, geometry and loss in fp32")
+    ap.add_argument("--dtype", choices=["fp32", "bf16", "bf16-conv"], default="fp32",
+                    help="bf16: torch.autocast around the networks, geometry and loss in fp32; "
+                         "bf16-conv: only the convolutions in bf16, float32 in and out (as Rust's "
+                         "run.precision = \"bf16\")")
     ap.add_argument("--caffe", choices=["slices", "unfold"], default="slices",
                     help="CAFFE affinity: d^2 shifted slices as the Rust code (default), or F.unfold as the released code")
     ap.add_argument("--preload", action="store_true",
@@ -629,6 +649,8 @@ def main():
         torch.backends.cudnn.benchmark = True
     torch.manual_seed(args.seed)
     amp_dtype = torch.bfloat16 if args.dtype == "bf16" else None
+    global CONV_DTYPE
+    CONV_DTYPE = torch.bfloat16 if args.dtype == "bf16-conv" else None
 
     counts = all_param_counts()
     counts_match = counts == RUST_PARAM_COUNTS
