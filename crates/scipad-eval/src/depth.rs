@@ -4,7 +4,12 @@
 //! Per image: keep pixels with `min_depth < gt < max_depth` (1e-3 and 80 m) inside the mask,
 //! multiply the prediction by `median(gt) / median(pred)` over those pixels (monocular
 //! models have no scale), clamp it to `[min_depth, max_depth]`, compute the errors; the
-//! reported numbers are the means over images. Sums are accumulated in f64.
+//! reported numbers are the means over images. Sums are accumulated in f64; the δ thresholds
+//! compare `max(gt / pred, pred / gt)` computed in `f32`, as NumPy does on `float32` arrays,
+//! so a pixel on a threshold falls on the same side as in the reference script.
+//!
+//! The whole-split protocols (Eigen crop, improved ground truth, Make3D) are in
+//! [`crate::protocol`]; [`DepthImage`] is the map type they share.
 
 use serde::{Deserialize, Serialize};
 
@@ -28,7 +33,37 @@ pub struct DepthErrors {
     pub a3: f64,
 }
 
-/// Why a depth map could not be evaluated.
+/// A row-major `height × width` map of `f32` (depth in metres, or disparity).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct DepthImage {
+    pub height: usize,
+    pub width: usize,
+    pub data: Vec<f32>,
+}
+
+impl DepthImage {
+    /// # Panics
+    /// If `data.len() != height * width`.
+    pub fn new(height: usize, width: usize, data: Vec<f32>) -> Self {
+        assert_eq!(
+            data.len(),
+            height * width,
+            "{height}x{width} map with {} values",
+            data.len()
+        );
+        DepthImage {
+            height,
+            width,
+            data,
+        }
+    }
+
+    pub fn get(&self, row: usize, col: usize) -> f32 {
+        self.data[row * self.width + col]
+    }
+}
+
+/// Why a depth map or a split could not be evaluated.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DepthEvalError {
     #[error("prediction has {pred} pixels but the ground truth has {gt}")]
@@ -37,6 +72,19 @@ pub enum DepthEvalError {
     NoValidPixels { min: f32, max: f32 },
     #[error("the prediction is not positive on the valid pixels (median {median})")]
     NonPositivePrediction { median: f64 },
+    #[error("{pred} predictions but {gt} ground-truth maps")]
+    CountMismatch { pred: usize, gt: usize },
+    #[error("image {index}: {what}")]
+    BadImage { index: usize, what: String },
+    #[error("image {index}: prediction is {value} at row {row}, column {col}")]
+    NonFinitePrediction {
+        index: usize,
+        row: usize,
+        col: usize,
+        value: f32,
+    },
+    #[error("image {index}: no ground-truth pixel is valid under the {protocol} protocol")]
+    EmptyMask { index: usize, protocol: String },
 }
 
 /// `compute_errors(gt, pred)` over paired depths (both already masked, both > 0).
@@ -48,11 +96,11 @@ pub fn compute_errors(gt: &[f32], pred: &[f32]) -> DepthErrors {
     let (mut a1, mut a2, mut a3) = (0usize, 0usize, 0usize);
     let (mut abs_rel, mut sq_rel, mut se, mut se_log) = (0f64, 0f64, 0f64, 0f64);
     for (&g, &p) in gt.iter().zip(pred) {
-        let (g, p) = (g as f64, p as f64);
         let thresh = (g / p).max(p / g);
         a1 += (thresh < 1.25) as usize;
-        a2 += (thresh < 1.25f64.powi(2)) as usize;
-        a3 += (thresh < 1.25f64.powi(3)) as usize;
+        a2 += (thresh < 1.5625) as usize;
+        a3 += (thresh < 1.953125) as usize;
+        let (g, p) = (g as f64, p as f64);
         let d = g - p;
         abs_rel += d.abs() / g;
         sq_rel += d * d / g;
