@@ -10,6 +10,7 @@
 //! Scale `s` disparity has size `H / 2^s`: level 0 is upsampled from the H/2 stem features,
 //! so it is at full input resolution.
 
+use crate::precision::conv2d;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -44,7 +45,7 @@ impl ReflectConv3x3 {
     /// - output: `[batch, out, h, w]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let x = x.pad([(1, 1), (1, 1)], PadMode::Reflect); // [b, in, h+2, w+2]
-        self.conv.forward(x) // [b, out, h, w]
+        conv2d(&self.conv, x) // [b, out, h, w]
     }
 }
 

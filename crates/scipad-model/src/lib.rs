@@ -12,3 +12,4 @@ pub mod pose_baseline;
 pub mod pose_scipad;
 pub mod pretrained;
 pub mod params;
+pub mod precision;

@@ -5,6 +5,7 @@
 //! ReLU), `pose_2` (1×1 conv to 6 · frames), a spatial mean, × 0.01, read per frame as
 //! axis-angle rotation (first three) and translation (last three).
 
+use crate::precision::conv2d;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -101,12 +102,12 @@ impl PoseDecoder {
         );
         let squeezed: Vec<Tensor<4>> = last_features
             .iter()
-            .map(|f| relu(self.squeeze.forward(f.clone()))) // [b, hidden, h, w]
+            .map(|f| relu(conv2d(&self.squeeze, f.clone()))) // [b, hidden, h, w]
             .collect();
         let x = Tensor::cat(squeezed, 1); // [b, n_in * hidden, h, w]
-        let x = relu(self.pose_0.forward(x)); // [b, hidden, h, w]
-        let x = relu(self.pose_1.forward(x)); // [b, hidden, h, w]
-        let x = self.pose_2.forward(x); // [b, 6 * frames, h, w]
+        let x = relu(conv2d(&self.pose_0, x)); // [b, hidden, h, w]
+        let x = relu(conv2d(&self.pose_1, x)); // [b, hidden, h, w]
+        let x = conv2d(&self.pose_2, x); // [b, 6 * frames, h, w]
         let [b, _, _, _] = x.dims();
         let frames = self.num_frames_to_predict_for;
         let x = x.mean_dim(3).mean_dim(2); // [b, 6 * frames, 1, 1]

@@ -13,6 +13,7 @@
 //! convolutions are initialised Kaiming-normal (fan-out, ReLU gain) and batch norms at γ = 1,
 //! β = 0, as torchvision and Monodepth2 do.
 
+use crate::precision::conv2d;
 use burn::config::Config;
 use burn::module::{Initializer, Module};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -364,13 +365,13 @@ impl ResidualBlock {
     /// frozen branch does this on each layer's last block).
     pub fn forward(&self, x: Tensor<4>, final_relu: bool) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some((conv, bn)) => bn.forward(conv.forward(x.clone())),
+            Some((conv, bn)) => bn.forward(conv2d(conv, x.clone())),
             None => x.clone(),
         };
-        let out = relu(self.bn1.forward(self.conv1.forward(x)));
-        let out = self.bn2.forward(self.conv2.forward(out));
+        let out = relu(self.bn1.forward(conv2d(&self.conv1, x)));
+        let out = self.bn2.forward(conv2d(&self.conv2, out));
         let out = match (&self.conv3, &self.bn3) {
-            (Some(conv3), Some(bn3)) => bn3.forward(conv3.forward(relu(out))),
+            (Some(conv3), Some(bn3)) => bn3.forward(conv2d(conv3, relu(out))),
             _ => out,
         };
         let out = out + identity;
@@ -472,7 +473,7 @@ impl ResnetEncoder {
             x
         };
         let mut features = Vec::with_capacity(1 + self.num_layers());
-        let stem = relu(self.bn1.forward(self.conv1.forward(x))); // [b, w, H/2, W/2]
+        let stem = relu(self.bn1.forward(conv2d(&self.conv1, x))); // [b, w, H/2, W/2]
         let mut x = self.maxpool.forward(stem.clone()); // [b, w, H/4, W/4]
         features.push(stem);
         for layer in self.layers() {

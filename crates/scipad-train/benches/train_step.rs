@@ -4,7 +4,8 @@
 //! ```text
 //! cargo bench -p scipad-train --bench train_step -- \
 //!     [--backend flex|ndarray|wgpu|cuda] [--pose scipad|baseline] [--size full|tiny] \
-//!     [--height 192] [--width 640] [--batch 8] [--warmup 3] [--steps 10] [--json FILE]
+//!     [--height 192] [--width 640] [--batch 8] [--warmup 3] [--steps 10] \
+//!     [--precision f32|bf16|f16] [--json FILE]
 //! ```
 //! Input: a fixed pseudo-random batch of 3-frame snippets with Monodepth2's KITTI K (the
 //! step's cost does not depend on the pixel values). Reports ms/step (median and mean over
@@ -14,7 +15,7 @@
 use std::time::Instant;
 
 use scipad_train::backend::open_device;
-use scipad_train::batch::{invert_4x4, HostBatch};
+use scipad_train::batch::synthetic_batch;
 use scipad_train::config::BackendKind;
 use scipad_train::trainer::Trainer;
 use scipad_train::TrainConfig;
@@ -29,6 +30,7 @@ struct Args {
     warmup: usize,
     steps: usize,
     json: Option<String>,
+    precision: String,
 }
 
 fn parse_args() -> Args {
@@ -42,6 +44,7 @@ fn parse_args() -> Args {
         warmup: 3,
         steps: 10,
         json: None,
+        precision: "f32".into(),
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -59,62 +62,11 @@ fn parse_args() -> Args {
             "--warmup" => a.warmup = value().parse().expect("--warmup"),
             "--steps" => a.steps = value().parse().expect("--steps"),
             "--json" => a.json = Some(value()),
+            "--precision" => a.precision = value(),
             other => panic!("unknown flag {other}"),
         }
     }
     a
-}
-
-/// A deterministic batch: smooth colour patterns plus noise, Monodepth2's K at this size.
-fn synthetic_batch(b: usize, h: usize, w: usize) -> HostBatch {
-    let plane = 3 * h * w;
-    let mut state = 0x2545_F491_4F6C_DD1Du64;
-    let mut rand = || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 40) as f32 / (1u64 << 24) as f32
-    };
-    let frame = |shift: f32, rand: &mut dyn FnMut() -> f32| -> Vec<f32> {
-        let mut v = vec![0f32; b * plane];
-        for (i, x) in v.iter_mut().enumerate() {
-            let px = (i % w) as f32 + shift;
-            let py = ((i / w) % h) as f32;
-            *x = (0.5 + 0.3 * (px * 0.07).sin() * (py * 0.05).cos() + 0.1 * rand()).clamp(0.0, 1.0);
-        }
-        v
-    };
-    let frames: Vec<Vec<f32>> = [0.0, -2.0, 2.0]
-        .iter()
-        .map(|&s| frame(s, &mut rand))
-        .collect();
-    let (fx, fy, cx, cy) = (
-        0.58 * w as f32,
-        1.92 * h as f32,
-        0.5 * w as f32,
-        0.5 * h as f32,
-    );
-    let k = [
-        [fx, 0.0, cx, 0.0],
-        [0.0, fy, cy, 0.0],
-        [0.0, 0.0, 1.0, 0.0],
-        [0.0, 0.0, 0.0, 1.0],
-    ];
-    let inv = invert_4x4(&k).expect("K is invertible");
-    HostBatch {
-        indices: (0..b).collect(),
-        offsets: vec![0, -1, 1],
-        shape: [b, 3, h, w],
-        frames_aug: frames.clone(),
-        target_pyramid: Vec::new(), // the objective resizes: same cost order, no Lanczos on the host
-        frames,
-        k: (0..b)
-            .flat_map(|_| k.iter().flatten().copied().collect::<Vec<_>>())
-            .collect(),
-        inv_k: (0..b)
-            .flat_map(|_| inv.iter().flatten().copied().collect::<Vec<_>>())
-            .collect(),
-    }
 }
 
 /// Peak resident set of this process (Linux `VmHWM`), in MiB.
@@ -135,6 +87,7 @@ fn main() {
         format!("data.height={}", a.height),
         format!("data.width={}", a.width),
         format!("optim.batch_size={}", a.batch),
+        format!("run.precision={:?}", a.precision),
     ];
     let config = TrainConfig::load(None, &overrides).unwrap_or_else(|e| panic!("{e}"));
     let device = open_device(backend).unwrap_or_else(|e| panic!("{e}"));
@@ -171,9 +124,9 @@ fn main() {
     let rss = peak_rss_mib().unwrap_or(f64::NAN);
     let pool_mib = peak_pool as f64 / (1024.0 * 1024.0);
     let summary = format!(
-        "{{\"backend\":\"{}\",\"pose\":\"{}\",\"size\":\"{}\",\"height\":{},\"width\":{},\"batch\":{},\"steps\":{},\
+        "{{\"backend\":\"{}\",\"precision\":\"{}\",\"pose\":\"{}\",\"size\":\"{}\",\"height\":{},\"width\":{},\"batch\":{},\"steps\":{},\
          \"median_ms\":{:.2},\"mean_ms\":{:.2},\"images_per_s\":{:.3},\"peak_rss_mib\":{:.0},\"peak_device_pool_mib\":{:.0},\"last_loss\":{:.6}}}",
-        a.backend, a.pose, a.size, a.height, a.width, a.batch, a.steps,
+        a.backend, a.precision, a.pose, a.size, a.height, a.width, a.batch, a.steps,
         median * 1e3, mean * 1e3, a.batch as f64 / median, rss, pool_mib, last_loss
     );
     println!("{summary}");

@@ -147,6 +147,60 @@ impl HostBatch {
     }
 }
 
+/// A deterministic batch of `b` 3-frame snippets for benchmarks and backend comparisons:
+/// smooth colour patterns plus noise, the sources shifted by ±2 px, Monodepth2's K at this
+/// size. A step's cost does not depend on the pixel values.
+pub fn synthetic_batch(b: usize, h: usize, w: usize) -> HostBatch {
+    let plane = 3 * h * w;
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    let mut rand = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let frame = |shift: f32, rand: &mut dyn FnMut() -> f32| -> Vec<f32> {
+        let mut v = vec![0f32; b * plane];
+        for (i, x) in v.iter_mut().enumerate() {
+            let px = (i % w) as f32 + shift;
+            let py = ((i / w) % h) as f32;
+            *x = (0.5 + 0.3 * (px * 0.07).sin() * (py * 0.05).cos() + 0.1 * rand()).clamp(0.0, 1.0);
+        }
+        v
+    };
+    let frames: Vec<Vec<f32>> = [0.0, -2.0, 2.0]
+        .iter()
+        .map(|&s| frame(s, &mut rand))
+        .collect();
+    let (fx, fy, cx, cy) = (
+        0.58 * w as f32,
+        1.92 * h as f32,
+        0.5 * w as f32,
+        0.5 * h as f32,
+    );
+    let k = [
+        [fx, 0.0, cx, 0.0],
+        [0.0, fy, cy, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    let inv = invert_4x4(&k).expect("K is invertible");
+    HostBatch {
+        indices: (0..b).collect(),
+        offsets: vec![0, -1, 1],
+        shape: [b, 3, h, w],
+        frames_aug: frames.clone(),
+        target_pyramid: Vec::new(), // the objective resizes: same cost order, no Lanczos on the host
+        frames,
+        k: (0..b)
+            .flat_map(|_| k.iter().flatten().copied().collect::<Vec<_>>())
+            .collect(),
+        inv_k: (0..b)
+            .flat_map(|_| inv.iter().flatten().copied().collect::<Vec<_>>())
+            .collect(),
+    }
+}
+
 /// Inverse of a 4×4 matrix by Gauss-Jordan elimination in f64 (`None` if singular).
 pub fn invert_4x4(m: &[[f32; 4]; 4]) -> Option<[[f32; 4]; 4]> {
     let mut a = [[0f64; 8]; 4];

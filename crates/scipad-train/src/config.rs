@@ -8,6 +8,7 @@
 
 use std::path::Path;
 
+use scipad_model::precision::Precision;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
@@ -135,6 +136,9 @@ pub struct RunConfig {
     /// Data-parallel runs: replicas compare a checksum of their parameters every this
     /// many steps (0 = never).
     pub checksum_every: u64,
+    /// The convolutions' compute type (`f32`, `bf16`, `f16`); weights, BatchNorm, the
+    /// objective and Adam stay float32 (see `scipad_model::precision`).
+    pub precision: Precision,
 }
 
 /// The optimiser.

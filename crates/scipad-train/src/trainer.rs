@@ -8,12 +8,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::decay::WeightDecayConfig;
 use burn::module::{ModuleMapper, Param};
+use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, SgdConfig};
 use burn::tensor::Device;
 use scipad_data::dataset::{open_dataset, Dataset, DatasetKind, DatasetOptions, IntrinsicsChoice};
 use scipad_data::snippet::{SnippetLoader, SnippetOptions};
+use scipad_model::precision;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{HostBatch, Prefetcher};
@@ -45,6 +46,17 @@ impl Trainer {
     /// Configuration values the model refuses, unreadable pretrained weights.
     pub fn new(config: TrainConfig, device: &Device) -> Result<(Self, Vec<String>)> {
         let device = device.clone().autodiff();
+        if let Some(dtype) = config.run.precision.conv_dtype() {
+            if !device.supports_dtype(dtype) {
+                return Err(TrainError::ConfigValue {
+                    key: "run.precision".into(),
+                    message: format!(
+                        "the {:?} backend does not compute in {dtype:?}; use \"f32\"",
+                        config.run.backend
+                    ),
+                });
+            }
+        }
         device.seed(config.run.seed);
         let (mut model, loaded) = build_model(&config.model, &device)?;
         if config.model.batch_norm == BatchNormMode::Running {
@@ -107,6 +119,7 @@ impl Trainer {
     /// See [`TrainStep::gradients`].
     pub fn gradients(&self, batch: &HostBatch) -> Result<(GradientsParams, StepMetrics)> {
         let batch = batch.to_device(&self.device);
+        let _precision = precision::scope(self.config.run.precision);
         self.step_fn.gradients(self.model(), &batch, self.step + 1)
     }
 

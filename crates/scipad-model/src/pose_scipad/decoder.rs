@@ -3,6 +3,7 @@
 //! values) and translation (last three). It differs from Monodepth2's decoder (two 3x3
 //! convolutions, averaging of the 6-channel map) but returns the same [`PoseOutput`].
 
+use crate::precision::conv2d;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig};
@@ -37,7 +38,7 @@ impl ScipadPoseDecoder {
     /// - output: `axisangle`, `translation` `[B, 1, 3]`
     pub fn forward(&self, features: Tensor<4>) -> PoseOutput {
         let [b, _, _, _] = features.dims();
-        let x = relu(self.squeeze.forward(features)); // [B, squeeze, h, w]
+        let x = relu(conv2d(&self.squeeze, features)); // [B, squeeze, h, w]
         let [_, c, _, _] = x.dims();
         let x = x.mean_dim(3).mean_dim(2).reshape([b, c]); // [B, squeeze]
         let x = relu(self.fc1.forward(x)); // [B, hidden]

@@ -19,6 +19,7 @@
 //! 32, so H/4..H/16 are always even and we use `AvgPool2d` (exact, and with a gradient on
 //! every backend, unlike burn's bilinear `interpolate`).
 
+use crate::precision::conv2d;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{AvgPool2d, AvgPool2dConfig};
@@ -110,7 +111,7 @@ impl Hpei {
         let mut fused: Option<Tensor<4>> = None; // fused_{i-1}, [B, c_i, h_i, w_i]
         let mut semantic_levels = semantic.map(|s| s.into_iter());
         for (i, pos) in positional.into_iter().enumerate() {
-            let pos = self.reduce[i].forward(pos); // [B, c_i, h_i, w_i]
+            let pos = conv2d(&self.reduce[i], pos); // [B, c_i, h_i, w_i]
             let sem = semantic_levels.as_mut().and_then(|s| s.next());
             let mut x = match (&self.gates, sem) {
                 (Some(g), Some(sem)) => {
@@ -123,7 +124,7 @@ impl Hpei {
             if let Some(prev) = fused.take() {
                 x = x + prev;
             }
-            let x = relu(self.convs[i].forward(x)); // [B, c_{i+1}, h_i, w_i]
+            let x = relu(conv2d(&self.convs[i], x)); // [B, c_{i+1}, h_i, w_i]
             fused = Some(self.down.forward(x)); // [B, c_{i+1}, h_i/2, w_i/2]
         }
         let deepest = semantic_levels.and_then(|mut s| s.next()); // F_s,4

@@ -16,6 +16,7 @@
 //! - BatchNorm of `f` sees the flow batch and, separately, the single position map, as the
 //!   released code (in training mode each updates the running statistics).
 
+use crate::precision::conv2d;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -53,8 +54,8 @@ impl PositionEmbedding {
     /// # Shapes
     /// `[B, in, h, w]` -> `[B, E, h, w]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = relu(self.conv1.forward(x)); // [B, E, h, w]
-        self.conv2.forward(self.norm.forward(x))
+        let x = relu(conv2d(&self.conv1, x)); // [B, E, h, w]
+        conv2d(&self.conv2, self.norm.forward(x))
     }
 }
 

@@ -1,0 +1,229 @@
+//! Same weights and inputs on two backends: do the training step's losses, outputs,
+//! gradients and the Adam update agree?
+//!
+//! ```text
+//! cargo bench -p scipad-dist --bench backend_agreement [--features cuda] -- \
+//!     [--backend cuda] [--reference ndarray] [--pose scipad|baseline] [--size full|tiny] \
+//!     [--height 96] [--width 320] [--batch 2] [--set key=value]... [--json FILE]
+//! ```
+//! The reference trainer builds the weights (seeded); the other loads them byte for byte.
+//! Auto-masking's tie-breaking noise is turned off (each backend has its own random stream).
+//! Reports, per quantity, the relative error `‖a − b‖₂ / ‖a‖₂` and the largest element-wise
+//! `|a − b| / (|a| + 1e-6 · max|a|)`. It lives here rather than in scipad-train because the
+//! gradient flattening it compares with is the all-reduce's (`scipad_dist::flat`).
+
+use burn::module::Module;
+use burn::store::ModuleRecord;
+use burn::tensor::Tensor;
+use scipad_dist::flat::{flatten, parameter_values, sync_running_statistics};
+use scipad_train::backend::open_device;
+use scipad_train::batch::synthetic_batch;
+use scipad_train::config::BackendKind;
+use scipad_train::model::PoseNet;
+use scipad_train::trainer::Trainer;
+use scipad_train::TrainConfig;
+
+fn arg(name: &str, default: &str) -> String {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1).cloned())
+        .unwrap_or_else(|| default.to_string())
+}
+
+/// Every `--set key=value`: further configuration overrides (e.g. `loss.automask=false`).
+fn sets() -> Vec<String> {
+    let args: Vec<String> = std::env::args().collect();
+    args.windows(2)
+        .filter(|w| w[0] == "--set")
+        .map(|w| w[1].clone())
+        .collect()
+}
+
+/// `(relative L2 error, largest element-wise relative error, ‖a‖₂)` of `b` against `a`.
+fn compare(a: &[f32], b: &[f32]) -> (f64, f64, f64) {
+    assert_eq!(a.len(), b.len(), "the two backends gave different sizes");
+    let scale = a.iter().fold(0f64, |m, &x| m.max(x.abs() as f64));
+    let (mut num, mut den, mut worst) = (0f64, 0f64, 0f64);
+    for (&x, &y) in a.iter().zip(b) {
+        let d = (x as f64 - y as f64).abs();
+        num += d * d;
+        den += (x as f64) * (x as f64);
+        worst = worst.max(d / ((x as f64).abs() + 1e-6 * scale));
+    }
+    ((num / den.max(f64::MIN_POSITIVE)).sqrt(), worst, den.sqrt())
+}
+
+/// The gradient section of `module`'s flattened gradients.
+fn grad_only<M: Module>(module: &M, grads: &burn::optim::GradientsParams) -> Vec<f32> {
+    let mut f = flatten(module, grads, false);
+    f.values.truncate(f.gradient_len);
+    f.values
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("float data")
+}
+
+fn main() {
+    let backend = arg("--backend", "cuda");
+    let reference = arg("--reference", "ndarray");
+    let pose = arg("--pose", "scipad");
+    let size = arg("--size", "full");
+    let (h, w, b): (usize, usize, usize) = (
+        arg("--height", "96").parse().expect("--height"),
+        arg("--width", "320").parse().expect("--width"),
+        arg("--batch", "2").parse().expect("--batch"),
+    );
+    let config = TrainConfig::load(
+        None,
+        &[
+            format!("model.pose_net={pose:?}"),
+            format!("model.size={size:?}"),
+            format!("data.height={h}"),
+            format!("data.width={w}"),
+            format!("optim.batch_size={b}"),
+            "loss.automask_noise=0.0".to_string(),
+        ]
+        .into_iter()
+        .chain(sets())
+        .collect::<Vec<_>>(),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let open = |name: &str| {
+        let kind = BackendKind::parse(name).unwrap_or_else(|e| panic!("{e}"));
+        let device = open_device(kind).unwrap_or_else(|e| panic!("{e}"));
+        Trainer::new(config.clone(), &device)
+            .unwrap_or_else(|e| panic!("{e}"))
+            .0
+    };
+    let mut a = open(&reference);
+    let mut c = open(&backend);
+    let bytes = a
+        .model()
+        .clone()
+        .into_record()
+        .into_bytes()
+        .expect("serialise the reference weights");
+    let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes.to_vec()))
+        .expect("read the reference weights");
+    c.map_model(|m| m.load_record(record));
+    let weights = compare(&parameter_values(a.model()), &parameter_values(c.model()));
+    assert_eq!(weights.0, 0.0, "the weights did not transfer exactly");
+
+    let batch = synthetic_batch(b, h, w);
+    let mut report = Vec::new();
+    let mut row = |name: &str, (l2, worst, norm): (f64, f64, f64)| {
+        eprintln!("{name:<28} rel L2 {l2:.3e}   max elem rel {worst:.3e}   norm {norm:.3e}");
+        report.push(format!(
+            "\"{name}\":{{\"rel_l2\":{l2:.4e},\"max_elem_rel\":{worst:.4e},\"norm\":{norm:.4e}}}"
+        ));
+    };
+
+    // Forward outputs: DepthNet's scale-0 disparity on the target frame.
+    let disp = |t: &Trainer| {
+        let frame = batch.to_device(t.device()).frames_aug[0].clone();
+        values(t.model().depth.forward(frame).expect("DepthNet").disp[0].clone())
+    };
+    row("disparity_scale0", compare(&disp(&a), &disp(&c)));
+
+    let (ga, ma) = a.gradients(&batch).expect("reference step");
+    let (gc, mc) = c.gradients(&batch).expect("step");
+    for (name, x, y) in [
+        ("loss", ma.loss, mc.loss),
+        ("photometric", ma.photometric, mc.photometric),
+        ("smoothness", ma.smoothness, mc.smoothness),
+        (
+            "automask_fraction",
+            ma.automask_fraction,
+            mc.automask_fraction,
+        ),
+    ] {
+        row(name, compare(&[x], &[y]));
+    }
+    sync_running_statistics(a.model());
+    sync_running_statistics(c.model());
+    let fa = flatten(a.model(), &ga, true);
+    let fc = flatten(c.model(), &gc, true);
+    row(
+        "gradients",
+        compare(&fa.values[..fa.gradient_len], &fc.values[..fc.gradient_len]),
+    );
+    // Where the gradient disagreement sits, network by network.
+    let part =
+        |name: &str, fa: Vec<f32>, fc: Vec<f32>, row: &mut dyn FnMut(&str, (f64, f64, f64))| {
+            row(&format!("gradients.{name}"), compare(&fa, &fc));
+        };
+    {
+        let (ma_, mc_) = (a.model(), c.model());
+        part(
+            "depth.encoder",
+            grad_only(&ma_.depth.encoder, &ga),
+            grad_only(&mc_.depth.encoder, &gc),
+            &mut row,
+        );
+        part(
+            "depth.decoder",
+            grad_only(&ma_.depth.decoder, &ga),
+            grad_only(&mc_.depth.decoder, &gc),
+            &mut row,
+        );
+        match (&ma_.pose, &mc_.pose) {
+            (PoseNet::Scipad(x), PoseNet::Scipad(y)) => {
+                if let (Some(p), Some(q)) = (&x.semantic, &y.semantic) {
+                    part(
+                        "pose.semantic",
+                        grad_only(p, &ga),
+                        grad_only(q, &gc),
+                        &mut row,
+                    );
+                }
+                if let (Some(p), Some(q)) = (&x.pca, &y.pca) {
+                    part("pose.pca", grad_only(p, &ga), grad_only(q, &gc), &mut row);
+                }
+                if let (Some(p), Some(q)) = (&x.hpei, &y.hpei) {
+                    part("pose.hpei", grad_only(p, &ga), grad_only(q, &gc), &mut row);
+                }
+                part(
+                    "pose.decoder",
+                    grad_only(&x.decoder, &ga),
+                    grad_only(&y.decoder, &gc),
+                    &mut row,
+                );
+            }
+            (x, y) => part("pose", grad_only(x, &ga), grad_only(y, &gc), &mut row),
+        }
+    }
+    row(
+        "batchnorm_running_stats",
+        compare(&fa.values[fa.gradient_len..], &fc.values[fc.gradient_len..]),
+    );
+    a.apply(ga, 1e-4);
+    c.apply(gc, 1e-4);
+    row(
+        "weights_after_adam",
+        compare(&parameter_values(a.model()), &parameter_values(c.model())),
+    );
+    // How far one Adam step moves the weights: the scale the disagreement above is read against.
+    let moved = compare(
+        &parameter_values(&open(&reference).model().clone()),
+        &parameter_values(a.model()),
+    );
+    row("adam_step_size_reference", moved);
+
+    let summary = format!(
+        "{{\"backend\":\"{backend}\",\"reference\":\"{reference}\",\"pose\":\"{pose}\",\"size\":\"{size}\",\
+         \"height\":{h},\"width\":{w},\"batch\":{b},\"loss\":[{},{}],{}}}",
+        ma.loss,
+        mc.loss,
+        report.join(",")
+    );
+    println!("{summary}");
+    let json = arg("--json", "");
+    if !json.is_empty() {
+        std::fs::write(&json, format!("{summary}\n")).unwrap_or_else(|e| panic!("{json}: {e}"));
+    }
+}
