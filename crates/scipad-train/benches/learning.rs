@@ -5,7 +5,7 @@
 //! cargo bench -p scipad-train --bench learning -- [--backend flex|cuda|...] \
 //!     [--pose scipad|baseline] [--unfrozen] [--size full|tiny] [--height 64] [--width 192] \
 //!     [--batch 8] [--steps 2000] [--lr 1e-4] [--eval-every 250] [--drives 4] [--frames 60] \
-//!     [--seed 0] [--json FILE]
+//!     [--seed 0] [--precision f32|bf16|f16] [--json FILE]
 //! ```
 //! The dataset is rendered at the training size (no resize), trained on
 //! `splits/synth/train_files.txt` with augmentation, evaluated on `test_files.txt`:
@@ -19,6 +19,8 @@
 
 use std::path::Path;
 use std::time::Instant;
+
+use rayon::prelude::*;
 
 use burn::module::Module;
 use burn::tensor::{Tensor, TensorData};
@@ -177,6 +179,7 @@ fn main() {
     let frames: usize = arg("--frames", 60);
     let seed: u64 = arg("--seed", 0);
     let json: String = arg("--json", String::new());
+    let precision: String = arg("--precision", "f32".to_string());
     let unfrozen = flag("--unfrozen");
 
     let dir = tempfile::tempdir().expect("temp dir");
@@ -199,6 +202,7 @@ fn main() {
         format!("optim.batch_size={batch_size}"),
         format!("run.backend={backend:?}"),
         format!("run.seed={seed}"),
+        format!("run.precision={precision:?}"),
     ];
     let mut train_cfg = base.clone();
     train_cfg.push(format!(
@@ -233,6 +237,8 @@ fn main() {
     let mut epoch = 0u64;
     #[allow(unused_assignments)] // every path through the loop assigns it
     let mut last_loss = f32::NAN;
+    // The curve's loss: the mean since the previous evaluation.
+    let (mut loss_sum, mut loss_n) = (0f64, 0u64);
     let evaluate = |trainer: &Trainer, step: u64, loss: f32, secs: f64| {
         let valid = trainer.model().valid();
         let d = depth_errors(&valid, &test, root, &device).unwrap_or_else(|e| panic!("{e}"));
@@ -247,17 +253,25 @@ fn main() {
     rows.push(evaluate(&trainer, 0, f32::NAN, 0.0));
     'outer: loop {
         for group in epoch_batches(loader.len(), seed, epoch, 0, 1, batch_size) {
-            let samples: Vec<Sample> = group.iter().map(|&i| loader.load(i).unwrap()).collect();
+            // Decode in parallel: on a GPU one thread cannot keep up at 192x640.
+            let samples: Vec<Sample> = group
+                .par_iter()
+                .map(|&i| loader.load(i).unwrap())
+                .collect();
             let batch = HostBatch::from_samples(&samples).unwrap();
             last_loss = trainer
                 .train_step(&batch, lr)
                 .unwrap_or_else(|e| panic!("{e}"))
                 .loss;
+            loss_sum += last_loss as f64;
+            loss_n += 1;
             if trainer.step % eval_every == 0 || trainer.step == steps {
+                let mean = (loss_sum / loss_n as f64) as f32;
+                (loss_sum, loss_n) = (0.0, 0);
                 rows.push(evaluate(
                     &trainer,
                     trainer.step,
-                    last_loss,
+                    mean,
                     started.elapsed().as_secs_f64(),
                 ));
             }
@@ -268,7 +282,7 @@ fn main() {
         epoch += 1;
     }
     let summary = format!(
-        "{{\"pose\":\"{pose}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"size\":\"{size}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
+        "{{\"pose\":\"{pose}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
         rows.join(",")
     );
     println!("{summary}");
