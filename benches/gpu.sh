@@ -1,0 +1,104 @@
+#!/usr/bin/env bash
+# Every GPU benchmark, on the GPU machine, from prebuilt binaries (no Rust toolchain there).
+#
+# Build here (scripts/install-llvm-for-cuda.sh once):
+#   CARGO_TARGET_DIR=~/.cache/scipad/target-cuda cargo bench --no-run -p scipad-train -p scipad-dist \
+#     --features scipad-train/cuda,scipad-dist/cuda,scipad-train/wgpu,scipad-dist/wgpu
+#   then strip the train_step-*, learning-* and backend_agreement-* binaries of
+#   target-cuda/release/deps and xz them into .device-bin/<name>.xz (git-ignored).
+# Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
+#
+#   benches/gpu.sh check|more|learn OUT_DIR
+#
+# check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
+#        the PyTorch reference at the same settings (eager, TF32 on and off).
+# more:  batch 12 and 320x1024; torch.compile.
+# learn: the learning benchmark (SCIPaD and baseline PoseNet; f32 and bf16) at 192x640.
+# Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
+set -u
+mode=${1:?check|more|learn}
+out=${2:?OUT_DIR}
+work=/tmp/scipad-gpu
+bin=/tmp/scipad-bin
+mkdir -p "$out" "$work" "$bin"
+here=$(cd "$(dirname "$0")/.." && pwd)
+cd "$here"
+for b in train_step learning backend_agreement; do
+  [ -x $bin/$b ] || { xz -dc .device-bin/$b.xz > $bin/$b && chmod +x $bin/$b; }
+done
+if ls .gl/*.deb >/dev/null 2>&1; then
+  for f in .gl/*.deb; do dpkg -x "$f" /; done
+  ldconfig
+fi
+export VK_DRIVER_FILES=${VK_DRIVER_FILES:-/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json}
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$work/gpu.txt"
+summary=$work/summary.txt
+
+start=$(date +%s)
+budget=${BUDGET_S:-540} # the whole mode ends inside the device's 10-minute command limit
+
+# run NAME TIMEOUT CMD...: one benchmark, its JSON and log kept, the last line summarised;
+# skipped when the mode's budget is nearly spent.
+run() {
+  local name=$1 limit=$2
+  shift 2
+  local left=$(( budget - ($(date +%s) - start) ))
+  [ $left -lt $limit ] && limit=$left
+  if [ $limit -lt 20 ]; then echo "$name skipped (budget spent)" | tee -a "$summary"; return; fi
+  local t0=$(date +%s)
+  timeout "$limit" "$@" > "$work/$name.json.tmp" 2> "$work/$name.log"
+  local rc=$?
+  grep '^{' "$work/$name.json.tmp" | tail -1 > "$work/$name.json"
+  rm -f "$work/$name.json.tmp"
+  echo "$name rc=$rc $(( $(date +%s) - t0 ))s $(cut -c1-400 "$work/$name.json")" | tee -a "$summary"
+  [ $rc = 0 ] || tail -5 "$work/$name.log" | sed 's/^/    /' | tee -a "$summary"
+}
+step() { # NAME POSE H W B PRECISION [backend]
+  run "step-$1" 150 $bin/train_step --backend "${7:-cuda}" --pose "$2" --height "$3" --width "$4" \
+    --batch "$5" --precision "$6" --warmup 3 --steps 10
+}
+torch() { # NAME ARGS...
+  local name=$1
+  shift
+  run "torch-$name" 150 python3 benches/python/train_step.py --device cuda --json "$work/torch-$name.full.json" "$@"
+}
+
+case $mode in
+  check)
+    agree="--reference ndarray --height 96 --width 320 --batch 2"
+    run agree-cuda-scipad 150 $bin/backend_agreement --backend cuda --pose scipad $agree
+    run agree-cuda-scipad-continuous 150 $bin/backend_agreement --backend cuda --pose scipad $agree \
+      --set loss.automask=false --set loss.avg_reprojection=true
+    run agree-cuda-baseline 150 $bin/backend_agreement --backend cuda --pose baseline $agree
+    run agree-wgpu-scipad 150 $bin/backend_agreement --backend wgpu --pose scipad $agree
+    step scipad-192x640-b8-f32 scipad 192 640 8 f32
+    step scipad-192x640-b8-bf16 scipad 192 640 8 bf16
+    step baseline-192x640-b8-f32 baseline 192 640 8 f32
+    step baseline-192x640-b8-bf16 baseline 192 640 8 bf16
+    torch scipad-192x640-b8-eager-tf32on --pose scipad --height 192 --width 640 --batch 8 --tf32 on
+    torch scipad-192x640-b8-eager-tf32off --pose scipad --height 192 --width 640 --batch 8 --tf32 off
+    torch baseline-192x640-b8-eager-tf32on --pose baseline --height 192 --width 640 --batch 8 --tf32 on
+    torch scipad-192x640-b8-eager-bf16conv --pose scipad --height 192 --width 640 --batch 8 --tf32 on --dtype bf16-conv
+    ;;
+  more)
+    step scipad-192x640-b12-f32 scipad 192 640 12 f32
+    step scipad-320x1024-b8-f32 scipad 320 1024 8 f32
+    step scipad-320x1024-b8-bf16 scipad 320 1024 8 bf16
+    torch scipad-192x640-b12-eager-tf32on --pose scipad --height 192 --width 640 --batch 12 --tf32 on
+    torch scipad-320x1024-b8-eager-tf32on --pose scipad --height 320 --width 1024 --batch 8 --tf32 on
+    torch scipad-192x640-b8-eager-channelslast --pose scipad --height 192 --width 640 --batch 8 --tf32 on --channels-last
+    torch scipad-192x640-b8-compile-default --pose scipad --height 192 --width 640 --batch 8 --tf32 on \
+      --compile default --warmup 5 --steps 10
+    torch baseline-192x640-b8-compile-default --pose baseline --height 192 --width 640 --batch 8 --tf32 on \
+      --compile default --warmup 5 --steps 10
+    ;;
+  learn)
+    steps=${LEARN_STEPS:-600}
+    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every 100 --drives 4 --frames 60"
+    run learn-scipad-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose scipad --precision f32 $common
+    run learn-scipad-bf16 ${LEARN_TIMEOUT:-170} $bin/learning --pose scipad --precision bf16 $common
+    run learn-baseline-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose baseline --precision f32 $common
+    ;;
+esac
+tar czf "$out/results.tgz" -C "$work" .
+cp "$summary" "$out/summary.txt"
