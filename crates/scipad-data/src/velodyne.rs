@@ -113,14 +113,31 @@ pub fn velo_to_image(cam2cam: &CamToCam, velo2cam: &VeloToCam, cam: usize) -> Ma
 }
 
 /// Projects a scan to a depth map of camera `cam` (0..=3; 2 = image_02), as Monodepth2's
-/// `generate_depth_map(calib_dir, velo_filename, cam)` (see the module doc for each step).
-/// Fails only for a `cam` out of range or an `S_rect_02` that is not a positive size.
-#[allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x >= 0.0)` is deliberately true for NaN
+/// `generate_depth_map(calib_dir, velo_filename, cam)` (see the module doc for each step):
+/// the depth is the projected camera-frame z (`vel_depth=False`, what its training-time
+/// depth metrics use). Fails only for a `cam` out of range or an `S_rect_02` that is not a
+/// positive size.
 pub fn project_to_depth_map(
     cam2cam: &CamToCam,
     velo2cam: &VeloToCam,
     points: &[[f32; 4]],
     cam: usize,
+) -> Result<DepthMap> {
+    project_to_depth_map_with(cam2cam, velo2cam, points, cam, false)
+}
+
+/// As [`project_to_depth_map`]; `vel_depth = true` stores each point's Velodyne forward
+/// distance `x` instead of its camera z, as `generate_depth_map(.., vel_depth=True)` does.
+/// Monodepth2's `export_gt_depth.py` (the Eigen benchmark's `gt_depths.npz`) uses `true`.
+/// The nearest-point rule still compares camera z, as Monodepth2 compares the stored value:
+/// with `vel_depth` it is the Velodyne `x` that is minimised.
+#[allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x >= 0.0)` is deliberately true for NaN
+pub fn project_to_depth_map_with(
+    cam2cam: &CamToCam,
+    velo2cam: &VeloToCam,
+    points: &[[f32; 4]],
+    cam: usize,
+    vel_depth: bool,
 ) -> Result<DepthMap> {
     if cam > 3 {
         return Err(DataError::Invalid(format!(
@@ -152,7 +169,8 @@ pub fn project_to_depth_map(
         let col = u.round_ties_even() - 1.0;
         let row = v.round_ties_even() - 1.0;
         if col >= 0.0 && row >= 0.0 && col < w as f64 && row < h as f64 {
-            kept.push((row as i64, col as i64, z));
+            let value = if vel_depth { x[0] } else { z };
+            kept.push((row as i64, col as i64, value));
         }
     }
 
@@ -202,9 +220,20 @@ pub fn generate_depth_map(
     velo_path: impl AsRef<Path>,
     cam: usize,
 ) -> Result<DepthMap> {
+    generate_depth_map_with(calib_dir, velo_path, cam, false)
+}
+
+/// `generate_depth_map(calib_dir, velo_filename, cam, vel_depth)` (see
+/// [`project_to_depth_map_with`]); the evaluation ground truth uses `vel_depth = true`.
+pub fn generate_depth_map_with(
+    calib_dir: impl AsRef<Path>,
+    velo_path: impl AsRef<Path>,
+    cam: usize,
+    vel_depth: bool,
+) -> Result<DepthMap> {
     let dir = calib_dir.as_ref();
     let cam2cam = CamToCam::read(dir.join("calib_cam_to_cam.txt"))?;
     let velo2cam = VeloToCam::read(dir.join("calib_velo_to_cam.txt"))?;
     let points = read_velodyne(velo_path)?;
-    project_to_depth_map(&cam2cam, &velo2cam, &points, cam)
+    project_to_depth_map_with(&cam2cam, &velo2cam, &points, cam, vel_depth)
 }

@@ -8,8 +8,8 @@
 
 use scipad_data::calib::{CamToCam, RectifiedCamera, VeloToCam};
 use scipad_data::velodyne::{
-    encode_velodyne, generate_depth_map, parse_velodyne, project_to_depth_map, read_velodyne,
-    write_velodyne,
+    encode_velodyne, generate_depth_map, generate_depth_map_with, parse_velodyne,
+    project_to_depth_map, read_velodyne, write_velodyne,
 };
 use scipad_data::DataError;
 
@@ -181,6 +181,11 @@ fn generate_depth_map_reads_files() {
     assert_eq!(map.get(1, 3), 10.0);
     assert_eq!(map.get(14, 7), 5.0);
     assert_eq!(map.valid_count(), 2);
+    // vel_depth: the same pixels hold the Velodyne forward distance x instead of camera z.
+    let vel = generate_depth_map_with(dir.path(), &scan, 2, true).unwrap();
+    assert_eq!(vel.get(1, 3), 9.5);
+    assert_eq!(vel.get(14, 7), 4.5);
+    assert_eq!(vel.valid_count(), 2);
 }
 
 #[test]
@@ -214,14 +219,15 @@ fn lidar_size_not_multiple_of_16_names_file_and_size() {
     );
 }
 
-/// A NumPy transcription of Monodepth2's `kitti_utils.generate_depth_map` (vel_depth=False),
-/// written from its published steps; used only by the cross-check below.
+/// A NumPy transcription of Monodepth2's `kitti_utils.generate_depth_map` (both `vel_depth`
+/// settings), written from its published steps; used only by the cross-check below.
 const NUMPY_REFERENCE: &str = r#"
 import sys
 from collections import Counter
 import numpy as np
 
 calib_dir, scan, cam, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+vel_depth = sys.argv[5] == '1'
 
 def read_calib(path):
     data = {}
@@ -247,6 +253,8 @@ velo[:, 3] = 1.0
 velo = velo[velo[:, 0] >= 0, :]
 pts = np.dot(p_velo2im, velo.T).T
 pts[:, :2] = pts[:, :2] / pts[:, 2][..., np.newaxis]
+if vel_depth:
+    pts[:, 2] = velo[:, 0]
 pts[:, 0] = np.round(pts[:, 0]) - 1
 pts[:, 1] = np.round(pts[:, 1]) - 1
 keep = (pts[:, 0] >= 0) & (pts[:, 1] >= 0) & (pts[:, 0] < im_shape[1]) & (pts[:, 1] < im_shape[0])
@@ -297,14 +305,15 @@ fn matches_numpy_reference_bit_for_bit() {
         .collect();
     let scan = dir.path().join("0000000000.bin");
     write_velodyne(&scan, &points).unwrap();
-    for cam in [2usize, 3] {
-        let out = dir.path().join(format!("numpy_{cam}.f32"));
+    for (cam, vel_depth) in [(2usize, false), (3, false), (2, true)] {
+        let out = dir.path().join(format!("numpy_{cam}_{vel_depth}.f32"));
         let status = std::process::Command::new("python3")
             .args(["-c", NUMPY_REFERENCE])
             .arg(dir.path())
             .arg(&scan)
             .arg(cam.to_string())
             .arg(&out)
+            .arg(if vel_depth { "1" } else { "0" })
             .status()
             .expect("python3 runs");
         assert!(
@@ -316,7 +325,7 @@ fn matches_numpy_reference_bit_for_bit() {
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect();
-        let map = generate_depth_map(dir.path(), &scan, cam).unwrap();
+        let map = generate_depth_map_with(dir.path(), &scan, cam, vel_depth).unwrap();
         assert_eq!((map.width, map.height), (1242, 375));
         assert!(map.valid_count() > 5_000, "{}", map.valid_count());
         let differing = map
@@ -326,7 +335,7 @@ fn matches_numpy_reference_bit_for_bit() {
             .filter(|(a, b)| a.to_bits() != b.to_bits())
             .count();
         println!(
-            "camera {cam}: {} valid pixels, {differing} differ from NumPy",
+            "camera {cam}, vel_depth {vel_depth}: {} valid pixels, {differing} differ from NumPy",
             map.valid_count()
         );
         assert_eq!(differing, 0);
