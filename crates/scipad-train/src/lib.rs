@@ -12,6 +12,7 @@ pub mod backend;
 pub mod batch;
 pub mod config;
 pub mod error;
+pub mod evaluate;
 pub mod model;
 pub mod probe;
 pub mod sampler;

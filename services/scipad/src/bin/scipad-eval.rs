@@ -1,0 +1,295 @@
+//! `scipad-eval`: KITTI depth and odometry evaluation as the reference scripts compute it.
+//!
+//! - `depth`: Monodepth2's `evaluate_depth.py` on a `disp.npy` and a `gt_depths.npz`
+//!   (Eigen, improved ground truth) or a Make3D Test134 folder;
+//! - `odom`: KITTI odometry metrics of one pose file against another;
+//! - `export-gt`: Monodepth2's `export_gt_depth.py` (writes `gt_depths.npz`);
+//! - `checkpoint`: runs a trained checkpoint over a split and scores depth and odometry.
+//!
+//! Each prints a table and, with `--json FILE`, writes the full report. Bad input is an error
+//! naming the file and exit status 1.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::{Parser, Subcommand, ValueEnum};
+use scipad_data::source::open_source;
+use scipad_eval::npy::write_gt_depths_npz;
+use scipad_eval::odometry::Alignment;
+use scipad_eval::protocol::Protocol;
+use scipad_train::config::BackendKind;
+use scipad_train::evaluate::{
+    evaluate_checkpoint, evaluate_depth_files, evaluate_odometry_files, export_ground_truth,
+    read_raw_split_file, resolve_split, CheckpointEvalOptions, GroundTruth, VeloDepth,
+    DEFAULT_EVAL_BATCH,
+};
+
+/// Evaluate depth and odometry on KITTI (and the synthetic set) as the reference scripts do.
+#[derive(Parser, Debug)]
+#[command(name = "scipad-eval", version)]
+struct Args {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Score scaled disparities (Monodepth2's `disp.npy`, (N, h, w) float32) against ground truth.
+    Depth {
+        /// The predictions: an (N, h, w) float32 `.npy` of scaled disparities.
+        #[arg(long)]
+        pred: PathBuf,
+        /// `gt_depths.npz` (eigen, benchmark), or for make3d the Test134 root / a folder of
+        /// `depth*.mat` files (sorted by name).
+        #[arg(long)]
+        gt: PathBuf,
+        /// eigen (Garg crop, 1e-3 < gt < 80), benchmark (improved GT, gt > 0) or make3d.
+        #[arg(long, default_value = "eigen")]
+        protocol: Protocol,
+        /// No per-image median scaling (stereo or metric models).
+        #[arg(long)]
+        no_median: bool,
+        /// Also write the report as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// KITTI odometry metrics (devkit segment errors, ATE, RPE, snippet ATE) of a trajectory.
+    Odom {
+        /// Predicted KITTI pose file (12 numbers a line, camera-to-world).
+        #[arg(long)]
+        pred: PathBuf,
+        /// Ground-truth KITTI pose file, frame for frame.
+        #[arg(long)]
+        gt: PathBuf,
+        /// How the prediction is aligned first: 7dof, 6dof, scale or none.
+        #[arg(long, default_value = "7dof")]
+        align: Alignment,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Write `gt_depths.npz` for a KITTI Raw split, as Monodepth2's export_gt_depth.py.
+    ExportGt {
+        /// The KITTI Raw root (date folders).
+        #[arg(long)]
+        data: String,
+        /// eigen (Velodyne projected by generate_depth_map) or eigen_benchmark (improved PNGs).
+        #[arg(long, value_enum)]
+        split: GtSplit,
+        /// The split file (`DATE/DRIVE FRAME SIDE` lines).
+        #[arg(long)]
+        split_file: PathBuf,
+        /// Output `.npz`.
+        #[arg(long)]
+        out: PathBuf,
+        /// eigen: the value stored per point: velodyne-x (export_gt_depth.py's vel_depth=True)
+        /// or camera-z.
+        #[arg(long, default_value = "velodyne-x")]
+        velo_depth: VeloDepth,
+    },
+    /// Run a checkpoint over a split and score depth (Eigen protocol) and odometry.
+    Checkpoint {
+        /// Checkpoint folder (model.bpk + config.toml).
+        #[arg(long)]
+        ckpt: PathBuf,
+        /// Dataset root: KITTI Raw, KITTI Odometry, or the synthetic set [default: the
+        /// checkpoint's data.path].
+        #[arg(long)]
+        data: Option<String>,
+        /// Split file to evaluate on.
+        #[arg(long, conflicts_with = "split")]
+        split_file: Option<PathBuf>,
+        /// Split name: `<data>/splits/NAME/test_files.txt` (else `splits/NAME/...` here).
+        #[arg(long)]
+        split: Option<String>,
+        /// flex, ndarray, cuda or wgpu [default: the checkpoint's run.backend].
+        #[arg(long)]
+        backend: Option<String>,
+        /// depth, odom or both.
+        #[arg(long, value_enum, default_value = "both")]
+        kind: Kind,
+        /// Depth ground truth: eigen (Velodyne) or benchmark (proj_depth PNGs).
+        #[arg(long, default_value = "eigen")]
+        protocol: Protocol,
+        #[arg(long)]
+        no_median: bool,
+        /// eigen: velodyne-x (as export_gt_depth.py) or camera-z.
+        #[arg(long, default_value = "velodyne-x")]
+        velo_depth: VeloDepth,
+        /// Trajectory alignment: 7dof, 6dof, scale or none.
+        #[arg(long, default_value = "7dof")]
+        align: Alignment,
+        /// Where disp.npy and the trajectories go [default: <ckpt>/eval].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Frames per forward pass.
+        #[arg(long, default_value_t = DEFAULT_EVAL_BATCH)]
+        batch_size: usize,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum GtSplit {
+    Eigen,
+    #[value(name = "eigen_benchmark", alias = "benchmark")]
+    EigenBenchmark,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, ValueEnum)]
+enum Kind {
+    Depth,
+    Odom,
+    Both,
+}
+
+fn write_json(path: &Option<PathBuf>, json: &str) -> anyhow::Result<()> {
+    if let Some(p) = path {
+        std::fs::write(p, json).with_context(|| format!("cannot write {}", p.display()))?;
+        eprintln!("report written to {}", p.display());
+    }
+    Ok(())
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    match args.command {
+        Command::Depth {
+            pred,
+            gt,
+            protocol,
+            no_median,
+            json,
+        } => {
+            let report = evaluate_depth_files(&pred, &gt, protocol, !no_median)?;
+            println!(
+                "{} images, protocol {protocol}{}",
+                report.images,
+                if no_median { "" } else { ", median scaling" }
+            );
+            print!("{}", report.format_table());
+            write_json(&json, &report.to_json())
+        }
+        Command::Odom {
+            pred,
+            gt,
+            align,
+            json,
+        } => {
+            let report = evaluate_odometry_files(&pred, &gt, align)?;
+            print!("{}", report.format_table());
+            write_json(
+                &json,
+                &serde_json::to_string_pretty(&report).expect("a report serialises"),
+            )
+        }
+        Command::ExportGt {
+            data,
+            split,
+            split_file,
+            out,
+            velo_depth,
+        } => {
+            let lines = read_raw_split_file(&split_file)?;
+            let kind = match split {
+                GtSplit::Eigen => GroundTruth::Velodyne(velo_depth),
+                GtSplit::EigenBenchmark => GroundTruth::Improved,
+            };
+            let source = open_source(&data, None)?;
+            let maps = export_ground_truth(source.as_ref(), &lines, kind)?;
+            write_gt_depths_npz(&out, &maps)?;
+            let valid: usize = maps
+                .iter()
+                .map(|m| m.data.iter().filter(|&&d| d > 0.0).count())
+                .sum();
+            let sizes = match (maps.first(), maps.last()) {
+                (Some(a), Some(b)) => {
+                    format!("{}x{} .. {}x{}", a.height, a.width, b.height, b.width)
+                }
+                _ => "-".into(),
+            };
+            println!(
+                "{} ground-truth maps ({sizes}), {valid} valid pixels, written to {}",
+                maps.len(),
+                out.display()
+            );
+            Ok(())
+        }
+        Command::Checkpoint {
+            ckpt,
+            data,
+            split_file,
+            split,
+            backend,
+            kind,
+            protocol,
+            no_median,
+            velo_depth,
+            align,
+            out,
+            batch_size,
+            json,
+        } => {
+            let data = match data {
+                Some(d) => d,
+                None => checkpoint_data_path(&ckpt)?,
+            };
+            let split = resolve_split(&data, split_file.as_deref(), split.as_deref())?;
+            let backend = backend.as_deref().map(BackendKind::parse).transpose()?;
+            let opts = CheckpointEvalOptions {
+                out: out.unwrap_or_else(|| ckpt.join("eval")),
+                checkpoint: ckpt,
+                data,
+                split,
+                backend,
+                depth: kind != Kind::Odom,
+                odometry: kind != Kind::Depth,
+                protocol,
+                median_scaling: !no_median,
+                velo_depth,
+                align,
+                batch_size,
+            };
+            let report = evaluate_checkpoint(&opts, &mut |m| eprintln!("{m}"))?;
+            print!("{}", report.format_table());
+            write_json(&json, &report.to_json())
+        }
+    }
+}
+
+/// The checkpoint's `data.path`, for a run without `--data`.
+fn checkpoint_data_path(ckpt: &Path) -> anyhow::Result<String> {
+    let path = ckpt.join("config.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let config = scipad_train::TrainConfig::from_toml_str(&text, &path.display().to_string())?;
+    anyhow::ensure!(
+        !config.data.path.is_empty(),
+        "{}: data.path is empty; give --data DIR",
+        path.display()
+    );
+    Ok(config.data.path)
+}
+
+/// The error and its causes, each cause only where the message does not already hold it.
+fn message(e: &anyhow::Error) -> String {
+    let mut msg = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !msg.contains(&c) {
+            msg.push_str(": ");
+            msg.push_str(&c);
+        }
+    }
+    msg
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    match run(args) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("scipad-eval: error: {}", message(&e));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
