@@ -27,7 +27,7 @@
 //! # Ground-truth depth values
 //! Monodepth2's `export_gt_depth.py` calls `generate_depth_map(calib_dir, velo, 2, True)`:
 //! `vel_depth=True` stores each point's **Velodyne x** (forward distance), not the camera z
-//! (the data layer's [`scipad_data::velodyne::project_to_depth_map`], the function's default,
+//! (`vel_depth=False`, the function's default,
 //! which its training-time depth metrics use). [`VeloDepth::VelodyneX`] is the default here so
 //! numbers match published Eigen results; [`VeloDepth::CameraZ`] is available. The script also
 //! always projects onto camera 2 and reads `image_02` ground truth; here an `r` line uses
@@ -53,7 +53,7 @@ use scipad_data::resize::LanczosResizer;
 use scipad_data::snippet::{prepare_frame, scaled_k, SnippetLoader, SnippetOptions};
 use scipad_data::source::{open_source, Source};
 use scipad_data::split::{parse_split, read_split, RawSplitLine, Side, Split};
-use scipad_data::velodyne::{parse_velodyne, project_to_depth_map, velo_to_image, DepthMap};
+use scipad_data::velodyne::{parse_velodyne, project_to_depth_map_with, DepthMap};
 use scipad_data::DataError;
 use scipad_eval::depth::DepthImage;
 use scipad_eval::make3d;
@@ -133,11 +133,8 @@ pub enum GroundTruth {
     Improved,
 }
 
-/// `generate_depth_map` with Monodepth2's `vel_depth` switch. [`VeloDepth::CameraZ`] is the
-/// data layer's [`project_to_depth_map`]; [`VeloDepth::VelodyneX`] is the same projection,
-/// rounding and duplicate handling (including Monodepth2's non-injective `sub2ind`) with the
-/// stored value replaced by the point's Velodyne x before the bounds check, as the script does.
-#[allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x >= 0.0)` is deliberately true for NaN
+/// `generate_depth_map` with Monodepth2's `vel_depth` switch: the data layer's
+/// [`project_to_depth_map_with`] (cross-checked against NumPy for both settings).
 pub fn velodyne_depth_map(
     cam2cam: &CamToCam,
     velo2cam: &VeloToCam,
@@ -145,54 +142,10 @@ pub fn velodyne_depth_map(
     cam: usize,
     value: VeloDepth,
 ) -> Result<DepthMap> {
-    if value == VeloDepth::CameraZ || cam > 3 {
-        return Ok(project_to_depth_map(cam2cam, velo2cam, points, cam)?);
-    }
-    // Checks S_rect_02 exactly as the data layer does (and fails the same way).
-    let empty = project_to_depth_map(cam2cam, velo2cam, &[], cam)?;
-    let (w, h) = (empty.width as i64, empty.height as i64);
-    let p = velo_to_image(cam2cam, velo2cam, cam);
-    let mut kept: Vec<(i64, i64, f64)> = Vec::new();
-    for pt in points {
-        if !(pt[0] >= 0.0) {
-            continue;
-        }
-        let x = [pt[0] as f64, pt[1] as f64, pt[2] as f64, 1.0];
-        let dot = |row: &[f64; 4]| row[0] * x[0] + row[1] * x[1] + row[2] * x[2] + row[3] * x[3];
-        let z = dot(&p[2]);
-        let col = (dot(&p[0]) / z).round_ties_even() - 1.0;
-        let row = (dot(&p[1]) / z).round_ties_even() - 1.0;
-        if col >= 0.0 && row >= 0.0 && col < w as f64 && row < h as f64 {
-            kept.push((row as i64, col as i64, x[0])); // velo_pts_im[:, 2] = velo[:, 0]
-        }
-    }
-    let mut depth = vec![0.0f64; (w * h) as usize];
-    for &(r, c, d) in &kept {
-        depth[(r * w + c) as usize] = d;
-    }
-    let mut groups: HashMap<i64, (usize, usize, f64)> = HashMap::new();
-    for &(r, c, d) in &kept {
-        groups
-            .entry(r * (w - 1) + c - 1)
-            .and_modify(|g| {
-                g.1 += 1;
-                g.2 = g.2.min(d);
-            })
-            .or_insert(((r * w + c) as usize, 1, d));
-    }
-    for (pixel, count, min_d) in groups.into_values() {
-        if count > 1 {
-            depth[pixel] = min_d;
-        }
-    }
-    Ok(DepthMap {
-        width: w as usize,
-        height: h as usize,
-        data: depth
-            .into_iter()
-            .map(|d| if d < 0.0 { 0.0 } else { d as f32 })
-            .collect(),
-    })
+    let vel_depth = value == VeloDepth::VelodyneX;
+    Ok(project_to_depth_map_with(
+        cam2cam, velo2cam, points, cam, vel_depth,
+    )?)
 }
 
 fn to_image(m: DepthMap) -> DepthImage {
