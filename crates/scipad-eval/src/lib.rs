@@ -10,10 +10,14 @@
 //! - [`odometry`]: KITTI odometry (devkit segment errors e_t / e_r, kitti-odom-eval's
 //!   none/scale/6-DoF/7-DoF alignment, ATE, RPE), Monodepth2's 5-frame snippet ATE, and
 //!   KITTI pose files.
+//! - [`render`]: magma disparity pictures, abs-rel error maps, PNG files, trajectory SVG.
+//! - [`report`]: an evaluation as `report.html` + `report.md` with those pictures.
 
 pub mod depth;
 pub mod make3d;
 pub mod npy;
 pub mod odometry;
 pub mod protocol;
+pub mod render;
+pub mod report;
 pub mod resize;
