@@ -495,7 +495,7 @@ impl CheckpointReport {
 }
 
 /// `[B, 3, H, W]` in [0, 1] from frames of one size.
-fn frames_tensor(frames: &[&Rgb8Image], device: &Device) -> Tensor<4> {
+pub(crate) fn frames_tensor(frames: &[&Rgb8Image], device: &Device) -> Tensor<4> {
     let (h, w) = (frames[0].height as usize, frames[0].width as usize);
     let per = 3 * h * w;
     let mut data = vec![0f32; per * frames.len()];
@@ -510,7 +510,10 @@ fn model_err(e: impl std::fmt::Display) -> EvalError {
 }
 
 /// Monodepth2's scaled disparities (`disp_to_depth(disp)[0]`) of a batch, one map each.
-fn scaled_disparities(model: &ScipadModel, images: Tensor<4>) -> Result<Vec<DepthImage>> {
+pub(crate) fn scaled_disparities(
+    model: &ScipadModel,
+    images: Tensor<4>,
+) -> Result<Vec<DepthImage>> {
     let [b, _, h, w] = images.dims();
     let disp = model.depth.forward(images).map_err(model_err)?.disp[0].clone();
     let scaled = model.depth.depth(disp).scaled_disp; // [B, 1, H, W]
@@ -527,7 +530,7 @@ fn scaled_disparities(model: &ScipadModel, images: Tensor<4>) -> Result<Vec<Dept
 }
 
 /// `T_{k+1←k}` for each pair `(first[i], second[i])` in temporal order.
-fn relative_poses(
+pub(crate) fn relative_poses(
     model: &ScipadModel,
     first: Tensor<4>,
     second: Tensor<4>,
@@ -933,7 +936,7 @@ pub fn evaluate_checkpoint(
 }
 
 /// The configuration of a checkpoint folder alone (to choose the device before loading).
-fn load_checkpoint_config(dir: &Path) -> Result<TrainConfig> {
+pub fn load_checkpoint_config(dir: &Path) -> Result<TrainConfig> {
     let path = dir.join("config.toml");
     let text = std::fs::read_to_string(&path).map_err(|e| TrainError::Checkpoint {
         path: path.clone(),

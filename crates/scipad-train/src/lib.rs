@@ -13,6 +13,7 @@ pub mod batch;
 pub mod config;
 pub mod error;
 pub mod evaluate;
+pub mod infer;
 pub mod model;
 pub mod probe;
 pub mod sampler;

@@ -63,6 +63,36 @@ enum Command {
         #[arg(long, value_enum, default_value = "full")]
         size: SizeArg,
     },
+    /// Depth (and with --trajectory the camera path) of an image or a folder of frames with a
+    /// trained checkpoint: `<out>/<name>_disp.png` (magma, as Monodepth2's test_simple.py),
+    /// `<name>_disp.npy` with --npy, `<out>/trajectory.txt` (KITTI poses) with --trajectory.
+    Infer(InferArgs),
+}
+
+#[derive(clap::Args)]
+struct InferArgs {
+    /// Checkpoint folder (model.bpk + config.toml).
+    #[arg(long)]
+    ckpt: PathBuf,
+    /// An image file (PNG/JPEG) or a folder of frames (sorted by name, numbers as numbers).
+    #[arg(long)]
+    input: PathBuf,
+    /// Output folder [default: the input's folder, or the input folder itself].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Also write the scaled disparity as `<name>_disp.npy` ((1, H, W) float32, input size).
+    #[arg(long)]
+    npy: bool,
+    /// flex, ndarray, cuda or wgpu [default: the checkpoint's run.backend].
+    #[arg(long)]
+    backend: Option<String>,
+    /// Run the PoseNet over consecutive frames and write `<out>/trajectory.txt` (folder input;
+    /// intrinsics from `<input>/intrinsics.json`, else Monodepth2's KITTI K).
+    #[arg(long)]
+    trajectory: bool,
+    /// Frames per forward pass.
+    #[arg(long, default_value_t = scipad_train::evaluate::DEFAULT_EVAL_BATCH)]
+    batch_size: usize,
 }
 
 #[derive(clap::Args)]
@@ -141,7 +171,37 @@ fn main() -> Result<()> {
             print!("{}", scipad_model::params::parameter_report(size));
             Ok(())
         }
+        Command::Infer(args) => infer(args),
     }
+}
+
+fn infer(args: InferArgs) -> Result<()> {
+    let out = match args.out {
+        Some(o) => o,
+        None if args.input.is_dir() => args.input.clone(),
+        None => args.input.parent().map(Path::to_path_buf).unwrap_or_default(),
+    };
+    let backend = args.backend.as_deref().map(scipad_train::config::BackendKind::parse).transpose()?;
+    let opts = scipad_train::infer::InferOptions {
+        checkpoint: args.ckpt,
+        input: args.input,
+        out,
+        npy: args.npy,
+        backend,
+        trajectory: args.trajectory,
+        batch_size: args.batch_size,
+    };
+    let summary = scipad_train::infer::run_infer(&opts, &mut |m| eprintln!("{m}"))?;
+    for f in &summary.frames {
+        println!("{} ({}x{}) -> {}", f.input.display(), f.width, f.height, f.png.display());
+    }
+    if let Some(t) = &summary.trajectory {
+        println!("trajectory: {} ({} poses)", t.display(), summary.frames.len());
+        if let Some(k) = &summary.intrinsics {
+            println!("intrinsics: {k}");
+        }
+    }
+    Ok(())
 }
 
 fn parse_size(s: &str) -> Result<(u32, u32)> {

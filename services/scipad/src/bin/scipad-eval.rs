@@ -4,7 +4,8 @@
 //!   (Eigen, improved ground truth) or a Make3D Test134 folder;
 //! - `odom`: KITTI odometry metrics of one pose file against another;
 //! - `export-gt`: Monodepth2's `export_gt_depth.py` (writes `gt_depths.npz`);
-//! - `checkpoint`: runs a trained checkpoint over a split and scores depth and odometry.
+//! - `checkpoint`: runs a trained checkpoint over a split and scores depth and odometry
+//!   (`--report`: also an HTML + Markdown report with pictures).
 //!
 //! Each prints a table and, with `--json FILE`, writes the full report. Bad input is an error
 //! naming the file and exit status 1.
@@ -17,12 +18,14 @@ use scipad_data::source::open_source;
 use scipad_eval::npy::write_gt_depths_npz;
 use scipad_eval::odometry::Alignment;
 use scipad_eval::protocol::Protocol;
+use scipad_eval::report::write_report;
 use scipad_train::config::BackendKind;
 use scipad_train::evaluate::{
     evaluate_checkpoint, evaluate_depth_files, evaluate_odometry_files, export_ground_truth,
     read_raw_split_file, resolve_split, CheckpointEvalOptions, GroundTruth, VeloDepth,
     DEFAULT_EVAL_BATCH,
 };
+use scipad_train::infer::checkpoint_report_inputs;
 
 /// Evaluate depth and odometry on KITTI (and the synthetic set) as the reference scripts do.
 #[derive(Parser, Debug)]
@@ -126,6 +129,13 @@ enum Command {
         batch_size: usize,
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Also write report.html + report.md (tables, depth samples beside their input and
+        /// error map, trajectories over the ground truth) into the --out folder.
+        #[arg(long)]
+        report: bool,
+        /// Depth samples shown in the report.
+        #[arg(long, default_value_t = 4)]
+        report_samples: usize,
     },
 }
 
@@ -228,6 +238,8 @@ fn run(args: Args) -> anyhow::Result<()> {
             out,
             batch_size,
             json,
+            report: with_report,
+            report_samples,
         } => {
             let data = match data {
                 Some(d) => d,
@@ -251,7 +263,13 @@ fn run(args: Args) -> anyhow::Result<()> {
             };
             let report = evaluate_checkpoint(&opts, &mut |m| eprintln!("{m}"))?;
             print!("{}", report.format_table());
-            write_json(&json, &report.to_json())
+            write_json(&json, &report.to_json())?;
+            if with_report {
+                let inputs = checkpoint_report_inputs(&opts, &report, report_samples)?;
+                let path = write_report(&opts.out, &inputs)?;
+                println!("report written to {}", path.display());
+            }
+            Ok(())
         }
     }
 }
