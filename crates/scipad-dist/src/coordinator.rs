@@ -12,7 +12,6 @@
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -22,11 +21,12 @@ use bytes::Bytes;
 use scipad_proto::v1::coordinator_server::{Coordinator, CoordinatorServer};
 use scipad_proto::v1::*;
 use scipad_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use scipad_train::checkpoint::{find_resume, CheckpointSink};
 use scipad_train::config::TrainConfig;
 use scipad_train::model::build_model;
 use scipad_train::sampler::{epoch_batches, steps_per_epoch};
 use scipad_train::schedule::learning_rate;
-use scipad_train::trainer::{open_training_data, run_dir};
+use scipad_train::trainer::open_training_data;
 use serde::Serialize;
 use tokio::sync::Notify;
 use tokio_stream::wrappers::TcpListenerStream;
@@ -72,6 +72,9 @@ pub struct RunReport {
     pub steps_per_epoch: u64,
     pub total_steps: u64,
     pub committed_steps: u64,
+    /// The checkpoint step the run resumed from (0: a fresh run). Leases before it were
+    /// served by an earlier coordinator and are not in `ledger` or `steps`.
+    pub resumed_from: u64,
     /// Per epoch, the snippet indices of committed steps in commit order (rank order within a step).
     pub ledger: Vec<Vec<u64>>,
     pub steps: Vec<StepRecord>,
@@ -107,7 +110,10 @@ struct Shared {
     config: TrainConfig,
     config_toml: String,
     digest: String,
+    /// The initial weights, then (on resume) the optimiser state.
     weights: Bytes,
+    optimizer_len: usize,
+    resume_step: u64,
     snippets: usize,
     per_epoch: u64,
     total_steps: u64,
@@ -311,7 +317,9 @@ impl Coordinator for Service {
             config_toml: sh.config_toml.clone(),
             config_digest: sh.digest.clone(),
             peers,
-            weights_bytes: sh.weights.len() as u64,
+            weights_bytes: (sh.weights.len() - sh.optimizer_len) as u64,
+            optimizer_bytes: sh.optimizer_len as u64,
+            resume_step: sh.resume_step,
             dataset_snippets: sh.snippets as u64,
             total_steps: sh.total_steps,
             steps_per_epoch: sh.per_epoch,
@@ -595,7 +603,41 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     } else {
         planned
     };
-    let weights = weights_of(&config)?;
+    // The run's store: the checkpoint to resume from, and where the report goes.
+    let sink = CheckpointSink::open(&config, world as u32)?;
+    let resume = find_resume(sink.store(), &config)?;
+    let (weights, optimizer_len, resume_step) = match resume {
+        None => (weights_of(&config)?, 0, 0),
+        Some(r) => {
+            if r.manifest.world_size as usize != world {
+                return Err(DistError::Train(scipad_train::TrainError::Resume(format!(
+                    "{} was trained by {} worker(s); resume it with --workers {} (the data order \
+                     depends on the world size)",
+                    r.location, r.manifest.world_size, r.manifest.world_size
+                ))));
+            }
+            let s = &r.state;
+            if s.batches_done >= per_epoch || s.epoch as u64 * per_epoch + s.batches_done != s.step
+            {
+                return Err(DistError::Train(scipad_train::TrainError::Resume(format!(
+                    "{}: its data cursor (epoch {}, {} steps done, step {}) does not fit {} steps \
+                     per epoch: the dataset, the world size or optim.batch_size changed",
+                    r.location, s.epoch, s.batches_done, s.step, per_epoch
+                ))));
+            }
+            if s.step >= total_steps {
+                return Err(DistError::Train(scipad_train::TrainError::Resume(format!(
+                    "{} is at step {} of {total_steps}: the run is complete (raise --max-steps \
+                     or optim.epochs to train on)",
+                    r.location, s.step
+                ))));
+            }
+            let mut all = Vec::with_capacity(r.model.len() + r.optimizer.len());
+            all.extend_from_slice(&r.model);
+            all.extend_from_slice(&r.optimizer);
+            (Bytes::from(all), r.optimizer.len(), s.step)
+        }
+    };
     let config_toml = config.to_toml();
     let generation = 1;
     let shared = Arc::new(Shared {
@@ -605,12 +647,15 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         config_toml,
         config: config.clone(),
         weights,
+        optimizer_len,
+        resume_step,
         snippets,
         per_epoch,
         total_steps,
         state: Mutex::new(State {
             members: (0..world).map(|_| None).collect(),
             pending: (0..world).map(|_| None).collect(),
+            committed: resume_step,
             ..Default::default()
         }),
         changed: Notify::new(),
@@ -704,21 +749,16 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         steps_per_epoch: per_epoch,
         total_steps,
         committed_steps: s.committed,
+        resumed_from: resume_step,
         ledger: s.ledger.clone(),
         steps: s.steps.clone(),
         seconds: shared.started.elapsed().as_secs_f64(),
     };
     drop(s);
-    let path: PathBuf = run_dir(&config).join("coordinator.json");
-    if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent)
-            .map_err(|e| DistError::Io(format!("{}: {e}", parent.display())))?;
-    }
-    std::fs::write(
-        &path,
+    let path = sink.put_run_file(
+        "coordinator.json",
         serde_json::to_vec_pretty(&report).expect("report serialises"),
-    )
-    .map_err(|e| DistError::Io(format!("{}: {e}", path.display())))?;
-    tracing::info!(path = %path.display(), steps = report.committed_steps, "run complete");
+    )?;
+    tracing::info!(path = %path, steps = report.committed_steps, "run complete");
     Ok(report)
 }

@@ -19,11 +19,11 @@ use scipad_proto::v1::*;
 use scipad_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use scipad_train::backend::open_device;
 use scipad_train::batch::HostBatch;
+use scipad_train::checkpoint::CheckpointSink;
 use scipad_train::config::{BackendKind, TrainConfig};
 use scipad_train::error::TrainError;
 use scipad_train::trainer::{
-    checkpoint_dir, open_training_data, CheckpointState, RunInfo, StepReport, TrainObserver,
-    Trainer,
+    open_training_data, CheckpointState, RunInfo, StepReport, TrainObserver, Trainer,
 };
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_stream::StreamExt;
@@ -207,37 +207,53 @@ fn train_under_coordinator(
         })
     };
 
-    // The initial weights, so every replica starts identical.
-    let mut weights = Vec::with_capacity(joined.weights_bytes as usize);
+    // The initial weights, so every replica starts identical (on resume: the checkpoint's
+    // weights, then its optimiser state).
+    let expected = joined.weights_bytes + joined.optimizer_bytes;
+    let mut weights = Vec::with_capacity(expected as usize);
     let mut stream = rt
         .block_on(coord.initial_weights(WeightsRequest { generation, rank }))?
         .into_inner();
     while let Some(chunk) = rt.block_on(stream.next()) {
         weights.extend_from_slice(&chunk?.data);
     }
-    if weights.len() as u64 != joined.weights_bytes {
+    if weights.len() as u64 != expected {
         return Err(DistError::RunFailed(format!(
-            "received {} bytes of initial weights, expected {}",
+            "received {} bytes of initial weights, expected {expected}",
             weights.len(),
-            joined.weights_bytes
         )));
     }
+    let optimizer = weights.split_off(joined.weights_bytes as usize);
     let device = open_device(config.run.backend)?;
     let mut local = config.clone();
     // The initial weights hold every weight: the ImageNet files are only read by the coordinator.
     local.model.resnet18_weights.clear();
     local.model.resnet50_weights.clear();
     let (mut trainer, _) = Trainer::new(local, &device)?;
+    if joined.resume_step > 0 {
+        trainer.restore(
+            &weights,
+            &optimizer,
+            joined.resume_step,
+            "the coordinator's checkpoint",
+        )?;
+        tracing::info!(
+            step = joined.resume_step,
+            "resuming from the coordinator's checkpoint"
+        );
+    }
     let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
         .map_err(|e| DistError::RunFailed(format!("the initial weights do not load: {e:?}")))?;
     let mut load_error = None;
-    trainer.map_model(|m| match m.clone().try_load_record(record) {
-        Ok(m) => m,
-        Err(e) => {
-            load_error = Some(format!("{e:?}"));
-            m
-        }
-    });
+    if joined.resume_step == 0 {
+        trainer.map_model(|m| match m.clone().try_load_record(record) {
+            Ok(m) => m,
+            Err(e) => {
+                load_error = Some(format!("{e:?}"));
+                m
+            }
+        });
+    }
     if let Some(e) = load_error {
         return Err(DistError::RunFailed(format!(
             "the initial weights do not fit this model: {e}"
@@ -263,19 +279,27 @@ fn train_under_coordinator(
     ))?;
     ring.abort = stopped.clone();
 
+    // Rank 0 writes the checkpoints (its --store), with retention after each.
+    let sink = if rank == 0 {
+        Some(CheckpointSink::open(&config, world)?)
+    } else {
+        None
+    };
     observer.on_start(&RunInfo {
         dataset: loader.dataset().describe(),
         snippets: loader.len(),
         steps_per_epoch: joined.steps_per_epoch,
         total_steps: joined.total_steps,
-        run_dir: scipad_train::trainer::run_dir(&config),
+        run_location: sink.as_ref().map(|s| s.run_location()).unwrap_or_default(),
         pretrained: Vec::new(),
+        resumed_from: (joined.resume_step > 0).then_some(joined.resume_step),
     });
 
     // Leases and their batches, fetched ahead on a loader thread.
     let (tx, rx) = sync_channel::<Result<(LeaseReply, Option<HostBatch>)>>(
         config.data.prefetch_batches.max(1),
     );
+    let first_step = joined.resume_step + 1;
     let prefetch = {
         let mut c = coord.clone();
         let handle = rt.handle().clone();
@@ -293,7 +317,7 @@ fn train_under_coordinator(
                         return;
                     }
                 };
-                for step in 1.. {
+                for step in first_step.. {
                     let lease = match handle.block_on(c.lease(LeaseRequest {
                         generation,
                         rank,
@@ -360,8 +384,7 @@ fn train_under_coordinator(
             trainer.apply(grads, lease.learning_rate);
             trainer.map_model(|m| set_running_statistics(m, &flat));
             steps += 1;
-            if lease.checkpoint && rank == 0 {
-                let dir = checkpoint_dir(&config, step);
+            if let Some(sink) = sink.as_ref().filter(|_| lease.checkpoint) {
                 // The single-process loop's convention: at an epoch's end, the next epoch
                 // with nothing done; otherwise this epoch and the batches applied so far.
                 let done_in_epoch = (step - 1) % joined.steps_per_epoch.max(1) + 1;
@@ -370,8 +393,8 @@ fn train_under_coordinator(
                 } else {
                     (lease.epoch, done_in_epoch)
                 };
-                trainer.save_checkpoint(
-                    &dir,
+                let location = sink.save(
+                    &trainer,
                     &CheckpointState {
                         step,
                         epoch,
@@ -380,7 +403,7 @@ fn train_under_coordinator(
                         last: metrics,
                     },
                 )?;
-                observer.on_checkpoint(&dir, step);
+                observer.on_checkpoint(&location, step);
             }
             let checksum = (checksum_every > 0 && step % checksum_every == 0
                 || step == joined.total_steps)

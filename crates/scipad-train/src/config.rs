@@ -25,6 +25,7 @@ pub struct TrainConfig {
     pub loss: LossConfig,
     pub optim: OptimConfig,
     pub run: RunConfig,
+    pub store: StoreConfig,
 }
 
 /// `[data]`: where the snippets come from and how they are prepared.
@@ -125,8 +126,17 @@ pub struct RunConfig {
     pub max_steps: u64,
     /// Seed of the weight initialisation, the data order and the augmentation.
     pub seed: u64,
-    /// Where checkpoints go: a local folder (or `file://` URL).
+    /// The checkpoint store (scipad-store): a local folder (a plain path or `file:///abs`),
+    /// `s3://bucket/prefix` (see `[store]` and the `AWS_*` variables) or `memory://name`.
     pub store: String,
+    /// `never` (start fresh; refuse a run that already has checkpoints), `auto` (resume from
+    /// the newest valid checkpoint if there is one) or `always` (`--resume`: there must be one).
+    pub resume: ResumeMode,
+    /// Retention after each checkpoint: keep the newest this many (at least 1).
+    pub keep_last: usize,
+    /// Also keep every checkpoint whose step is a multiple of this (0 = off). Best-N by an
+    /// evaluation metric is the evaluation service's to apply.
+    pub keep_every: u64,
     /// Run name (the folder under `runs/`); empty = `run-<seed>`.
     pub name: String,
     /// Log a line every this many steps.
@@ -139,6 +149,30 @@ pub struct RunConfig {
     /// The convolutions' compute type (`f32`, `bf16`, `f16`); weights, BatchNorm, the
     /// objective and Adam stay float32 (see `scipad_model::precision`).
     pub precision: Precision,
+}
+
+/// `[store]`: how to reach an S3 store. Every empty value falls back to the usual
+/// environment variables (`AWS_ENDPOINT_URL`, `AWS_REGION`, `AWS_ALLOW_HTTP`, ...);
+/// credentials come only from the environment (`AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`,
+/// `AWS_SESSION_TOKEN`), never from this file, which is saved with every checkpoint.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StoreConfig {
+    /// S3 endpoint of an S3-compatible server (SeaweedFS, MinIO); "" = environment or AWS.
+    pub endpoint: String,
+    /// "" = `AWS_REGION` / `AWS_DEFAULT_REGION`.
+    pub region: String,
+    /// Allow `http://` endpoints (false = as `AWS_ALLOW_HTTP` says).
+    pub allow_http: bool,
+}
+
+/// Whether a run resumes from its newest valid checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ResumeMode {
+    Never,
+    Auto,
+    Always,
 }
 
 /// The optimiser.
@@ -323,6 +357,12 @@ impl TrainConfig {
             return bad(
                 "loss.num_scales",
                 format!("{} must be 1 to 4", self.loss.num_scales),
+            );
+        }
+        if self.run.keep_last == 0 {
+            return bad(
+                "run.keep_last",
+                "must be at least 1 (the newest checkpoint is what a resume loads)".into(),
             );
         }
         if self.run.log_every == 0 {

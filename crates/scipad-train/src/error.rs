@@ -44,6 +44,12 @@ pub enum TrainError {
         photometric: f32,
         smoothness: f32,
     },
+    /// The checkpoint store could not be opened or answered with an error.
+    #[error("store: {0}")]
+    Store(String),
+    /// A run cannot resume (or must not start over) as `run.resume` asks.
+    #[error("resume: {0}")]
+    Resume(String),
     /// A checkpoint could not be written or read.
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },

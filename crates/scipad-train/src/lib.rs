@@ -5,11 +5,13 @@
 //! - [`model`]: DepthNet + the chosen PoseNet as one module.
 //! - [`batch`]: samples → host batches → device tensors, and a prefetching loader.
 //! - [`sampler`]: the data order (DistributedSampler semantics); [`schedule`]: the rate.
-//! - [`step`]: forward, objective, gradients; [`trainer`]: Adam, the loop, checkpoints.
+//! - [`step`]: forward, objective, gradients; [`trainer`]: Adam, the loop, resume.
+//! - [`checkpoint`]: checkpoints in the run's store (scipad-store), retention, resume.
 //! - [`probe`]: depth predictions and errors against KITTI-layout ground-truth PNGs.
 
 pub mod backend;
 pub mod batch;
+pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod evaluate;

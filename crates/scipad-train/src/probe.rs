@@ -14,6 +14,7 @@ use scipad_data::depth_png::read_depth_png;
 use scipad_data::snippet::Sample;
 use scipad_eval::depth::{evaluate_depth_map, mean_errors, DepthErrors};
 
+use crate::checkpoint::{read_store_checkpoint, StepChoice, CONFIG_PART, MODEL_PART};
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::model::{build_model, ScipadModel};
@@ -91,26 +92,81 @@ pub fn depth_errors(
     Ok(mean_errors(&per_image))
 }
 
-/// Loads a checkpoint folder written by [`crate::trainer::Trainer::save_checkpoint`]: its
-/// configuration and the model with its weights, on `device`.
+/// Loads a checkpoint folder on local disk (a local store's
+/// `runs/<run>/checkpoints/<step>/`, or any folder with `config.toml` and `model.bpk`): its
+/// configuration and the model with its weights, on `device`. When the folder has a
+/// `manifest.json`, every part is first verified against it (size and SHA-256).
 ///
 /// # Errors
-/// [`TrainError::Checkpoint`] naming the file that is missing or unreadable.
+/// [`TrainError::Checkpoint`] naming the file that is missing, unreadable or corrupt.
 pub fn load_checkpoint(dir: &Path, device: &Device) -> Result<(TrainConfig, ScipadModel)> {
     let fail = |path: PathBuf, message: String| TrainError::Checkpoint { path, message };
-    let config_path = dir.join("config.toml");
+    crate::checkpoint::verify_folder(dir)?;
+    let config_path = dir.join(CONFIG_PART);
     let text = std::fs::read_to_string(&config_path)
         .map_err(|e| fail(config_path.clone(), e.to_string()))?;
-    let config = TrainConfig::from_toml_str(&text, &config_path.display().to_string())?;
+    let weights_path = dir.join(MODEL_PART);
+    let bytes =
+        std::fs::read(&weights_path).map_err(|e| fail(weights_path.clone(), e.to_string()))?;
+    model_from_parts(
+        &text,
+        bytes,
+        &dir.display().to_string(),
+        weights_path,
+        device,
+    )
+}
+
+/// Loads checkpoint `step` (or the newest that verifies) of `run` from the store at `url`,
+/// verified against its manifest: its URL, configuration and model on `device`.
+///
+/// # Errors
+/// [`TrainError::Checkpoint`] naming the checkpoint or part; store errors.
+pub fn load_store_checkpoint(
+    url: &str,
+    options: &scipad_store::StoreOptions,
+    run: &str,
+    step: &StepChoice,
+    device: &Device,
+) -> Result<(String, TrainConfig, ScipadModel)> {
+    let (location, parts) = read_store_checkpoint(url, options, run, step)?;
+    let get = |name: &str| {
+        parts.get(name).ok_or_else(|| TrainError::Checkpoint {
+            path: PathBuf::from(&location),
+            message: format!("has no part `{name}`"),
+        })
+    };
+    let text =
+        String::from_utf8(get(CONFIG_PART)?.to_vec()).map_err(|_| TrainError::Checkpoint {
+            path: PathBuf::from(format!("{location}/{CONFIG_PART}")),
+            message: "not UTF-8".into(),
+        })?;
+    let model = get(MODEL_PART)?.to_vec();
+    let (config, model) = model_from_parts(
+        &text,
+        model,
+        &location,
+        PathBuf::from(format!("{location}/{MODEL_PART}")),
+        device,
+    )?;
+    Ok((location, config, model))
+}
+
+fn model_from_parts(
+    config_text: &str,
+    weights: Vec<u8>,
+    origin: &str,
+    weights_path: PathBuf,
+    device: &Device,
+) -> Result<(TrainConfig, ScipadModel)> {
+    let fail = |path: PathBuf, message: String| TrainError::Checkpoint { path, message };
+    let config = TrainConfig::from_toml_str(config_text, &format!("{origin}/{CONFIG_PART}"))?;
     let mut model_config = config.model.clone();
     // The checkpoint holds every weight: do not read the ImageNet files again.
     model_config.resnet18_weights.clear();
     model_config.resnet50_weights.clear();
     let (model, _) = build_model(&model_config, device)?;
-    let weights_path = dir.join("model.bpk");
-    let bytes =
-        std::fs::read(&weights_path).map_err(|e| fail(weights_path.clone(), e.to_string()))?;
-    let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+    let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
         .map_err(|e| fail(weights_path.clone(), format!("{e:?}")))?;
     let model = model
         .try_load_record(record)

@@ -3,7 +3,7 @@
 //! [`Trainer`] owns the model and the optimiser on an autodiff device; [`train`] drives it
 //! over a dataset and reports to a [`TrainObserver`] (the worker's progress bar and logs).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -11,6 +11,7 @@ use burn::module::Module;
 use burn::module::{ModuleMapper, Param};
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, SgdConfig};
+use burn::store::ModuleRecord;
 use burn::tensor::Device;
 use scipad_data::dataset::{open_dataset, Dataset, DatasetKind, DatasetOptions, IntrinsicsChoice};
 use scipad_data::snippet::{SnippetLoader, SnippetOptions};
@@ -18,6 +19,7 @@ use scipad_model::precision;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{HostBatch, Prefetcher};
+use crate::checkpoint::{find_resume, CheckpointSink, MODEL_PART, OPTIMIZER_PART};
 use crate::config::{
     BatchNormMode, DatasetKindConfig, IntrinsicsConfig, OptimizerKind, TrainConfig,
 };
@@ -117,7 +119,13 @@ impl Trainer {
     ///
     /// # Errors
     /// See [`TrainStep::gradients`].
+    ///
+    /// The device's random generator (the auto-mask's tie-breaking noise) is seeded from
+    /// `(run.seed, step)` first, so a step's draws do not depend on the steps before it: a
+    /// resumed run draws what an uninterrupted one would.
     pub fn gradients(&self, batch: &HostBatch) -> Result<(GradientsParams, StepMetrics)> {
+        self.device
+            .seed(step_seed(self.config.run.seed, self.step + 1));
         let batch = batch.to_device(&self.device);
         let _precision = precision::scope(self.config.run.precision);
         self.step_fn.gradients(self.model(), &batch, self.step + 1)
@@ -143,52 +151,76 @@ impl Trainer {
         Ok(metrics)
     }
 
-    /// Writes `<dir>/model.bpk` (burnpack weights), `optimizer.bin`, `config.toml` and
-    /// `state.json`, through a temporary folder renamed into place, so a crash or a full
-    /// disk never leaves a half-written checkpoint under the final name.
+    /// The weights (burnpack, with the parameter ids the optimiser state is keyed by) and the
+    /// optimiser state, as [`crate::checkpoint::CheckpointSink::save`] stores them.
     ///
     /// # Errors
-    /// [`TrainError::Checkpoint`] naming the file that could not be written.
-    pub fn save_checkpoint(&self, dir: &Path, state: &CheckpointState) -> Result<()> {
-        let fail = |path: &Path, e: &dyn std::fmt::Display| TrainError::Checkpoint {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        };
-        let parent = dir.parent().unwrap_or(Path::new("."));
-        std::fs::create_dir_all(parent).map_err(|e| fail(parent, &e))?;
-        let tmp = parent.join(format!(
-            ".{}.partial",
-            dir.file_name()
-                .and_then(|n| n.to_str())
-                .unwrap_or("checkpoint")
-        ));
-        let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp).map_err(|e| fail(&tmp, &e))?;
+    /// Serialisation failed (the message says which).
+    pub fn state_bytes(&self) -> std::result::Result<(bytes::Bytes, bytes::Bytes), String> {
         let weights = self
             .model()
             .clone()
             .valid()
             .into_record()
             .into_bytes()
-            .map_err(|e| fail(dir, &format!("{e:?}")))?;
+            .map_err(|e| format!("cannot serialise the weights: {e:?}"))?;
         let optim = self
             .optim
             .into_bytes()
-            .map_err(|e| fail(dir, &format!("{e:?}")))?;
-        let state_json = serde_json::to_vec_pretty(state).expect("checkpoint state serialises");
-        for (name, bytes) in [
-            ("model.bpk", &weights[..]),
-            ("optimizer.bin", &optim[..]),
-            ("config.toml", self.config.to_toml().as_bytes()),
-            ("state.json", &state_json[..]),
-        ] {
-            let path = tmp.join(name);
-            std::fs::write(&path, bytes).map_err(|e| fail(&path, &e))?;
+            .map_err(|e| format!("cannot serialise the optimiser state: {e:?}"))?;
+        Ok((
+            bytes::Bytes::from(weights.to_vec()),
+            bytes::Bytes::from(optim.to_vec()),
+        ))
+    }
+
+    /// Restores a checkpoint's weights and optimiser state (from [`Self::state_bytes`]) and
+    /// sets the step counter to `step`.
+    ///
+    /// # Errors
+    /// [`TrainError::Checkpoint`] naming `location` and the part that does not load.
+    pub fn restore(
+        &mut self,
+        model: &[u8],
+        optimizer: &[u8],
+        step: u64,
+        location: &str,
+    ) -> Result<()> {
+        let fail = |part: &str, e: String| TrainError::Checkpoint {
+            path: PathBuf::from(format!("{location}/{part}")),
+            message: e,
+        };
+        let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(model.to_vec()))
+            .map_err(|e| fail(MODEL_PART, format!("{e:?}")))?;
+        let mut load_error = None;
+        self.map_model(|m| match m.clone().try_load_record(record) {
+            Ok(m) => m,
+            Err(e) => {
+                load_error = Some(format!("does not fit this model: {e:?}"));
+                m
+            }
+        });
+        if let Some(e) = load_error {
+            return Err(fail(MODEL_PART, e));
         }
-        let _ = std::fs::remove_dir_all(dir);
-        std::fs::rename(&tmp, dir).map_err(|e| fail(dir, &e))?;
+        let optim = self
+            .optim
+            .clone()
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(optimizer.to_vec()))
+            .map_err(|e| fail(OPTIMIZER_PART, format!("{e:?}")))?;
+        self.optim = optim;
+        self.step = step;
         Ok(())
     }
+}
+
+/// The device seed of step `step` (counted from 1) of a run seeded by `seed`.
+fn step_seed(seed: u64, step: u64) -> u64 {
+    // SplitMix64 of the pair: neighbouring steps and seeds get unrelated streams.
+    let mut z = seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5CA1_AB1E;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
 }
 
 /// Turns BatchNorm's `training` flags off, so it normalises with its running statistics
@@ -216,14 +248,18 @@ impl ModuleMapper for BatchNormToRunningStatistics {
     }
 }
 
-/// Where training stood when a checkpoint was written.
+/// Where training stood when a checkpoint was written (`state.json`): the data cursor
+/// (`epoch`, `batches_done`) from which the run continues, the step counter and the
+/// schedule's position (the rate is a function of the epoch; `learning_rate` records it).
+/// At an epoch's end the cursor is the next epoch with nothing done.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CheckpointState {
     pub step: u64,
     /// The epoch in progress (0-based).
     pub epoch: u32,
-    /// Batches of that epoch already applied.
+    /// Batches (steps, in data-parallel runs) of that epoch already applied.
     pub batches_done: u64,
+    /// The rate of the last step applied.
     pub learning_rate: f64,
     pub last: StepMetrics,
 }
@@ -252,8 +288,11 @@ pub struct RunInfo {
     pub snippets: usize,
     pub steps_per_epoch: u64,
     pub total_steps: u64,
-    pub run_dir: PathBuf,
+    /// URL of the run's folder in the store.
+    pub run_location: String,
     pub pretrained: Vec<String>,
+    /// The checkpoint step the run resumed from.
+    pub resumed_from: Option<u64>,
 }
 
 /// Receives progress; every method has an empty default.
@@ -261,7 +300,8 @@ pub trait TrainObserver {
     fn on_start(&mut self, _info: &RunInfo) {}
     fn on_step(&mut self, _report: &StepReport) {}
     fn on_epoch_end(&mut self, _epoch: u32, _step: u64) {}
-    fn on_checkpoint(&mut self, _path: &Path, _step: u64) {}
+    /// `location`: the checkpoint's URL in the store.
+    fn on_checkpoint(&mut self, _location: &str, _step: u64) {}
 }
 
 /// An observer that ignores everything.
@@ -275,7 +315,8 @@ pub struct RunSummary {
     pub epochs_started: u32,
     pub first: StepMetrics,
     pub last: StepMetrics,
-    pub last_checkpoint: Option<PathBuf>,
+    /// URL of the last checkpoint written.
+    pub last_checkpoint: Option<String>,
     pub seconds: f64,
 }
 
@@ -318,27 +359,15 @@ pub fn open_training_data(config: &TrainConfig) -> Result<Arc<SnippetLoader>> {
     Ok(Arc::new(loader))
 }
 
-/// The checkpoint folder of `step` in this run.
-pub fn checkpoint_dir(config: &TrainConfig, step: u64) -> PathBuf {
-    run_dir(config)
-        .join("checkpoints")
-        .join(format!("{step:010}"))
-}
-
-/// `<store>/runs/<run name>`.
-pub fn run_dir(config: &TrainConfig) -> PathBuf {
-    let store = config
-        .run
-        .store
-        .strip_prefix("file://")
-        .unwrap_or(&config.run.store);
-    Path::new(store).join("runs").join(config.run_name())
-}
-
-/// Trains on `device` as `config` says and returns how it went.
+/// Trains on `device` as `config` says and returns how it went. Checkpoints go to
+/// `run.store` at each epoch's end, at the end and every `run.checkpoint_every` steps, with
+/// retention after each; with `run.resume` set, the run continues from its newest valid
+/// checkpoint: weights, optimiser state, step, schedule and data cursor, so it takes the
+/// same batches (and augmentation draws) as a run that never stopped.
 ///
 /// # Errors
-/// Data, model, objective and checkpoint errors, each naming what failed; a non-finite loss.
+/// Data, model, objective, store and checkpoint errors, each naming what failed; a non-finite
+/// loss; a resume that `run.resume` refuses (see [`find_resume`]).
 pub fn train(
     config: &TrainConfig,
     device: &Device,
@@ -362,20 +391,58 @@ pub fn train(
         planned
     };
 
-    let (mut trainer, pretrained) = Trainer::new(config.clone(), device)?;
+    let sink = CheckpointSink::open(config, 1)?;
+    let resume = find_resume(sink.store(), config)?;
+    let mut local = config.clone();
+    if resume.is_some() {
+        // The checkpoint holds every weight: the ImageNet files are not read again.
+        local.model.resnet18_weights.clear();
+        local.model.resnet50_weights.clear();
+    }
+    let (mut trainer, pretrained) = Trainer::new(local, device)?;
+    let (mut epoch, mut skip) = (0u32, 0u64);
+    if let Some(r) = &resume {
+        if r.manifest.world_size != 1 {
+            return Err(TrainError::Resume(format!(
+                "{} was trained by {} data-parallel workers; resume it with scipad-coord \
+                 --workers {} (the data order depends on the world size)",
+                r.location, r.manifest.world_size, r.manifest.world_size
+            )));
+        }
+        let s = &r.state;
+        if s.batches_done > per_epoch || s.epoch as u64 * per_epoch + s.batches_done != s.step {
+            return Err(TrainError::Resume(format!(
+                "{}: its data cursor (epoch {}, {} batches done, step {}) does not fit {} \
+                 steps per epoch: the dataset or optim.batch_size changed",
+                r.location, s.epoch, s.batches_done, s.step, per_epoch
+            )));
+        }
+        trainer.restore(&r.model, &r.optimizer, s.step, &r.location)?;
+        (epoch, skip) = (s.epoch, s.batches_done);
+    }
     observer.on_start(&RunInfo {
         dataset: loader.dataset().describe(),
         snippets: n,
         steps_per_epoch: per_epoch,
         total_steps,
-        run_dir: run_dir(config),
+        run_location: sink.run_location(),
         pretrained,
+        resumed_from: resume.as_ref().map(|r| r.state.step),
     });
+    let mut last = resume.as_ref().map(|r| r.state.last).unwrap_or_default();
+    drop(resume);
 
     let mut first = None;
-    let mut last = StepMetrics::default();
     let mut last_checkpoint = None;
-    let mut epoch = 0u32;
+    let mut save = |trainer: &Trainer,
+                    observer: &mut dyn TrainObserver,
+                    state: CheckpointState|
+     -> Result<()> {
+        let location = sink.save(trainer, &state)?;
+        observer.on_checkpoint(&location, state.step);
+        last_checkpoint = Some(location);
+        Ok(())
+    };
     while trainer.step < total_steps {
         let lr = learning_rate(
             config.optim.learning_rate,
@@ -385,14 +452,19 @@ pub fn train(
         );
         let groups = epoch_batches(n, config.run.seed, epoch as u64, 0, 1, batch_size);
         let remaining = (total_steps - trainer.step) as usize;
-        let groups: Vec<_> = groups.into_iter().take(remaining).collect();
+        // A resumed epoch continues after the batches its checkpoint had applied.
+        let groups: Vec<_> = groups
+            .into_iter()
+            .skip(skip as usize)
+            .take(remaining)
+            .collect();
+        let mut batches_done = std::mem::take(&mut skip);
         let mut prefetch = Prefetcher::start(
             loader.clone(),
             groups,
             config.data.loader_threads,
             config.data.prefetch_batches,
         )?;
-        let mut batches_done = 0u64;
         loop {
             let t0 = Instant::now();
             let Some(batch) = prefetch.next_batch() else {
@@ -417,11 +489,11 @@ pub fn train(
             });
             let periodic =
                 config.run.checkpoint_every > 0 && trainer.step % config.run.checkpoint_every == 0;
-            if periodic && trainer.step < total_steps {
-                let dir = checkpoint_dir(config, trainer.step);
-                trainer.save_checkpoint(
-                    &dir,
-                    &CheckpointState {
+            if periodic && trainer.step < total_steps && batches_done < per_epoch {
+                save(
+                    &trainer,
+                    observer,
+                    CheckpointState {
                         step: trainer.step,
                         epoch,
                         batches_done,
@@ -429,8 +501,6 @@ pub fn train(
                         last,
                     },
                 )?;
-                observer.on_checkpoint(&dir, trainer.step);
-                last_checkpoint = Some(dir);
             }
         }
         drop(prefetch);
@@ -443,10 +513,10 @@ pub fn train(
             } else {
                 (epoch, batches_done)
             };
-            let dir = checkpoint_dir(config, trainer.step);
-            trainer.save_checkpoint(
-                &dir,
-                &CheckpointState {
+            save(
+                &trainer,
+                observer,
+                CheckpointState {
                     step: trainer.step,
                     epoch: ck_epoch,
                     batches_done: ck_done,
@@ -454,8 +524,6 @@ pub fn train(
                     last,
                 },
             )?;
-            observer.on_checkpoint(&dir, trainer.step);
-            last_checkpoint = Some(dir);
         }
         epoch += 1;
     }

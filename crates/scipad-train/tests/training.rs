@@ -244,8 +244,9 @@ mod checkpoint {
     use burn::module::Module;
     use burn::tensor::{Tensor, TensorData};
     use scipad_train::backend::open_device;
+    use scipad_train::checkpoint::{CheckpointSink, StepChoice};
     use scipad_train::config::BackendKind;
-    use scipad_train::probe::load_checkpoint;
+    use scipad_train::probe::{load_checkpoint, load_store_checkpoint};
     use scipad_train::trainer::{CheckpointState, Trainer};
     use scipad_train::{TrainConfig, TrainError};
 
@@ -266,7 +267,10 @@ mod checkpoint {
     fn a_saved_checkpoint_loads_back_to_the_same_network() {
         let device = open_device(BackendKind::Flex).unwrap();
         let dir = tempfile::tempdir().unwrap();
-        let (trainer, _) = Trainer::new(tiny("scipad"), &device).unwrap();
+        let mut config = tiny("scipad");
+        config.run.store = dir.path().display().to_string();
+        config.run.name = "x".into();
+        let (trainer, _) = Trainer::new(config.clone(), &device).unwrap();
         let state = CheckpointState {
             step: 0,
             epoch: 0,
@@ -274,36 +278,53 @@ mod checkpoint {
             learning_rate: 1e-4,
             last: Default::default(),
         };
+        let sink = CheckpointSink::open(&config, 1).unwrap();
+        let location = sink.save(&trainer, &state).unwrap();
         let ck = dir.path().join("runs/x/checkpoints/0000000000");
-        trainer.save_checkpoint(&ck, &state).unwrap();
-        assert!(!dir
-            .path()
-            .join("runs/x/checkpoints/.0000000000.partial")
-            .exists());
+        assert!(
+            location.ends_with("runs/x/checkpoints/0000000000"),
+            "{location}"
+        );
+        assert!(ck.join("manifest.json").is_file());
+        // The same step cannot be committed twice.
+        assert!(sink.save(&trainer, &state).is_err());
 
         let (config, loaded) = load_checkpoint(&ck, &device).unwrap();
         assert_eq!(&config, trainer.config());
+        let (_, _, from_store) = load_store_checkpoint(
+            &dir.path().display().to_string(),
+            &Default::default(),
+            "x",
+            &StepChoice::Latest,
+            &device,
+        )
+        .unwrap();
         let image: Vec<f32> = (0..3 * 64 * 128)
             .map(|i| ((i * 7919) % 255) as f32 / 255.0)
             .collect();
         let image = Tensor::<4>::from_data(TensorData::new(image, [1, 3, 64, 128]), &device);
-        let a = trainer
-            .model()
-            .valid()
-            .depth
-            .forward(image.clone())
-            .unwrap()
-            .disp[0]
-            .clone();
-        let b = loaded.valid().depth.forward(image).unwrap().disp[0].clone();
-        let (a, b): (Vec<f32>, Vec<f32>) = (
-            a.into_data().iter().collect(),
-            b.into_data().iter().collect(),
-        );
-        assert_eq!(a, b);
+        let disp = |m: &scipad_train::model::ScipadModel| -> Vec<f32> {
+            m.clone().depth.forward(image.clone()).unwrap().disp[0]
+                .clone()
+                .into_data()
+                .iter()
+                .collect()
+        };
+        let a = disp(&trainer.model().valid());
+        assert_eq!(a, disp(&loaded.valid()));
+        assert_eq!(a, disp(&from_store.valid()));
 
-        // A corrupt weights file is an error naming it.
+        // A corrupt weights file is an error naming it (the manifest's checksum catches it).
         std::fs::write(ck.join("model.bpk"), b"not a burnpack").unwrap();
+        let e = load_checkpoint(&ck, &device)
+            .err()
+            .expect("corrupt weights are refused");
+        assert!(
+            matches!(&e, TrainError::Checkpoint { path, .. } if path.ends_with("model.bpk")),
+            "{e}"
+        );
+        // Without a manifest (a hand-made folder) the burnpack reader still refuses it.
+        std::fs::remove_file(ck.join("manifest.json")).unwrap();
         let e = load_checkpoint(&ck, &device)
             .err()
             .expect("corrupt weights are refused");
@@ -315,23 +336,16 @@ mod checkpoint {
 
     #[test]
     fn an_unwritable_store_is_an_error_naming_the_path() {
-        let device = open_device(BackendKind::Flex).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let blocker = dir.path().join("file");
         std::fs::write(&blocker, b"x").unwrap();
-        let (trainer, _) = Trainer::new(tiny("baseline"), &device).unwrap();
-        let state = CheckpointState {
-            step: 1,
-            epoch: 0,
-            batches_done: 1,
-            learning_rate: 1e-4,
-            last: Default::default(),
-        };
-        let e = trainer
-            .save_checkpoint(&blocker.join("runs/0000000001"), &state)
-            .unwrap_err();
+        let mut config = tiny("baseline");
+        config.run.store = blocker.join("store").display().to_string();
+        let e = CheckpointSink::open(&config, 1)
+            .err()
+            .expect("not a folder");
         assert!(
-            matches!(&e, TrainError::Checkpoint { path, .. } if path.starts_with(&blocker)),
+            matches!(&e, TrainError::Store(m) if m.contains(&blocker.display().to_string())),
             "{e}"
         );
     }

@@ -30,9 +30,16 @@ struct Args {
     /// Stop after this many steps; 0 = all epochs [config: run.max_steps].
     #[arg(long)]
     max_steps: Option<u64>,
-    /// Checkpoint folder shared with the workers [config: run.store].
+    /// Checkpoint store (folder, file://, s3://bucket/prefix, memory://): where the report goes,
+    /// and what a resume reads; rank 0 writes checkpoints to its own --store, normally the
+    /// same [config: run.store].
     #[arg(long)]
     store: Option<String>,
+    /// Resume the run from its newest valid checkpoint: the workers receive its weights,
+    /// optimiser state and step, and leases continue where it stopped (an error if there is
+    /// none) [config: run.resume = "always"; "auto" resumes only if there is one].
+    #[arg(long)]
+    resume: bool,
     /// Configuration file (TOML).
     #[arg(long, short)]
     config: Option<PathBuf>,
@@ -71,6 +78,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(n) = args.max_steps {
         overrides.push(format!("run.max_steps={n}"));
+    }
+    if args.resume {
+        overrides.push("run.resume=\"always\"".into());
     }
     let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
     tracing::info!(config = %config.to_json(), "effective configuration");

@@ -3,7 +3,7 @@
 //! exits 0 when the run is done.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::OnceLock;
 
 use anyhow::Context;
@@ -38,9 +38,14 @@ struct Args {
     /// Stop after this many steps; 0 = all epochs [config: run.max_steps].
     #[arg(long)]
     max_steps: Option<u64>,
-    /// Checkpoint folder [config: run.store].
+    /// Checkpoint store: a folder, file:///abs/path, s3://bucket/prefix or memory://name
+    /// [config: run.store]. S3 settings: [store] and the AWS_* environment variables.
     #[arg(long)]
     store: Option<String>,
+    /// Resume the run from its newest valid checkpoint (an error if it has none)
+    /// [config: run.resume = "always"; "auto" resumes only if there is one].
+    #[arg(long)]
+    resume: bool,
     /// Snippets per step [config: optim.batch_size].
     #[arg(long)]
     batch_size: Option<usize>,
@@ -101,6 +106,9 @@ impl Args {
         }
         if let Some(n) = &self.name {
             all.push(format!("run.name={}", quote(n)));
+        }
+        if self.resume {
+            all.push("run.resume=\"always\"".into());
         }
         Ok(all)
     }
@@ -174,7 +182,8 @@ impl TrainObserver for Progress {
             snippets = info.snippets,
             steps_per_epoch = info.steps_per_epoch,
             total_steps = info.total_steps,
-            run_dir = %info.run_dir.display(),
+            run = %info.run_location,
+            resumed_from = info.resumed_from.unwrap_or(0),
             "training starts"
         );
         for line in &info.pretrained {
@@ -224,8 +233,8 @@ impl TrainObserver for Progress {
         tracing::info!(epoch, step, "epoch ends");
     }
 
-    fn on_checkpoint(&mut self, path: &Path, step: u64) {
-        tracing::info!(step, path = %path.display(), "checkpoint written");
+    fn on_checkpoint(&mut self, location: &str, step: u64) {
+        tracing::info!(step, location, "checkpoint written");
     }
 }
 
@@ -239,9 +248,10 @@ fn run_distributed(
         || args.max_steps.is_some()
         || args.batch_size.is_some()
         || args.name.is_some()
+        || args.resume
     {
         anyhow::bail!(
-            "--set, --max-steps, --batch-size and --name belong to the coordinator, which sends the run's \
+            "--set, --max-steps, --batch-size, --name and --resume belong to the coordinator, which sends the run's \
              configuration; give them to scipad-coord"
         );
     }
@@ -332,7 +342,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         first_loss = summary.first.loss,
         last_loss = summary.last.loss,
         seconds = format!("{:.1}", summary.seconds),
-        checkpoint = %summary.last_checkpoint.as_deref().map(|p| p.display().to_string()).unwrap_or_default(),
+        checkpoint = summary.last_checkpoint.as_deref().unwrap_or_default(),
         "training done"
     );
     Ok(())
