@@ -387,7 +387,8 @@ impl std::str::FromStr for StepChoice {
     }
 }
 
-/// Reads (and verifies) one checkpoint of `run` from the store at `url`: its step and parts.
+/// Reads (and verifies) one checkpoint of `run` from the store at `url`: its URL, manifest
+/// and parts.
 ///
 /// # Errors
 /// [`TrainError::Checkpoint`] naming the checkpoint (absent, corrupt part) or the store.
@@ -396,7 +397,7 @@ pub fn read_store_checkpoint(
     options: &StoreOptions,
     run: &str,
     step: &StepChoice,
-) -> Result<(String, BTreeMap<String, Bytes>)> {
+) -> Result<(String, Manifest, BTreeMap<String, Bytes>)> {
     let store = BlockingStore::open(url, options).map_err(store_error)?;
     let ck = match step {
         StepChoice::Step(s) => {
@@ -416,7 +417,43 @@ pub fn read_store_checkpoint(
                 message: format!("run `{run}` has no checkpoint that verifies"),
             })?,
     };
-    Ok((ck.info.location.clone(), ck.parts))
+    Ok((ck.info.location.clone(), ck.info.manifest.clone(), ck.parts))
+}
+
+/// A checkpoint of the store at `url` as a folder on local disk, for readers that take a
+/// folder (`scipad-eval checkpoint`): a local store's checkpoint folder itself (verified),
+/// or, for S3 and memory stores, its verified parts and manifest downloaded into
+/// `scratch/<run>/<step:010>/`. Returns the folder and the step.
+///
+/// # Errors
+/// See [`read_store_checkpoint`]; a scratch folder that cannot be written.
+pub fn checkpoint_folder(
+    url: &str,
+    options: &StoreOptions,
+    run: &str,
+    step: &StepChoice,
+    scratch: &Path,
+) -> Result<(PathBuf, u64)> {
+    let (location, manifest, parts) = read_store_checkpoint(url, options, run, step)?;
+    let parsed = scipad_store::StoreUrl::parse(url).map_err(store_error)?;
+    let key = scipad_store::layout::checkpoint_dir(run, manifest.step);
+    if let scipad_store::StoreKind::Local(root) = parsed.kind() {
+        return Ok((root.join(key), manifest.step));
+    }
+    let dir = scratch.join(run).join(format!("{:010}", manifest.step));
+    let fail = |path: &Path, e: std::io::Error| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        message: format!("cannot write the copy of {location}: {e}"),
+    };
+    std::fs::create_dir_all(&dir).map_err(|e| fail(&dir, e))?;
+    for (name, bytes) in &parts {
+        let path = dir.join(name);
+        std::fs::write(&path, bytes).map_err(|e| fail(&path, e))?;
+    }
+    let path = dir.join(scipad_store::layout::MANIFEST);
+    let json = serde_json::to_vec_pretty(&manifest).expect("a manifest serialises");
+    std::fs::write(&path, json).map_err(|e| fail(&path, e))?;
+    Ok((dir, manifest.step))
 }
 
 /// Checks a checkpoint folder on local disk against its `manifest.json`, if it has one

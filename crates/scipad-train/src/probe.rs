@@ -129,7 +129,7 @@ pub fn load_store_checkpoint(
     step: &StepChoice,
     device: &Device,
 ) -> Result<(String, TrainConfig, ScipadModel)> {
-    let (location, parts) = read_store_checkpoint(url, options, run, step)?;
+    let (location, _, parts) = read_store_checkpoint(url, options, run, step)?;
     let get = |name: &str| {
         parts.get(name).ok_or_else(|| TrainError::Checkpoint {
             path: PathBuf::from(&location),

@@ -91,9 +91,21 @@ enum Command {
     },
     /// Run a checkpoint over a split and score depth (Eigen protocol) and odometry.
     Checkpoint {
-        /// Checkpoint folder (model.bpk + config.toml).
+        /// Checkpoint folder (model.bpk + config.toml; its manifest.json is verified when
+        /// present), e.g. a local store's runs/RUN/checkpoints/STEP.
+        #[arg(long, required_unless_present = "store")]
+        ckpt: Option<PathBuf>,
+        /// Or a checkpoint store (folder, file://, s3://bucket/prefix; S3 settings from the
+        /// AWS_* variables) with --run and --step: the checkpoint is verified against its
+        /// manifest (S3: downloaded to a temporary folder first).
+        #[arg(long, conflicts_with = "ckpt", requires = "run")]
+        store: Option<String>,
+        /// Run name in --store.
         #[arg(long)]
-        ckpt: PathBuf,
+        run: Option<String>,
+        /// Step in --store, or `latest` (the newest that verifies).
+        #[arg(long, default_value = "latest")]
+        step: scipad_train::checkpoint::StepChoice,
         /// Dataset root: KITTI Raw, KITTI Odometry, or the synthetic set [default: the
         /// checkpoint's data.path].
         #[arg(long)]
@@ -226,6 +238,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
         Command::Checkpoint {
             ckpt,
+            store,
+            run,
+            step,
             data,
             split_file,
             split,
@@ -241,6 +256,21 @@ fn run(args: Args) -> anyhow::Result<()> {
             report: with_report,
             report_samples,
         } => {
+            let ckpt = match (ckpt, store) {
+                (Some(dir), _) => dir,
+                (None, Some(url)) => {
+                    let run = run.context("--store needs --run")?;
+                    let scratch =
+                        std::env::temp_dir().join(format!("scipad-eval-{}", std::process::id()));
+                    let options = scipad_store::StoreOptions::default();
+                    let (dir, step) = scipad_train::checkpoint::checkpoint_folder(
+                        &url, &options, &run, &step, &scratch,
+                    )?;
+                    eprintln!("checkpoint {url} run {run} step {step}: {}", dir.display());
+                    dir
+                }
+                (None, None) => anyhow::bail!("give --ckpt DIR or --store URL --run NAME"),
+            };
             let data = match data {
                 Some(d) => d,
                 None => checkpoint_data_path(&ckpt)?,
