@@ -580,6 +580,15 @@ fn weights_of(config: &TrainConfig) -> Result<Bytes> {
 pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     let config = options.config.clone();
     config.validate()?;
+    // Bound first: the preparation below (the dataset index, the initial or resumed weights)
+    // takes a while, and an address chosen free by the launcher must not be taken meanwhile.
+    // Workers that connect early wait in the backlog.
+    let listener = tokio::net::TcpListener::bind(options.listen)
+        .await
+        .map_err(|e| DistError::Listen {
+            address: options.listen.to_string(),
+            message: e.to_string(),
+        })?;
     let loader = open_training_data(&config)?;
     let snippets = loader.len();
     drop(loader);
@@ -662,12 +671,6 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         started: Instant::now(),
     });
 
-    let listener = tokio::net::TcpListener::bind(options.listen)
-        .await
-        .map_err(|e| DistError::Listen {
-            address: options.listen.to_string(),
-            message: e.to_string(),
-        })?;
     let address = listener
         .local_addr()
         .map_err(|e| DistError::Io(e.to_string()))?;

@@ -181,10 +181,9 @@ fn two_workers_train_two_epochs_using_every_snippet_once_per_epoch() {
             .join(format!("store/runs/dp/checkpoints/{step:010}/model.bpk"));
         assert!(ck.is_file(), "{} missing", ck.display());
         // The data cursor: an epoch's end checkpoints as "next epoch, nothing done yet".
-        let state: serde_json::Value = serde_json::from_slice(
-            &std::fs::read(ck.with_file_name("state.json")).unwrap(),
-        )
-        .unwrap();
+        let state: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(ck.with_file_name("state.json")).unwrap())
+                .unwrap();
         assert_eq!(state["epoch"], step / 3, "{state}");
         assert_eq!(state["batches_done"], 0, "{state}");
     }
@@ -472,4 +471,64 @@ fn one_step_on_wgpu() {
         assert!(o.status.success(), "{}", text(&o));
     }
     assert!(finish(c, "coordinator", LIMIT).status.success());
+}
+
+/// Runs a coordinator and two workers to the end; returns the coordinator's log.
+fn run_two(dir: &Path, extra: &[&str]) -> String {
+    let port = free_port();
+    let mut a = args(&[
+        "--workers",
+        "2",
+        "--data",
+        "synth",
+        "--store",
+        "store",
+        "--set",
+        "optim.batch_size=1",
+        "--set",
+        "optim.epochs=2",
+        "--set",
+        "run.keep_last=10",
+    ]);
+    a.extend_from_slice(extra);
+    let c = coord(&a, port, dir);
+    let ws: Vec<Child> = (0..2)
+        .map(|_| worker(&["--data", "synth", "--store", "store"], port, dir))
+        .collect();
+    for w in ws {
+        let o = finish(w, "worker", LIMIT);
+        assert!(o.status.success(), "worker:\n{}", text(&o));
+    }
+    let o = finish(c, "coordinator", LIMIT);
+    assert!(o.status.success(), "coordinator:\n{}", text(&o));
+    text(&o)
+}
+
+#[test]
+fn a_resumed_distributed_run_continues_the_leases_and_ends_on_the_same_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    // 6 snippets, 2 workers × batch 1: 3 steps per epoch, 6 in all.
+    synth(dir.path(), 8);
+    run_two(dir.path(), &["--set", "run.name=part", "--max-steps", "4"]);
+    let log = run_two(dir.path(), &["--set", "run.name=part", "--resume"]);
+    assert!(log.contains("resuming"), "{log}");
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("store/runs/part/coordinator.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(report["resumed_from"], 4);
+    assert_eq!(report["committed_steps"], 6);
+    // This coordinator served steps 5 and 6: the last two batches of epoch 1.
+    assert_eq!(report["steps"].as_array().unwrap().len(), 2);
+    assert_eq!(report["ledger"][1].as_array().unwrap().len(), 4);
+    run_two(dir.path(), &["--set", "run.name=full"]);
+    let store = dir.path().join("store");
+    let (part, full) = (parameters(&store, "part", 6), parameters(&store, "full", 6));
+    assert_eq!(part.len(), full.len());
+    assert!(
+        part.iter()
+            .zip(&full)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "the resumed run's weights differ from the uninterrupted run's"
+    );
 }
