@@ -24,6 +24,7 @@ mkdir -p "$out" "$work" "$bin"
 here=$(cd "$(dirname "$0")/.." && pwd)
 cd "$here"
 for b in train_step learning backend_agreement; do
+  [ -f .device-bin/$b.xz ] || continue # carried per mode (the 64 MiB limit)
   [ -x $bin/$b ] || { xz -dc .device-bin/$b.xz > $bin/$b && chmod +x $bin/$b; }
 done
 if ls .gl/*.deb >/dev/null 2>&1; then
