@@ -153,6 +153,20 @@ fn a_resumed_run_ends_bit_for_bit_where_an_uninterrupted_one_does() {
         same,
         "the resumed run's weights differ from the uninterrupted run's"
     );
+    // Readers find it by store URL and "latest" (a local store's folder, verified).
+    let (folder, step) = scipad_train::checkpoint::checkpoint_folder(
+        &dir.path().join("store").display().to_string(),
+        &Default::default(),
+        "part",
+        &scipad_train::checkpoint::StepChoice::Latest,
+        &dir.path().join("scratch"),
+    )
+    .unwrap();
+    assert_eq!(step, 6);
+    assert_eq!(
+        folder,
+        dir.path().join("store/runs/part/checkpoints/0000000006")
+    );
     // And the run moved: step 4's weights are not the end's.
     assert_ne!(parameters(dir.path(), "part", 4), resumed);
 }

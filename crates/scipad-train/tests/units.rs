@@ -76,6 +76,43 @@ mod config {
     }
 
     #[test]
+    fn store_and_resume_keys_are_strict_and_blanked_from_the_digest() {
+        use scipad_train::checkpoint::config_digest;
+        use scipad_train::config::ResumeMode;
+        let c = TrainConfig::load(
+            None,
+            &[
+                "run.store=\"s3://bucket/prefix\"".into(),
+                "store.endpoint=\"http://127.0.0.1:8333\"".into(),
+                "store.allow_http=true".into(),
+                "run.resume=auto".into(),
+                "run.keep_last=5".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!(c.run.resume, ResumeMode::Auto);
+        assert_eq!((c.run.keep_last, c.run.keep_every), (5, 0));
+        // Where a process keeps its store and whether it resumes is not the run's identity.
+        let d = TrainConfig::default();
+        let mut same = c.clone();
+        same.run.keep_last = d.run.keep_last;
+        assert_eq!(config_digest(&same), config_digest(&d));
+        for bad in ["store.bucket=x", "store.access_key_id=x"] {
+            let e = TrainConfig::load(None, &[bad.into()])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(bad.split('=').next().unwrap()), "{e}");
+        }
+        let e = TrainConfig::load(None, &["run.resume=sometimes".into()]).unwrap_err();
+        assert!(e.to_string().contains("sometimes"), "{e}");
+        let e = TrainConfig::load(None, &["run.keep_last=0".into()]).unwrap_err();
+        assert!(
+            matches!(&e, TrainError::ConfigValue { key, .. } if key == "run.keep_last"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn bad_values_name_the_key() {
         let e = TrainConfig::load(None, &["data.height=100".into()]).unwrap_err();
         assert!(
