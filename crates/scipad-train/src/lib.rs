@@ -22,6 +22,7 @@ pub mod sampler;
 pub mod schedule;
 pub mod step;
 pub mod trainer;
+pub mod watch;
 
 pub use config::TrainConfig;
 pub use error::{Result, TrainError};

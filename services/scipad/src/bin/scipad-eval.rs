@@ -5,7 +5,9 @@
 //! - `odom`: KITTI odometry metrics of one pose file against another;
 //! - `export-gt`: Monodepth2's `export_gt_depth.py` (writes `gt_depths.npz`);
 //! - `checkpoint`: runs a trained checkpoint over a split and scores depth and odometry
-//!   (`--report`: also an HTML + Markdown report with pictures).
+//!   (`--report`: also an HTML + Markdown report with pictures);
+//! - `watch`: the evaluation service: evaluates every new checkpoint of a store once, writes
+//!   its results and report next to it and the run's results index (best-N retention).
 //!
 //! Each prints a table and, with `--json FILE`, writes the full report. Bad input is an error
 //! naming the file and exit status 1.
@@ -148,6 +150,59 @@ enum Command {
         /// Depth samples shown in the report.
         #[arg(long, default_value_t = 4)]
         report_samples: usize,
+    },
+    /// The evaluation service: evaluate every committed checkpoint of a store once (results
+    /// and report in its eval/ folder, the run's eval_index.json updated), then poll.
+    Watch {
+        /// Checkpoint store (folder, file://, s3://bucket/prefix with the AWS_* variables).
+        #[arg(long)]
+        store: String,
+        /// Only this run [default: every run under runs/].
+        #[arg(long)]
+        run: Option<String>,
+        /// Dataset root: KITTI Raw, KITTI Odometry, or the synthetic set.
+        #[arg(long)]
+        data: String,
+        /// Split file to evaluate on.
+        #[arg(long, conflicts_with = "split")]
+        split_file: Option<PathBuf>,
+        /// Split name: `<data>/splits/NAME/test_files.txt` (else `splits/NAME/...` here).
+        #[arg(long)]
+        split: Option<String>,
+        /// depth, odom or both.
+        #[arg(long, value_enum, default_value = "both")]
+        kind: Kind,
+        /// flex, ndarray, cuda or wgpu [default: each checkpoint's run.backend].
+        #[arg(long)]
+        backend: Option<String>,
+        #[arg(long, default_value = "eigen")]
+        protocol: Protocol,
+        #[arg(long)]
+        no_median: bool,
+        #[arg(long, default_value = "velodyne-x")]
+        velo_depth: VeloDepth,
+        #[arg(long, default_value = "7dof")]
+        align: Alignment,
+        #[arg(long, default_value_t = DEFAULT_EVAL_BATCH)]
+        batch_size: usize,
+        /// Seconds between listings of the store.
+        #[arg(long, default_value_t = 30.0)]
+        poll_interval: f64,
+        /// Evaluate what exists now, then exit.
+        #[arg(long)]
+        once: bool,
+        /// Also write report.html + report.md with this many depth samples.
+        #[arg(long)]
+        report: bool,
+        #[arg(long, default_value_t = 4)]
+        report_samples: usize,
+        /// Best-N retention: keep the N best checkpoints by --metric (and the newest).
+        #[arg(long, requires = "metric")]
+        keep_best: Option<usize>,
+        /// Metric of --keep-best, as in results.json (e.g. eigen/abs_rel; a1..a3 are
+        /// better high, others low).
+        #[arg(long, requires = "keep_best")]
+        metric: Option<String>,
     },
 }
 
@@ -299,6 +354,80 @@ fn run(args: Args) -> anyhow::Result<()> {
                 let path = write_report(&opts.out, &inputs)?;
                 println!("report written to {}", path.display());
             }
+            Ok(())
+        }
+        Command::Watch {
+            store,
+            run,
+            data,
+            split_file,
+            split,
+            kind,
+            backend,
+            protocol,
+            no_median,
+            velo_depth,
+            align,
+            batch_size,
+            poll_interval,
+            once,
+            report,
+            report_samples,
+            keep_best,
+            metric,
+        } => {
+            let _ = tracing_subscriber::fmt()
+                .with_env_filter(
+                    tracing_subscriber::EnvFilter::try_from_default_env()
+                        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+                )
+                .with_writer(std::io::stderr)
+                .try_init();
+            let split = resolve_split(&data, split_file.as_deref(), split.as_deref())?;
+            let backend = backend.as_deref().map(BackendKind::parse).transpose()?;
+            anyhow::ensure!(
+                poll_interval.is_finite() && poll_interval >= 0.0,
+                "--poll-interval must be a number of seconds"
+            );
+            let keep_best = match (keep_best, metric) {
+                (Some(n), Some(metric)) => Some(scipad_store::KeepBest {
+                    n,
+                    goal: scipad_train::watch::metric_goal(&metric),
+                    metric,
+                }),
+                _ => None,
+            };
+            let opts = scipad_train::watch::WatchOptions {
+                store,
+                store_options: scipad_store::StoreOptions::default(),
+                run,
+                data,
+                split,
+                depth: kind != Kind::Odom,
+                odometry: kind != Kind::Depth,
+                backend,
+                protocol,
+                median_scaling: !no_median,
+                velo_depth,
+                align,
+                batch_size,
+                report_samples: report.then_some(report_samples),
+                poll_interval: std::time::Duration::from_secs_f64(poll_interval),
+                once,
+                keep_best,
+                scratch: std::env::temp_dir().join("scipad-eval-watch"),
+            };
+            let s = scipad_train::watch::watch(&opts)?;
+            for k in &s.skipped {
+                println!("skipped {} (step {}): {}", k.location, k.step, k.reason);
+            }
+            println!(
+                "{} evaluated, {} already evaluated, {} skipped, {} deleted by retention",
+                s.evaluated.len(),
+                s.already_evaluated,
+                s.skipped.len(),
+                s.deleted.len()
+            );
             Ok(())
         }
     }
