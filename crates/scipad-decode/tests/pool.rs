@@ -367,7 +367,9 @@ fn stale_shared_memory_of_a_killed_pool_is_cleaned() {
     let dead_decoders: usize = (0..2)
         .map(|s| find_nodes(&decoder_node_name(&name, s)).1)
         .sum();
-    assert_eq!(dead_decoders, 2, "both decoders left stale nodes");
+    // The second decoder may not have registered its node yet when the kill lands (seen on
+    // a loaded 2-core CI machine): one stale decoder is enough to test the cleanup.
+    assert!(dead_decoders >= 1, "the killed decoders left stale nodes");
 
     // A new pool under the same name starts, reclaims the stale resources and works.
     let mut opts = options("unused");
