@@ -24,8 +24,10 @@ mkdir -p "$out" "$work" "$bin"
 here=$(cd "$(dirname "$0")/.." && pwd)
 cd "$here"
 for b in train_step learning backend_agreement; do
-  [ -f .device-bin/$b.xz ] || continue # carried per mode (the 64 MiB limit)
-  [ -x $bin/$b ] || { xz -dc .device-bin/$b.xz > $bin/$b && chmod +x $bin/$b; }
+  # carried per mode (the 64 MiB limit): .device-bin/ or .device-bin-<mode>/
+  src=$(ls .device-bin*/$b.xz 2>/dev/null | head -1)
+  [ -n "$src" ] || continue
+  [ -x $bin/$b ] || { xz -dc "$src" > $bin/$b && chmod +x $bin/$b; }
 done
 if ls .gl/*.deb >/dev/null 2>&1; then
   for f in .gl/*.deb; do dpkg -x "$f" /; done
