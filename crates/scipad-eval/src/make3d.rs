@@ -373,3 +373,44 @@ pub fn load_ground_truth(pairs: &[Make3dPair]) -> Result<Vec<DepthImage>, NpyErr
         .map(|p| read_make3d_depth(&p.depth).map(|d| crop_depth(&d)))
         .collect()
 }
+
+/// An uncompressed MATLAB level-5 file holding one double array `name` of size `dims`
+/// (column-major `data`, as MATLAB stores it): what `save -v6` writes. For test fixtures
+/// and for users converting their own depth grids; [`read_mat_variable`] reads it back.
+///
+/// # Panics
+/// When `data.len()` is not the product of `dims`.
+pub fn write_mat_v5(name: &str, dims: &[i32], data: &[f64]) -> Vec<u8> {
+    assert_eq!(
+        data.len() as i64,
+        dims.iter().map(|&d| i64::from(d)).product::<i64>(),
+        "MAT array {name}: {} values for dims {dims:?}",
+        data.len()
+    );
+    // One tagged element, padded to 8 bytes.
+    fn element(ty: u32, payload: &[u8]) -> Vec<u8> {
+        let mut v = ty.to_le_bytes().to_vec();
+        v.extend((payload.len() as u32).to_le_bytes());
+        v.extend(payload);
+        v.resize(v.len().next_multiple_of(8), 0);
+        v
+    }
+    const MI_INT8: u32 = 1;
+    const MI_INT32: u32 = 5;
+    const MI_UINT32: u32 = 6;
+    const MI_DOUBLE: u32 = 9;
+    const MI_MATRIX: u32 = 14;
+    const MX_DOUBLE_CLASS: u8 = 6;
+    let mut body = element(MI_UINT32, &[MX_DOUBLE_CLASS, 0, 0, 0, 0, 0, 0, 0]);
+    let dims: Vec<u8> = dims.iter().flat_map(|d| d.to_le_bytes()).collect();
+    body.extend(element(MI_INT32, &dims));
+    body.extend(element(MI_INT8, name.as_bytes()));
+    let values: Vec<u8> = data.iter().flat_map(|d| d.to_le_bytes()).collect();
+    body.extend(element(MI_DOUBLE, &values));
+    let mut file = format!("{:<116}", "MATLAB 5.0 MAT-file, written by scipad").into_bytes();
+    file.extend([0u8; 8]); // subsystem data offset
+    file.extend(0x0100u16.to_le_bytes()); // version
+    file.extend(b"IM"); // little-endian
+    file.extend(element(MI_MATRIX, &body));
+    file
+}

@@ -248,41 +248,6 @@ fn npy_round_trip_and_malformed_files() {
     );
 }
 
-/// A minimal uncompressed MAT v5 writer: one double array.
-fn mat_v5(name: &str, dims: &[i32], data: &[f64]) -> Vec<u8> {
-    fn el(ty: u32, payload: &[u8]) -> Vec<u8> {
-        let mut v = ty.to_le_bytes().to_vec();
-        v.extend((payload.len() as u32).to_le_bytes());
-        v.extend(payload);
-        while v.len() % 8 != 0 {
-            v.push(0);
-        }
-        v
-    }
-    let mut body = el(6, &[6u8, 0, 0, 0, 0, 0, 0, 0]); // mxDOUBLE_CLASS
-    body.extend(el(
-        5,
-        &dims
-            .iter()
-            .flat_map(|d| d.to_le_bytes())
-            .collect::<Vec<_>>(),
-    ));
-    body.extend(el(1, name.as_bytes()));
-    body.extend(el(
-        9,
-        &data
-            .iter()
-            .flat_map(|d| d.to_le_bytes())
-            .collect::<Vec<_>>(),
-    ));
-    let mut f = format!("{:<116}", "MATLAB 5.0 MAT-file, written by scipad tests").into_bytes();
-    f.extend([0u8; 8]);
-    f.extend(0x0100u16.to_le_bytes());
-    f.extend(b"IM");
-    f.extend(el(14, &body));
-    f
-}
-
 #[test]
 fn mat_reader_takes_depth_channel_3() {
     let dir = tempfile::tempdir().unwrap();
@@ -297,14 +262,18 @@ fn mat_reader_takes_depth_channel_3() {
         }
     }
     let p = dir.path().join("depth.mat");
-    std::fs::write(&p, mat_v5("Position3DGrid", &[55, 305, 4], &data)).unwrap();
+    std::fs::write(
+        &p,
+        make3d::write_mat_v5("Position3DGrid", &[55, 305, 4], &data),
+    )
+    .unwrap();
     let d = make3d::read_make3d_depth(&p).unwrap();
     assert_eq!((d.height, d.width), (55, 305));
     assert_eq!(d.get(2, 7), (3002.0 + 0.007) as f32);
-    std::fs::write(&p, mat_v5("Other", &[2, 2], &[1.0; 4])).unwrap();
+    std::fs::write(&p, make3d::write_mat_v5("Other", &[2, 2], &[1.0; 4])).unwrap();
     let e = make3d::read_make3d_depth(&p).unwrap_err().to_string();
     assert!(e.contains("no numeric variable \"Position3DGrid\""), "{e}");
-    let mut bytes = mat_v5("Position3DGrid", &[55, 305, 4], &data);
+    let mut bytes = make3d::write_mat_v5("Position3DGrid", &[55, 305, 4], &data);
     bytes.truncate(5000);
     std::fs::write(&p, bytes).unwrap();
     let e = make3d::read_make3d_depth(&p).unwrap_err().to_string();

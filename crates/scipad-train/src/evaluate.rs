@@ -11,7 +11,11 @@
 //!   to Monodepth2's scaled disparity (`disp_to_depth(...)[0]`) and scores it; runs the
 //!   PoseNet over consecutive frame pairs of each sequence of the split, chains the relative
 //!   poses into a trajectory ([`chain_relative_poses`]), writes it as a KITTI pose file and
-//!   scores it against the ground-truth poses of the data folder.
+//!   scores it against the ground-truth poses of the data folder. With [`Protocol::Make3d`]
+//!   the data folder is a Make3D root instead (`Test134/img-*.jpg`,
+//!   `Gridlaserdata/depth_sph_corr-*.mat`): each image is cropped to its central 2:1 rows
+//!   ([`make3d::crop_image_rows`], Godard's script), Lanczos-resized to the training size
+//!   and scored against the 21×305 cropped ground truth (zero-shot: no KITTI split).
 //!
 //! # Pose convention
 //! For the pair (frame `k`, frame `k + 1`) in temporal order the PoseNet predicts, exactly as
@@ -48,7 +52,7 @@ use scipad_data::dataset::{
     open_dataset, Dataset, DatasetKind, DatasetOptions, IntrinsicsChoice, MissingNeighbour,
     NormalisedIntrinsics,
 };
-use scipad_data::decode::Rgb8Image;
+use scipad_data::decode::{decode_file, Rgb8Image};
 use scipad_data::resize::LanczosResizer;
 use scipad_data::snippet::{prepare_frame, scaled_k, SnippetLoader, SnippetOptions};
 use scipad_data::source::{open_source, Source};
@@ -676,6 +680,49 @@ fn load_frames(source: &dyn Source, keys: &[&String], w: u32, h: u32) -> Result<
         .collect()
 }
 
+/// Runs DepthNet on every Make3D Test134 image under `root` (see the module docs); returns the
+/// scaled disparities at the training size and the cropped 21×305 ground truth, in name order.
+fn make3d_predictions(
+    model: &ScipadModel,
+    device: &Device,
+    root: &str,
+    w: u32,
+    h: u32,
+    batch: usize,
+    progress: &mut dyn FnMut(&str),
+) -> Result<(Vec<DepthImage>, Vec<DepthImage>)> {
+    if !is_local_dir(root) {
+        return Err(EvalError::Invalid(format!(
+            "Make3D: {root} is not a local folder (expected Test134/ and Gridlaserdata/ in it)"
+        )));
+    }
+    let pairs = make3d::list_test134(root)?;
+    if pairs.is_empty() {
+        return Err(EvalError::Invalid(format!(
+            "Make3D: no img-*.jpg in {}",
+            Path::new(root).join("Test134").display()
+        )));
+    }
+    progress(&format!("depth: {} Make3D images of {root}", pairs.len()));
+    let gt = make3d::load_ground_truth(&pairs)?;
+    let mut preds = Vec::with_capacity(pairs.len());
+    for chunk in pairs.chunks(batch) {
+        let frames = chunk
+            .par_iter()
+            .map(|p| {
+                let img = decode_file(&p.image)?;
+                let (pixels, rows) =
+                    make3d::crop_image_rows(&img.data, img.height as usize, img.width as usize, 3);
+                let cropped = Rgb8Image::from_raw(img.width, rows as u32, pixels)?;
+                Ok(LanczosResizer::new().resize(&cropped, w, h)?)
+            })
+            .collect::<Result<Vec<Rgb8Image>>>()?;
+        let refs: Vec<&Rgb8Image> = frames.iter().collect();
+        preds.extend(scaled_disparities(model, frames_tensor(&refs, device))?);
+    }
+    Ok((preds, gt))
+}
+
 fn is_local_dir(location: &str) -> bool {
     !location.contains("://") && Path::new(location).is_dir()
 }
@@ -706,7 +753,18 @@ pub fn evaluate_checkpoint(
     let (config, model) = load_checkpoint(&opts.checkpoint, &device)?;
     let (h, w) = (config.data.height, config.data.width);
     let batch = opts.batch_size.max(1);
-    let split = read_split(&opts.split)?;
+    let make3d_depth = opts.protocol == Protocol::Make3d;
+    if make3d_depth && opts.odometry {
+        return Err(EvalError::Invalid(
+            "Make3D has no camera trajectories: evaluate it with --kind depth".into(),
+        ));
+    }
+    // Make3D lists its own images; every other protocol reads a KITTI split file.
+    let split = if make3d_depth {
+        None
+    } else {
+        Some(read_split(&opts.split)?)
+    };
     let mut report = CheckpointReport {
         checkpoint: opts.checkpoint.clone(),
         data: opts.data.clone(),
@@ -729,8 +787,27 @@ pub fn evaluate_checkpoint(
         std::fs::create_dir_all(&opts.out).map_err(|e| DataError::io(&opts.out, e))?;
     }
 
-    if opts.depth {
-        let Split::Raw(lines) = &split else {
+    if opts.depth && make3d_depth {
+        let (preds, gt) = make3d_predictions(&model, &device, &opts.data, w, h, batch, progress)?;
+        let depth = evaluate_depth_predictions(&preds, &gt, opts.protocol, opts.median_scaling)
+            .map_err(|e| {
+                EvalError::Mismatch(format!(
+                    "{} on Make3D {}: {e}",
+                    opts.checkpoint.display(),
+                    opts.data
+                ))
+            })?;
+        let npy = opts.out.join("disp.npy");
+        write_npy_images(&npy, &preds)?;
+        report.predictions = Some(npy);
+        report.depth = Some(depth);
+        report.notes.push(format!(
+            "Make3D Test134 zero-shot: central 2:1 rows of each image resized to {w}x{h} \
+             (Lanczos), depth resized to the 21x305 cropped ground truth (nearest), \
+             0 < gt < 70 m, predictions capped at 70 m (Godard's script, monodepth2 issue #89)"
+        ));
+    } else if opts.depth {
+        let Some(Split::Raw(lines)) = &split else {
             return Err(EvalError::Invalid(format!(
                 "{}: an Odometry split; depth evaluation needs KITTI Raw lines \
                  (`DATE/DRIVE FRAME SIDE`) — use --kind odom",
@@ -753,16 +830,11 @@ pub fn evaluate_checkpoint(
                 seed: 0,
             },
         )?;
-        let gt_kind =
-            match opts.protocol {
-                Protocol::Eigen => GroundTruth::Velodyne(opts.velo_depth),
-                Protocol::Benchmark => GroundTruth::Improved,
-                Protocol::Make3d => return Err(EvalError::Invalid(
-                    "checkpoint evaluation scores KITTI splits (eigen or benchmark); for Make3D \
-                     write disp.npy and use `scipad-eval depth --protocol make3d`"
-                        .into(),
-                )),
-            };
+        let gt_kind = match opts.protocol {
+            Protocol::Eigen => GroundTruth::Velodyne(opts.velo_depth),
+            Protocol::Benchmark => GroundTruth::Improved,
+            Protocol::Make3d => unreachable!("Make3D is scored above"),
+        };
         report.ground_truth = Some(gt_kind);
         progress(&format!(
             "depth: {} frames of {}",
@@ -838,7 +910,10 @@ pub fn evaluate_checkpoint(
     }
 
     if opts.odometry {
-        let (location, kind) = match &split {
+        let Some(split) = &split else {
+            unreachable!("odometry with Make3D is refused above")
+        };
+        let (location, kind) = match split {
             Split::Raw(_) => (opts.data.clone(), DatasetKind::KittiRaw),
             Split::Odometry(_) => {
                 let nested = Path::new(&opts.data).join("odometry");

@@ -462,6 +462,12 @@ pub fn checkpoint_report_inputs(
             });
         }
         inputs.depth = Some(section);
+    } else if let Some(depth) = &report.depth {
+        // Make3D: the table only (its 21x305 ground truth does not line up with a picture).
+        inputs.depth = Some(DepthSection {
+            report: depth.clone(),
+            samples: Vec::new(),
+        });
     }
     for seq in &report.odometry {
         let pred = read_kitti_poses(&seq.trajectory)?;

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use scipad_eval::depth::DepthImage;
+use scipad_eval::make3d;
 use scipad_eval::npy::{
     read_gt_depths_npz, read_npy_images, write_gt_depths_npz, write_npy_images,
 };
@@ -464,6 +465,95 @@ fn checkpoint_evaluates_depth_and_odometry_on_the_synthetic_set() {
     let traj = d.join("out/2000_01_01_drive_0002_sync.txt");
     assert_eq!(std::fs::read_to_string(&traj).unwrap().lines().count(), 6);
     assert_eq!(read_kitti_poses(&traj).unwrap()[0], Pose::IDENTITY);
+
+    // Make3D zero-shot (`--split make3d`): portrait JPEGs and 55x305x4 depth grids.
+    let m3 = d.join("make3d");
+    std::fs::create_dir_all(m3.join("Test134")).unwrap();
+    std::fs::create_dir_all(m3.join("Gridlaserdata")).unwrap();
+    for (n, name) in ["a", "b", "c"].iter().enumerate() {
+        let img = image::RgbImage::from_fn(90, 120, |x, y| {
+            image::Rgb([
+                (x * 3 + n as u32 * 40) as u8,
+                (y * 2) as u8,
+                ((x ^ y) * 5) as u8,
+            ])
+        });
+        img.save(m3.join(format!("Test134/img-{name}.jpg")))
+            .unwrap();
+        // Column-major; channel 3 is depth: 2..60 m, a few out of range (0 and >= 70).
+        let mut grid = vec![0f64; 55 * 305 * 4];
+        for c in 0..305 {
+            for r in 0..55 {
+                let depth = match (r + c + n) % 37 {
+                    0 => 0.0,
+                    1 => 75.0,
+                    k => 2.0 + k as f64 * 1.6,
+                };
+                grid[r + 55 * (c + 305 * 3)] = depth;
+            }
+        }
+        std::fs::write(
+            m3.join(format!("Gridlaserdata/depth_sph_corr-{name}.mat")),
+            make3d::write_mat_v5("Position3DGrid", &[55, 305, 4], &grid),
+        )
+        .unwrap();
+    }
+    let t = ok(&eval(
+        &[
+            "checkpoint",
+            "--ckpt",
+            ck,
+            "--data",
+            "make3d",
+            "--split",
+            "make3d",
+            "--out",
+            "out3d",
+            "--json",
+            "m3.json",
+            "--report",
+        ],
+        d,
+    ));
+    assert!(t.contains("log10") && t.contains("Make3D"), "{t}");
+    let r = json(&d.join("m3.json"));
+    assert_eq!(r["depth"]["images"], 3, "{r}");
+    let disp = read_npy_images(d.join("out3d/disp.npy")).unwrap();
+    assert_eq!((disp.len(), disp[0].height, disp[0].width), (3, 64, 192));
+    // The checkpoint's numbers are exactly the file interface's on its own predictions.
+    ok(&eval(
+        &[
+            "depth",
+            "--pred",
+            "out3d/disp.npy",
+            "--gt",
+            "make3d",
+            "--protocol",
+            "make3d",
+            "--json",
+            "m3files.json",
+        ],
+        d,
+    ));
+    let f = json(&d.join("m3files.json"));
+    assert_eq!(r["depth"]["mean"], f["mean"], "checkpoint {r}\nfiles {f}");
+    fails_naming(
+        &eval(
+            &[
+                "checkpoint",
+                "--ckpt",
+                ck,
+                "--data",
+                "make3d",
+                "--split",
+                "make3d",
+                "--kind",
+                "odom",
+            ],
+            d,
+        ),
+        "depth only",
+    );
 
     // The same drive through the Odometry layout (sequence 01, poses/01.txt).
     ok(&eval(

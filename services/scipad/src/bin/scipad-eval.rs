@@ -115,7 +115,8 @@ enum Command {
         /// Split file to evaluate on.
         #[arg(long, conflicts_with = "split")]
         split_file: Option<PathBuf>,
-        /// Split name: `<data>/splits/NAME/test_files.txt` (else `splits/NAME/...` here).
+        /// Split name: `<data>/splits/NAME/test_files.txt` (else `splits/NAME/...` here), or
+        /// `make3d`: Make3D Test134 zero-shot (--data is its root).
         #[arg(long)]
         split: Option<String>,
         /// flex, ndarray, cuda or wgpu [default: the checkpoint's run.backend].
@@ -124,7 +125,8 @@ enum Command {
         /// depth, odom or both.
         #[arg(long, value_enum, default_value = "both")]
         kind: Kind,
-        /// Depth ground truth: eigen (Velodyne) or benchmark (proj_depth PNGs).
+        /// Depth ground truth: eigen (Velodyne), benchmark (proj_depth PNGs) or make3d
+        /// (--data is a Make3D root with Test134/ and Gridlaserdata/; same as --split make3d).
         #[arg(long, default_value = "eigen")]
         protocol: Protocol,
         #[arg(long)]
@@ -330,7 +332,24 @@ fn run(args: Args) -> anyhow::Result<()> {
                 Some(d) => d,
                 None => checkpoint_data_path(&ckpt)?,
             };
-            let split = resolve_split(&data, split_file.as_deref(), split.as_deref())?;
+            // `--split make3d` (or `--protocol make3d`): a Make3D root, no KITTI split file.
+            let make3d = protocol == Protocol::Make3d || split.as_deref() == Some("make3d");
+            let (split, protocol, kind) = if make3d {
+                if kind == Kind::Odom {
+                    anyhow::bail!("--split make3d: Make3D has depth only, not --kind odom");
+                }
+                if split_file.is_some() {
+                    anyhow::bail!("--split make3d reads <data>/Test134; drop --split-file");
+                }
+                (
+                    Path::new(&data).join("Test134"),
+                    Protocol::Make3d,
+                    Kind::Depth,
+                )
+            } else {
+                let split = resolve_split(&data, split_file.as_deref(), split.as_deref())?;
+                (split, protocol, kind)
+            };
             let backend = backend.as_deref().map(BackendKind::parse).transpose()?;
             let opts = CheckpointEvalOptions {
                 out: out.unwrap_or_else(|| ckpt.join("eval")),
