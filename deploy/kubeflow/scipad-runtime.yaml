@@ -16,7 +16,6 @@ spec:
   mlPolicy:
     numNodes: 2
     torch:
-      numProcPerNode: 1
       envInjection:
         targets:
           - jobName: coordinator

@@ -38,6 +38,8 @@ spec:
   trainer:
     image: scipad:cuda
     numNodes: 4
+    # One scipad-worker per node (pod); one GPU each.
+    numProcPerNode: 1
     resourcesPerNode:
       requests:
         cpu: "8"

@@ -24,7 +24,8 @@ run:
   # as /etc/scipad/scipad.toml. optim.batch_size is per trainer.
   config: |
     [data]
-    split = "eigen_zhou"
+    # Monodepth2's split file, copied into the dataset's splits/ folder.
+    split = "/data/kitti/splits/eigen_zhou/train_files.txt"
   # Extra `--set KEY=VALUE` overrides for the coordinator, applied after the file.
   set: []
 

@@ -6,7 +6,7 @@ metadata:
     {{- include "scipad.labels" . | nindent 4 }}
 data:
   scipad.toml: |
-    {{- .Values.run.config | nindent 4 }}
+    {{- .Values.run.config | trimSuffix "\n" | nindent 4 }}
   {{- if and .Values.decoders.sidecar (gt (int .Values.decoders.count) 0) }}
   decode.json: {{ required "decoders.decodeConfig (scipad-worker --print-decode-config) is required for decode sidecars" .Values.decoders.decodeConfig | quote }}
   {{- end }}

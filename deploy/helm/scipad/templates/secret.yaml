@@ -8,6 +8,7 @@ metadata:
   labels:
     {{- include "scipad.labels" . | nindent 4 }}
 type: Opaque
+{{- if or .Values.store.credentials.accessKeyId .Values.store.credentials.secretAccessKey }}
 stringData:
   {{- with .Values.store.credentials.accessKeyId }}
   AWS_ACCESS_KEY_ID: {{ . | quote }}
@@ -15,4 +16,5 @@ stringData:
   {{- with .Values.store.credentials.secretAccessKey }}
   AWS_SECRET_ACCESS_KEY: {{ . | quote }}
   {{- end }}
+{{- end }}
 {{- end }}

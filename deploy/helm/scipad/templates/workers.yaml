@@ -48,7 +48,7 @@ spec:
             - --listen=0.0.0.0:{{ .Values.workers.port }}
             - --advertise=$(POD_IP):{{ .Values.workers.port }}
             - --connect-timeout={{ .Values.workers.connectTimeout }}
-            {{- if gt $k 0 }}
+            {{- if and (gt $k 0) (not $sidecar) }}
             - --decoders={{ $k }}
             {{- end }}
             - --log-format=json
