@@ -48,6 +48,7 @@ DOCKERFILE = ROOT / "deploy" / "docker" / "Dockerfile"
 COMPOSE = ROOT / "deploy" / "compose" / "compose.yaml"
 SLURM = ROOT / "deploy" / "slurm" / "scipad.sbatch"
 KUBEFLOW = sorted((ROOT / "deploy" / "kubeflow").glob("*.yaml"))
+EXTRAS = sorted((ROOT / "deploy" / "kubernetes").glob("*.yaml"))  # hand-written helpers (dataset)
 # Objects the user creates beside ours (docs/DEPLOY.md says how).
 EXTERNAL = {("Secret", "scipad-s3"), ("Secret", "my-s3"), ("PersistentVolumeClaim", "scipad-data")}
 SUBCOMMANDS = {"scipad": {"synth", "inspect", "params", "quickstart", "infer"}, "scipad-eval": {"watch", "checkpoint", "depth", "odom", "export-gt"}}
@@ -405,7 +406,7 @@ def check_chart(rep: Report, flags: Flags) -> None:
     import helm_python as helm
     import render
 
-    for name, values in render.VARIANTS.items():
+    for name, values in render.variants().items():
         report = helm.lint(str(render.CHART), values, strict=True, kube_version="v1.27.0")
         bad = [m for m in report.get("messages", []) if m["severity"] >= 2] + [{"path": "", "error": e} for e in report.get("errors") or []]
         rep.ok(not bad, f"helm lint --strict [{name}]: " + "; ".join(f"{m['path']}: {m['error']}" for m in bad))
@@ -452,6 +453,23 @@ def check_plain_manifests(rep: Report, flags: Flags) -> None:
                 check_custom(rep, d, where)
             for p, pod, _ in pod_templates(d):
                 check_pod_refs(rep, pod, f"{where} {p}", defined)
+
+
+def check_extras(rep: Report, flags: Flags) -> None:
+    import yaml
+
+    docs = [(f.relative_to(ROOT), d) for f in EXTRAS for d in yaml.safe_load_all(f.read_text()) if d]
+    rep.ok(bool(docs), "deploy/kubernetes: expected the dataset helper")
+    defined = {(d["kind"], d["metadata"]["name"]) for _, d in docs}
+    for f, d in docs:
+        where = f"{f} {d['kind']}/{d['metadata']['name']}"
+        rep.ok(is_core(d), f"{where}: only core objects belong in deploy/kubernetes")
+        validate_core(rep, d, where)
+        for p, pod, _ in pod_templates(d):
+            check_pod_refs(rep, pod, f"{where} {p}", defined)
+            for c in containers(pod):
+                if argv(c)[:1] and argv(c)[0].startswith("scipad"):
+                    flags.check(rep, argv(c), f"{where} container {c['name']}")
 
 
 def check_kubeflow(rep: Report, flags: Flags) -> None:
@@ -546,7 +564,7 @@ def check_dockerfile(rep: Report) -> None:
     if rep.ok(bool(built), "Dockerfile: the list of binaries it installs was not found"):
         installed = set(built.group(1).split())
         used = set()
-        for f in [COMPOSE, SLURM, *KUBEFLOW, *sorted((ROOT / "deploy/manifests").glob("*.yaml"))]:
+        for f in [COMPOSE, SLURM, *KUBEFLOW, *EXTRAS, *sorted((ROOT / "deploy/manifests").glob("*.yaml"))]:
             used |= set(re.findall(r"\b(scipad(?:-coord|-worker|-eval|-decode)?)\b(?=[\s\]\"',])", f.read_text()))
         rep.ok(used <= installed | {"scipad"}, f"Dockerfile installs {sorted(installed)}, the deploy files run {sorted(used)}")
 
@@ -641,7 +659,7 @@ def main() -> int:
     flags = Flags(args.bin_dir)
     if args.bin_dir is None:
         print("note: no --bin-dir, flags are not checked against the binaries")
-    for step in (check_chart, check_plain_manifests, check_kubeflow):
+    for step in (check_chart, check_plain_manifests, check_kubeflow, check_extras):
         step(rep, flags)
     check_dockerfile(rep)
     check_compose(rep, flags)

@@ -55,6 +55,16 @@ VARIANTS: dict[str, dict] = {
     "cpu-only": {"workers": {"backend": "flex", "gpus": 0, "tolerations": []}, "eval": {"enabled": False}},
 }
 
+
+def _example(name: str) -> dict:
+    import yaml
+
+    return yaml.safe_load((ROOT / "deploy" / "helm" / "examples" / name).read_text())
+
+
+# The example values files users pass with -f.
+EXAMPLES = ["synthetic.yaml"]
+
 # Variants whose arguments need a flag that a helper is still wiring (issue 7: the trainer
 # starting its own decoders). Until the binary has it, check.py says so and checks every
 # other property of the variant but not its flags.
@@ -68,6 +78,11 @@ PLAIN = {
 
 # Apply order: what others reference first.
 ORDER = ["Queue", "PodGroup", "ConfigMap", "Secret", "Service", "StatefulSet", "Deployment", "Job"]
+
+
+def variants() -> dict[str, dict]:
+    """VARIANTS plus the example values files (as `example:NAME`)."""
+    return {**VARIANTS, **{f"example:{n}": _example(n) for n in EXAMPLES}}
 
 
 def render(values: dict) -> dict[str, str]:
