@@ -58,8 +58,9 @@ services:
     <<: *cpu-image
     entrypoint: [scipad]
     command: [synth, --out, /data/synth, --preset, small, --drives, "3", --frames, "60"]
+    # Always its own volume, so a KITTI folder given as SCIPAD_DATA is never written to.
     volumes:
-      - ${SCIPAD_DATA:-dataset}:/data
+      - dataset:/data
 
   coord:
     <<: *cpu-image

@@ -532,6 +532,14 @@ def check_kubeflow(rep: Report, flags: Flags) -> None:
         check_trainer_pod(rep, tpod, f"{w} trainer pod", 0)
         stores = {arg_value(argv(c), "--store") for r in rjobs.values() for c in r["template"]["spec"]["template"]["spec"]["containers"]}
         rep.ok(len(stores) == 1, f"{w}: coordinator and trainers use different stores {stores}")
+        # The evaluator watches the same store and the run the configuration names.
+        import tomllib
+        cfg = next((d for _, d in docs if d["kind"] == "ConfigMap" and "scipad.toml" in (d.get("data") or {})), None)
+        run = tomllib.loads(cfg["data"]["scipad.toml"]).get("run", {}).get("name") if cfg else None
+        evals = [c for _, d in docs if d["kind"] == "Deployment" for c in d["spec"]["template"]["spec"]["containers"] if argv(c)[:2] == ["scipad-eval", "watch"]]
+        if rep.ok(len(evals) == 1, f"{w}: expected the evaluation Deployment in deploy/kubeflow"):
+            rep.ok(arg_value(argv(evals[0]), "--store") in stores, f"{w}: the evaluator watches another store")
+            rep.ok(run is not None and arg_value(argv(evals[0]), "--run") == run, f"{w}: the evaluator's --run is not run.name {run!r} of scipad-config")
 
 
 # --- Dockerfile, Compose, Slurm --------------------------------------------------------------
