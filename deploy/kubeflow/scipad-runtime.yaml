@@ -80,6 +80,9 @@ spec:
             spec:
               template:
                 spec:
+                  # A lost trainer ends the run (the coordinator names it); it is not
+                  # restarted in place.
+                  restartPolicy: Never
                   securityContext:
                     runAsNonRoot: true
                     runAsUser: 10001

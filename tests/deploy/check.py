@@ -247,8 +247,11 @@ def check_labels(rep: Report, obj: dict, where: str) -> None:
                            f"{where}.{path}: {key} belongs on {doc}, not on {obj['kind']} {path}")
 
 
-def check_pod_refs(rep: Report, pod: dict, where: str, defined: set[tuple[str, str]]) -> None:
-    """ConfigMap/Secret references resolve; $(VAR) in arguments is a variable of the container."""
+def check_pod_refs(rep: Report, pod: dict, where: str, defined: set[tuple[str, str]], owner: str = "") -> None:
+    """ConfigMap/Secret references resolve; $(VAR) in arguments is a variable of the container;
+    a Job's pods do not restart Always (the API server rejects that; the schema does not)."""
+    if owner in ("Job", "TrainingRuntime", "ClusterTrainingRuntime"):
+        rep.ok(pod["spec"].get("restartPolicy") in ("Never", "OnFailure"), f"{where}: a Job's pods need restartPolicy Never or OnFailure")
     names = {v["name"] for v in pod["spec"].get("volumes", [])}
     for v in pod["spec"].get("volumes", []):
         if "configMap" in v:
@@ -309,7 +312,7 @@ def check_chart_variant(rep: Report, name: str, values: dict, docs: list[tuple[s
             check_custom(rep, d, where)
         check_labels(rep, d, where)
         for p, pod, _ in pod_templates(d):
-            check_pod_refs(rep, pod, f"{where} {p}", defined)
+            check_pod_refs(rep, pod, f"{where} {p}", defined, d["kind"])
             for c in containers(pod):
                 a = argv(c)
                 if a and a[0].startswith("scipad"):
@@ -452,7 +455,7 @@ def check_plain_manifests(rep: Report, flags: Flags) -> None:
             else:
                 check_custom(rep, d, where)
             for p, pod, _ in pod_templates(d):
-                check_pod_refs(rep, pod, f"{where} {p}", defined)
+                check_pod_refs(rep, pod, f"{where} {p}", defined, d["kind"])
 
 
 def check_extras(rep: Report, flags: Flags) -> None:
@@ -466,7 +469,7 @@ def check_extras(rep: Report, flags: Flags) -> None:
         rep.ok(is_core(d), f"{where}: only core objects belong in deploy/kubernetes")
         validate_core(rep, d, where)
         for p, pod, _ in pod_templates(d):
-            check_pod_refs(rep, pod, f"{where} {p}", defined)
+            check_pod_refs(rep, pod, f"{where} {p}", defined, d["kind"])
             for c in containers(pod):
                 if argv(c)[:1] and argv(c)[0].startswith("scipad"):
                     flags.check(rep, argv(c), f"{where} container {c['name']}")
@@ -489,7 +492,7 @@ def check_kubeflow(rep: Report, flags: Flags) -> None:
             check_custom(rep, d, where)
         check_labels(rep, d, where)
         for p, pod, _ in pod_templates(d):
-            check_pod_refs(rep, pod, f"{where} {p}", defined)
+            check_pod_refs(rep, pod, f"{where} {p}", defined, d["kind"])
             for c in containers(pod):
                 if argv(c)[:1] and argv(c)[0].startswith("scipad"):
                     flags.check(rep, argv(c), f"{where} container {c['name']}")
