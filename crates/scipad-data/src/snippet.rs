@@ -15,10 +15,14 @@
 //! K, e.g. fx = 0.58, fy = 1.92, cx = cy = 0.5). At the training size `W x H`:
 //! `fx*W, fy*H, cx*W, cy*H`, in Monodepth2's 4x4 layout
 //! `[[fx, 0, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]]` (row-major: `k[row][col]`).
-//! A horizontal flip mirrors the principal point: `cx' = W - cx`. That is exact for
-//! continuous pixel coordinates in which pixel column `i` spans `[i, i + 1)` (a mirror maps
-//! `x -> W - x`); it is the convention, and for the usual `cx = W / 2` it leaves K
-//! unchanged, as Monodepth2 does when it flips.
+//! A horizontal flip mirrors the principal point: `cx' = W - 1 - cx`. The flip moves pixel
+//! column `x` to `W - 1 - x`, and the warp (`scipad-geometry`) puts pixel centres at integer
+//! coordinates, so that is the mirror of the camera the geometry uses. (`W - cx`, exact only
+//! for continuous coordinates where column `i` spans `[i, i + 1)`, left every flipped sample's
+//! principal point 1 px off: on the synthetic set the true depth and motion then explain a
+//! flipped snippet 3% worse than the same snippet unflipped, see scipad-train's
+//! tests/depth_signal.rs. Monodepth2 keeps K unchanged when it flips, which is off by
+//! 1 px the same way for `cx = W / 2`.)
 //!
 //! # Missing neighbours
 //! The dataset decides which frames a snippet has ([`Dataset::snippet`]); a frame that
@@ -148,7 +152,7 @@ fn stack_chw_f32(frames: &[Rgb8Image]) -> Vec<f32> {
 }
 
 /// Monodepth2's 4x4 K at `width x height` from normalised intrinsics, with the principal
-/// point mirrored (`cx' = W - cx`) when `flipped`.
+/// point mirrored (`cx' = W - 1 - cx`, pixel centres at integers) when `flipped`.
 pub fn scaled_k(intr: &NormalisedIntrinsics, width: u32, height: u32, flipped: bool) -> [[f32; 4]; 4] {
     let (w, h) = (width as f64, height as f64);
     let fx = intr.fx * w;
@@ -156,7 +160,7 @@ pub fn scaled_k(intr: &NormalisedIntrinsics, width: u32, height: u32, flipped: b
     let mut cx = intr.cx * w;
     let cy = intr.cy * h;
     if flipped {
-        cx = w - cx;
+        cx = w - 1.0 - cx;
     }
     [
         [fx as f32, 0.0, cx as f32, 0.0],

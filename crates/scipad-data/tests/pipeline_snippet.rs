@@ -203,9 +203,9 @@ fn flip_mirrors_pixels_and_moves_cx() {
             }
         }
     }
-    // cx' = W - cx; fx, fy, cy unchanged.
+    // cx' = W - 1 - cx (the mirror of column x is W - 1 - x); fx, fy, cy unchanged.
     assert!((p.k[0][2] - 0.3 * 48.0).abs() < 1e-5);
-    assert!((f.k[0][2] - (48.0 - 0.3 * 48.0)).abs() < 1e-5);
+    assert!((f.k[0][2] - (48.0 - 1.0 - 0.3 * 48.0)).abs() < 1e-5);
     assert_eq!(
         (f.k[0][0], f.k[1][1], f.k[1][2]),
         (p.k[0][0], p.k[1][1], p.k[1][2])
