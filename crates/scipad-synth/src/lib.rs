@@ -50,11 +50,16 @@
 //!   an analytic anti-aliasing that keeps them smooth enough for bilinear warping; colour
 //!   is the mean of 3x3 rays per pixel. So the same point seen from farther is a little
 //!   smoother, and edges are anti-aliased in colour while depth, class and moving mask use
-//!   the centre ray (the mask: any of the 9 rays).
-//! - Measured on the Tiny preset (tests/geometry.rs): warping frame +1 into frame 0 with
-//!   the ground truth leaves a mean absolute error of about 1.2/255 on judgeable pixels; a
-//!   half-pixel sampling error gives 3.8/255, fx + 1 px in the source view 3.0/255, mixed
-//!   align-corners 2.4/255, cx + 1 px 5.4/255, the inverted pose 14.9/255.
+//!   the centre ray (the mask: any of the 9 rays). That alone ([`Texture::Smooth`]) leaves
+//!   surfaces nearly flat at pixel scale at small sizes, and the frames then hardly
+//!   constrain depth; the default [`Texture::Rich`] multiplies every surface by scale-free
+//!   detail kept down to 1.5-3 footprints (see [`Texture`]).
+//! - Measured on the Tiny preset with rich textures (tests/geometry.rs): warping frame +1
+//!   into frame 0 with the ground truth leaves a mean absolute error of about 1.2/255 on
+//!   judgeable pixels; a half-pixel sampling error gives 4.1/255, fx + 1 px in the source
+//!   view 3.2/255, mixed align-corners 2.5/255, cx + 1 px 5.8/255, the inverted pose
+//!   16.0/255. A plane sweep with the true motion at 192x64 (tests/plane_sweep.rs) finds
+//!   depth to Abs Rel 0.19 with rich textures, 0.24 with smooth ones.
 //! - The ground is one plane per drive (fitted 1.65 m below the mean camera position along
 //!   the mean camera down axis): real trajectories with hills leave the camera higher or
 //!   lower than 1.65 m above it.
@@ -187,6 +192,48 @@ impl std::fmt::Display for Preset {
     }
 }
 
+/// How much surface detail the scene has.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Texture {
+    /// Band-limited textures that keep only wavelengths above 3-6 pixel footprints: smooth
+    /// at pixel scale, so the photometric error barely depends on depth at small sizes.
+    Smooth,
+    /// [`Texture::Smooth`] times scale-free detail kept down to 1.5-3 footprints, on the
+    /// ground and on every box: per-pixel contrast at any distance, so that the photometric
+    /// error pins depth down per pixel even at 64x192 (tests/depth_signal.rs of scipad-train
+    /// measures it). The default.
+    #[default]
+    Rich,
+}
+
+impl Texture {
+    pub const NAMES: [&'static str; 2] = ["smooth", "rich"];
+
+    pub fn name(self) -> &'static str {
+        Self::NAMES[self as usize]
+    }
+}
+
+impl FromStr for Texture {
+    type Err = SynthError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "smooth" => Ok(Texture::Smooth),
+            "rich" => Ok(Texture::Rich),
+            _ => Err(SynthError::Invalid(format!(
+                "unknown texture `{s}` (expected one of {})",
+                Texture::NAMES.join(", ")
+            ))),
+        }
+    }
+}
+
+impl std::fmt::Display for Texture {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// What to generate.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SynthOptions {
@@ -200,6 +247,8 @@ pub struct SynthOptions {
     pub threads: Option<usize>,
     /// Override the preset's image size (`(width, height)`), e.g. for tests.
     pub size: Option<(usize, usize)>,
+    /// Surface detail ([`Texture::Rich`] unless set).
+    pub texture: Texture,
 }
 
 impl SynthOptions {
@@ -214,6 +263,7 @@ impl SynthOptions {
             trajectory: Trajectory::Generated,
             threads: None,
             size: None,
+            texture: Texture::default(),
         }
     }
 
@@ -284,7 +334,7 @@ pub fn generate(
     let mut drives = Vec::with_capacity(opts.drives);
     for d in 0..opts.drives {
         let cam0 = trajectory::drive_poses(&opts.trajectory, opts.seed, d, opts.frames_per_drive)?;
-        let scene = Scene::build(opts.seed.wrapping_add(mix_drive(d)), &cam0);
+        let scene = Scene::build(opts.seed.wrapping_add(mix_drive(d)), &cam0, opts.texture);
         drives.push((cam0, scene));
     }
     let cam2_in_0 = rig.camera_in_cam0(2);

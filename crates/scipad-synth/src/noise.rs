@@ -56,6 +56,24 @@ pub fn fbm(
     gain: f64,
     footprint: f64,
 ) -> f64 {
+    fbm_faded(seed, x, y, base_wavelength, octaves, gain, footprint, (3.0, 6.0))
+}
+
+/// [`fbm`] with the fade band given in footprints: an octave is gone below `fade.0`
+/// footprints and whole above `fade.1`. [`fbm`] uses `(3, 6)`; the rich texture
+/// ([`crate::Texture::Rich`]) keeps detail down to `(1.5, 3)`, close to the pixel scale,
+/// which the 3x3 rays per pixel still average without visible aliasing.
+#[allow(clippy::too_many_arguments)]
+pub fn fbm_faded(
+    seed: u64,
+    x: f64,
+    y: f64,
+    base_wavelength: f64,
+    octaves: u32,
+    gain: f64,
+    footprint: f64,
+    fade: (f64, f64),
+) -> f64 {
     let mut sum = 0.0;
     let norm = (0..octaves.min(4))
         .map(|k| gain.powi(k as i32))
@@ -64,7 +82,7 @@ pub fn fbm(
     let mut amp = 1.0;
     let mut wl = base_wavelength;
     for k in 0..octaves {
-        let fade = smoothstep(3.0, 6.0, wl / footprint.max(1e-9));
+        let fade = smoothstep(fade.0, fade.1, wl / footprint.max(1e-9));
         if fade > 0.0 {
             let s = seed.wrapping_add(0x51_7cc1_b727_220a_u64.wrapping_mul(k as u64 + 1));
             // Rotate each octave a little so lattice axes do not line up across octaves.

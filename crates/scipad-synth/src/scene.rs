@@ -13,7 +13,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::math::{lerp, smoothstep, Pose, Vec3};
-use crate::noise::{fbm, mix64};
+use crate::noise::{fbm, fbm_faded, mix64};
+use crate::Texture;
 
 /// Camera height above the road (KITTI: 1.65 m).
 pub const CAMERA_HEIGHT: f64 = 1.65;
@@ -285,13 +286,14 @@ pub struct Scene {
     movers: Vec<Mover>,
     seed: u64,
     sun: Vec3,
+    texture: Texture,
     /// Arc length of the first camera position on the path.
     pub s_first: f64,
 }
 
 impl Scene {
-    /// Lays out a scene around the camera-0 poses of one drive.
-    pub fn build(seed: u64, cam_poses: &[Pose]) -> Scene {
+    /// Lays out a scene around the camera-0 poses of one drive, with surfaces of `texture`.
+    pub fn build(seed: u64, cam_poses: &[Pose], texture: Texture) -> Scene {
         let mut rng = ChaCha8Rng::seed_from_u64(mix64(seed ^ 0x5343_454e_45));
         // Ground: 1.65 m below the mean camera position, normal = mean camera down axis.
         let mut down = Vec3::default();
@@ -329,6 +331,7 @@ impl Scene {
             movers: Vec::new(),
             seed,
             sun: Vec3(-0.35, -0.85, 0.4).normalized(),
+            texture,
             s_first,
         };
         scene.place_buildings(&mut rng);
@@ -581,10 +584,22 @@ impl Scene {
     /// Albedo, class and reflectance of a hit, lit by ambient plus a Lambertian sun.
     /// `footprint` is the size of a pixel on the surface (metres), for texture filtering.
     pub fn shade(&self, boxes: &[Obb], hit: &Hit, footprint: f64) -> Shade {
-        let (albedo, class) = match hit.surface {
+        let (mut albedo, class) = match hit.surface {
             Surface::Ground => self.ground_albedo(hit.point, footprint),
             Surface::Box { index, axis } => box_albedo(&boxes[index], axis, hit.point, footprint),
         };
+        if self.texture == Texture::Rich {
+            let (seed, u, v) = match hit.surface {
+                Surface::Ground => (self.seed, hit.point.dot(self.ex), hit.point.dot(self.ez)),
+                Surface::Box { index, axis } => {
+                    let b = &boxes[index];
+                    let (h, y) = face_coords(b, axis, hit.point);
+                    (box_seed(b) ^ axis as u64, h, y)
+                }
+            };
+            let m = rich_detail(seed, u, v, footprint);
+            albedo = albedo.map(|a| (a * m).clamp(0.0, 1.0));
+        }
         let light = 0.5 + 0.6 * hit.normal.dot(self.sun).max(0.0);
         let reflectance = 0.05 + 0.9 * (albedo[0] + albedo[1] + albedo[2]) / 3.0;
         Shade {
@@ -735,4 +750,31 @@ fn box_albedo(b: &Obb, axis: usize, p: Vec3, fp: f64) -> ([f64; 3], Class) {
             (rgb.map(|x| x.clamp(0.0, 1.0)), Class::Car)
         }
     }
+}
+
+/// The seed of a box's material (its texture stays with it, moving or not).
+fn box_seed(b: &Obb) -> u64 {
+    match b.material {
+        Material::Building { seed, .. }
+        | Material::CarBody { seed, .. }
+        | Material::CarCabin { seed, .. } => mix64(seed ^ 0x7269_6368),
+    }
+}
+
+/// The rich texture's albedo factor at surface coordinates `(u, v)` (metres): scale-free
+/// noise (octaves from 4 m down to 4 mm, amplitude 0.9 per octave) kept down to 1.5-3 pixel
+/// footprints, so that every surface shows contrast at the pixel scale at any distance,
+/// what per-pixel photometric matching needs; factor mostly within 0.45-1.55.
+fn rich_detail(seed: u64, u: f64, v: f64, footprint: f64) -> f64 {
+    let n = fbm_faded(
+        mix64(seed ^ 0x6465_7461_696c),
+        u,
+        v,
+        4.0,
+        10,
+        0.9,
+        footprint,
+        (1.5, 3.0),
+    );
+    (1.0 + 0.55 * n).clamp(0.25, 1.9)
 }
