@@ -5,9 +5,11 @@
 //! cargo bench -p scipad-train --bench learning -- [--backend flex|cuda|...] \
 //!     [--pose scipad|baseline] [--unfrozen] [--size full|tiny] [--height 64] [--width 192] \
 //!     [--batch 8] [--steps 2000] [--lr 1e-4] [--eval-every 250] [--drives 4] [--frames 60] \
-//!     [--seed 0] [--precision f32|bf16|f16] [--json FILE]
+//!     [--seed 0] [--precision f32|bf16|f16] [--texture rich|smooth] [--json FILE]
 //! ```
-//! The dataset is rendered at the training size (no resize), trained on
+//! The dataset is rendered at the training size (no resize), with the synthetic set's default
+//! rich textures (`--texture smooth` for the band-limited ones, which at 64x192 hardly
+//! constrain depth per pixel: scipad-train's tests/depth_signal.rs), trained on
 //! `splits/synth/train_files.txt` with augmentation, evaluated on `test_files.txt`:
 //! - depth: Monodepth2's errors after per-image median scaling (no crop; 1e-3 < gt < 80 m);
 //! - pose: for each test snippet the predicted 0 → +1 motion against the ground truth
@@ -24,11 +26,12 @@ use rayon::prelude::*;
 
 use burn::module::Module;
 use burn::tensor::{Tensor, TensorData};
-use scipad_data::snippet::Sample;
+use scipad_data::dataset::{open_dataset, DatasetOptions, IntrinsicsChoice, MissingNeighbour};
+use scipad_data::snippet::{Sample, SnippetLoader, SnippetOptions};
 use scipad_geometry::pose::transformation_from_parameters;
 use scipad_model::pose_scipad::{ScipadPoseInput, SourceFrame};
 use scipad_synth::output::poses_cam2_path;
-use scipad_synth::{generate, SynthOptions};
+use scipad_synth::{generate, SynthOptions, Texture};
 use scipad_train::backend::open_device;
 use scipad_train::batch::{invert_4x4, HostBatch};
 use scipad_train::config::BackendKind;
@@ -113,7 +116,8 @@ fn pose_errors(
                 device,
             )
         };
-        let (f0, f1) = (image(0), image(2)); // offsets [0, -1, 1]
+        let at = |o: i32| s.offsets.iter().position(|&x| x == o).expect("offsets 0 and +1");
+        let (f0, f1) = (image(at(0)), image(at(1)));
         let inv = invert_4x4(&s.k).unwrap();
         let inv_k = Tensor::<3>::from_data(
             TensorData::new(
@@ -181,6 +185,7 @@ fn main() {
     let json: String = arg("--json", String::new());
     let precision: String = arg("--precision", "f32".to_string());
     let unfrozen = flag("--unfrozen");
+    let texture: Texture = arg("--texture", Texture::Rich);
 
     let dir = tempfile::tempdir().expect("temp dir");
     let root = dir.path();
@@ -189,6 +194,7 @@ fn main() {
     synth.frames_per_drive = frames;
     synth.size = Some((width as usize, height as usize));
     synth.seed = seed;
+    synth.texture = texture;
     generate(&synth, &|_, _| {}).expect("synthetic set");
 
     let base = vec![
@@ -204,7 +210,7 @@ fn main() {
         format!("run.seed={seed}"),
         format!("run.precision={precision:?}"),
     ];
-    let mut train_cfg = base.clone();
+    let mut train_cfg = base;
     train_cfg.push(format!(
         "data.split={:?}",
         root.join("splits/synth/train_files.txt")
@@ -212,25 +218,37 @@ fn main() {
             .to_string()
     ));
     let config = TrainConfig::load(None, &train_cfg).unwrap_or_else(|e| panic!("{e}"));
-    let mut test_cfg = base;
-    test_cfg.push(format!(
-        "data.split={:?}",
-        root.join("splits/synth/test_files.txt")
-            .display()
-            .to_string()
-    ));
-    test_cfg.push("data.augment=false".into());
-    let test_config = TrainConfig::load(None, &test_cfg).unwrap_or_else(|e| panic!("{e}"));
-
     let loader = open_training_data(&config).unwrap_or_else(|e| panic!("{e}"));
-    let test_loader = open_training_data(&test_config).unwrap_or_else(|e| panic!("{e}"));
+    // The test split has every frame of the last drive (like Eigen's): evaluate frames 0
+    // and +1 (the pose error needs +1), dropping the drive's last frame, which has none.
+    let test_dataset = open_dataset(
+        &root.display().to_string(),
+        &DatasetOptions {
+            split: Some(root.join("splits/synth/test_files.txt")),
+            offsets: vec![0, 1],
+            intrinsics: IntrinsicsChoice::Calibration,
+            missing: MissingNeighbour::Skip,
+            ..DatasetOptions::default()
+        },
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let test_loader = SnippetLoader::new(
+        std::sync::Arc::from(test_dataset),
+        SnippetOptions {
+            height,
+            width,
+            augment: false,
+            seed,
+        },
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
     let test: Vec<Sample> = (0..test_loader.len())
         .map(|i| test_loader.load(i).unwrap())
         .collect();
     let device =
         open_device(BackendKind::parse(&backend).unwrap()).unwrap_or_else(|e| panic!("{e}"));
     let (mut trainer, _) = Trainer::new(config.clone(), &device).unwrap_or_else(|e| panic!("{e}"));
-    eprintln!("train {} snippets, test {} snippets, {pose} PoseNet (unfrozen flow backbone: {unfrozen}), {size}, {height}x{width}, batch {batch_size}, lr {lr}", loader.len(), test.len());
+    eprintln!("train {} snippets, test {} snippets, {pose} PoseNet (unfrozen flow backbone: {unfrozen}), {size}, {height}x{width}, batch {batch_size}, lr {lr}, {texture} textures", loader.len(), test.len());
 
     let started = Instant::now();
     let mut rows = Vec::new();
@@ -254,10 +272,7 @@ fn main() {
     'outer: loop {
         for group in epoch_batches(loader.len(), seed, epoch, 0, 1, batch_size) {
             // Decode in parallel: on a GPU one thread cannot keep up at 192x640.
-            let samples: Vec<Sample> = group
-                .par_iter()
-                .map(|&i| loader.load(i).unwrap())
-                .collect();
+            let samples: Vec<Sample> = group.par_iter().map(|&i| loader.load(i).unwrap()).collect();
             let batch = HostBatch::from_samples(&samples).unwrap();
             last_loss = trainer
                 .train_step(&batch, lr)
@@ -282,7 +297,7 @@ fn main() {
         epoch += 1;
     }
     let summary = format!(
-        "{{\"pose\":\"{pose}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
+        "{{\"pose\":\"{pose}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"texture\":\"{texture}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
         rows.join(",")
     );
     println!("{summary}");
