@@ -134,6 +134,16 @@ impl DepthDecoderConfig {
     }
 }
 
+/// Disparities and the decoder features they were computed from.
+#[derive(Debug, Clone)]
+pub struct DecoderOutput {
+    /// Sigmoid disparity at scales 0..3, `[batch, 1, H / 2^s, W / 2^s]`.
+    pub disp: [Tensor<4>; NUM_SCALES],
+    /// The output of level `s`'s second block (`upconv_1[s]`), the input of its disparity
+    /// head, `[batch, dec[s], H / 2^s, W / 2^s]`.
+    pub features: [Tensor<4>; NUM_SCALES],
+}
+
 /// Monodepth2's depth decoder.
 #[derive(Module, Debug)]
 pub struct DepthDecoder {
@@ -157,6 +167,19 @@ impl DepthDecoder {
     /// # Panics
     /// If `features` does not hold five stages; [`crate::depth_net::DepthNet`] guarantees it.
     pub fn forward(&self, features: &[Tensor<4>]) -> [Tensor<4>; NUM_SCALES] {
+        self.forward_with_features(features).disp
+    }
+
+    /// As [`Self::forward`], also returning each level's features before its disparity head
+    /// (TriDepth's `d_feature`, what its triplet loss pulls apart across semantic edges).
+    ///
+    /// # Shapes
+    /// - `features`: as [`Self::forward`]
+    /// - output `disp[s]`: as [`Self::forward`]; `features[s]`: `[batch, dec[s], H / 2^s, W / 2^s]`
+    ///
+    /// # Panics
+    /// If `features` does not hold five stages.
+    pub fn forward_with_features(&self, features: &[Tensor<4>]) -> DecoderOutput {
         assert_eq!(
             features.len(),
             5,
@@ -164,6 +187,7 @@ impl DepthDecoder {
         );
         let mut x = features[4].clone(); // [b, enc4, H/32, W/32]
         let mut disps: [Option<Tensor<4>>; NUM_SCALES] = Default::default();
+        let mut levels: [Option<Tensor<4>>; NUM_SCALES] = Default::default();
         for i in (0..5).rev() {
             x = self.upconv_0[i].forward(x); // [b, dec_i, H/2^(i+2), ..]
             x = upsample_nearest_x2(x); // [b, dec_i, H/2^(i+1)... → H/2^i, ..]
@@ -173,8 +197,13 @@ impl DepthDecoder {
             x = self.upconv_1[i].forward(x); // [b, dec_i, H/2^i, W/2^i]
             if i < NUM_SCALES {
                 disps[i] = Some(sigmoid(self.dispconv[i].forward(x.clone()))); // [b, 1, H/2^i, ..]
+                levels[i] = Some(x.clone());
             }
         }
-        disps.map(|d| d.expect("every scale 0..3 is produced by the loop above"))
+        let expect = |d: Option<Tensor<4>>| d.expect("every scale 0..3 is produced by the loop above");
+        DecoderOutput {
+            disp: disps.map(expect),
+            features: levels.map(expect),
+        }
     }
 }

@@ -4,7 +4,7 @@ use burn::config::Config;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
-use crate::depth_decoder::{DepthDecoder, DepthDecoderConfig, NUM_SCALES};
+use crate::depth_decoder::{DecoderOutput, DepthDecoder, DepthDecoderConfig, NUM_SCALES};
 use crate::resnet::{InputSizeError, ModelSize, ResnetDepth, ResnetEncoder, ResnetEncoderConfig};
 
 /// Monodepth2's depth range lower bound, in metres.
@@ -91,6 +91,16 @@ impl DepthNet {
         Ok(DepthOutput {
             disp: self.decoder.forward(&features),
         })
+    }
+
+    /// As [`Self::forward`], also returning the decoder features of every scale (for
+    /// TriDepth's triplet loss).
+    ///
+    /// # Errors
+    /// As [`Self::forward`].
+    pub fn forward_with_features(&self, image: Tensor<4>) -> Result<DecoderOutput, InputSizeError> {
+        let features = self.encoder.forward(image)?; // 5 stages, H/2 .. H/32
+        Ok(self.decoder.forward_with_features(&features))
     }
 
     /// Converts a disparity with this network's depth range; see [`disp_to_depth`].

@@ -1,4 +1,5 @@
-//! The SCIPaD networks in burn: DepthNet, SCIPaD PoseNet, baseline PoseNet.
+//! The SCIPaD networks in burn: DepthNet, ManyDepth's multi-frame DepthNet, SCIPaD PoseNet,
+//! baseline PoseNet.
 //!
 //! Networks only: camera geometry and resizing live in `scipad-geometry`, losses in
 //! `scipad-objective`. Every network is a `#[derive(Module)]` struct built from a
@@ -10,6 +11,7 @@ pub mod depth_net;
 pub mod pose_decoder;
 pub mod pose_baseline;
 pub mod pose_scipad;
+pub mod manydepth;
 pub mod pretrained;
 pub mod params;
 pub mod precision;

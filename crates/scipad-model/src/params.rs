@@ -40,8 +40,9 @@ impl core::ops::Add for ParamCount {
     }
 }
 
-/// Field names of tensors burn visits as floats that are buffers, not parameters.
-const BUFFER_NAMES: [&str; 2] = ["running_mean", "running_var"];
+/// Field names of tensors burn visits as floats that are buffers, not parameters
+/// (BatchNorm's statistics, ManyDepth's adaptive depth range).
+const BUFFER_NAMES: [&str; 3] = ["running_mean", "running_var", "depth_bin_range"];
 
 #[derive(Default)]
 struct Counter {

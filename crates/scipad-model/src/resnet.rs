@@ -467,23 +467,50 @@ impl ResnetEncoder {
     /// total stride.
     pub fn forward(&self, x: Tensor<4>) -> Result<Vec<Tensor<4>>, InputSizeError> {
         self.check_input(x.dims())?;
+        let mut features = Vec::with_capacity(1 + self.num_layers());
+        let stem = self.forward_stem(x); // [b, w, H/2, W/2]
+        let mut x = self.maxpool.forward(stem.clone()); // [b, w, H/4, W/4]
+        features.push(stem);
+        for layer in 1..=self.num_layers() {
+            // layer k > 1 halves the size in its first block: [b, c_k, H/2^(k+1), ..]
+            x = self.forward_layer(layer, x);
+            features.push(x.clone());
+        }
+        Ok(features)
+    }
+
+    /// The stem alone: input normalisation (when configured), conv1, bn1, ReLU, without
+    /// the max pool. For networks that insert something between stages (ManyDepth's cost
+    /// volume after layer1); the input is not checked here, see [`Self::check_input`].
+    ///
+    /// # Shapes
+    /// - `x`: `[batch, in_channels, H, W]`; output: `[batch, stage_channels[0], H/2, W/2]`
+    pub fn forward_stem(&self, x: Tensor<4>) -> Tensor<4> {
         let x = if self.normalize_input {
             x.sub_scalar(INPUT_MEAN).div_scalar(INPUT_STD)
         } else {
             x
         };
-        let mut features = Vec::with_capacity(1 + self.num_layers());
-        let stem = relu(self.bn1.forward(conv2d(&self.conv1, x))); // [b, w, H/2, W/2]
-        let mut x = self.maxpool.forward(stem.clone()); // [b, w, H/4, W/4]
-        features.push(stem);
-        for layer in self.layers() {
-            let last = layer.len() - 1;
-            for (b, block) in layer.iter().enumerate() {
-                // layer k > 1 halves the size in its first block: [b, c_k, H/2^(k+1), ..]
-                x = block.forward(x, b != last || self.last_block_relu);
-            }
-            features.push(x.clone());
+        relu(self.bn1.forward(conv2d(&self.conv1, x)))
+    }
+
+    /// Residual layer `layer` (1..=4) alone; layer 1 expects the max-pooled stem.
+    ///
+    /// # Shapes
+    /// - `x`: `[batch, stage_channels[layer - 1], h, w]`
+    /// - output: `[batch, stage_channels[layer], h, w]` for layer 1, `h/2, w/2` after
+    ///
+    /// # Panics
+    /// If `layer` is 0 or larger than [`Self::num_layers`].
+    pub fn forward_layer(&self, layer: usize, mut x: Tensor<4>) -> Tensor<4> {
+        let blocks = self
+            .layers()
+            .nth(layer.checked_sub(1).expect("ResNet layers are numbered from 1"))
+            .unwrap_or_else(|| panic!("this ResNet has no layer{layer}"));
+        let last = blocks.len() - 1;
+        for (b, block) in blocks.iter().enumerate() {
+            x = block.forward(x, b != last || self.last_block_relu);
         }
-        Ok(features)
+        x
     }
 }
