@@ -9,6 +9,12 @@
 //! - [`loss`]: [`loss::MonodepthLossConfig`] and [`loss::MonodepthLossConfig::compute`], the
 //!   whole objective over all scales from typed [`loss::LossInputs`].
 //!
+//! - [`multiframe`]: ManyDepth's consistency (motion) mask, the masks of the multi-frame
+//!   reprojection and consistency terms, the consistency loss, the released auto-mask.
+//! - [`triplet`]: TriDepth's triplet loss on decoder features across semantic boundaries.
+//! - [`framework`]: [`framework::FrameworkLossConfig`], the teacher + student objective of
+//!   ManyDepth / TriDepth / SCIPaD's release (presets for each) from typed inputs.
+//!
 //! Camera geometry, resizing and warping come from `scipad-geometry`.
 
 use std::fmt;
@@ -16,10 +22,13 @@ use std::fmt;
 use scipad_geometry::camera::CameraError;
 use scipad_geometry::resize::ResizeError;
 
+pub mod framework;
 pub mod loss;
+pub mod multiframe;
 pub mod photometric;
 pub mod smoothness;
 pub mod ssim;
+pub mod triplet;
 
 /// Why the objective could not be evaluated.
 #[derive(Debug, Clone, PartialEq)]

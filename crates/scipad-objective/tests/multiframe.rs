@@ -1,0 +1,306 @@
+//! ManyDepth's multi-frame masks and consistency loss, the released auto-mask, and TriDepth's
+//! triplet loss, on small cases computed by hand (and the triplet loss also against a
+//! direct window-by-window evaluation).
+
+use burn::prelude::*;
+use scipad_objective::multiframe::{
+    automask, consistency_loss, masked_mean, matching_mask, multi_frame_masks, upsample_nearest,
+    MultiFrameMaskOptions,
+};
+use scipad_objective::triplet::TripletLossConfig;
+
+fn t4(v: Vec<f32>, shape: [usize; 4], device: &Device) -> Tensor<4> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn close(a: f32, b: f64, tol: f64) -> bool {
+    (a as f64 - b).abs() <= tol
+}
+
+#[test]
+fn nearest_upsampling_repeats_blocks() {
+    let device = Device::flex();
+    let x = t4(vec![1.0, 2.0, 3.0, 4.0], [1, 1, 2, 2], &device);
+    let y = values(upsample_nearest(x, 2));
+    assert_eq!(
+        y,
+        vec![1.0, 1.0, 2.0, 2.0, 1.0, 1.0, 2.0, 2.0, 3.0, 3.0, 4.0, 4.0, 3.0, 3.0, 4.0, 4.0]
+    );
+}
+
+#[test]
+fn matching_mask_keeps_depths_within_a_factor_of_two() {
+    let device = Device::flex();
+    // (cost volume, teacher): factor 2 exactly is rejected on both sides.
+    let m = t4(vec![2.0, 1.0, 1.5, 1.0, 3.0, 1.9], [1, 1, 1, 6], &device);
+    let d = t4(vec![1.0, 2.0, 1.0, 1.5, 1.6, 0.9], [1, 1, 1, 6], &device);
+    assert_eq!(values(matching_mask(m, d)), vec![0.0, 0.0, 1.0, 1.0, 1.0, 0.0]);
+}
+
+#[test]
+fn multi_frame_masks_combine_confidence_motion_and_augmentation() {
+    let device = Device::flex();
+    // Cost volume at 1x2, full resolution 2x4 (factor 2).
+    let confidence = t4(vec![1.0, 0.0, 1.0, 1.0], [2, 1, 1, 2], &device);
+    let matching = t4(vec![2.0, 2.0, 2.0, 8.0], [2, 1, 1, 2], &device);
+    let mono = Tensor::<4>::full([2, 1, 2, 4], 2.5, &device);
+    let masks = multi_frame_masks(
+        confidence.clone(),
+        matching.clone(),
+        mono.clone(),
+        &[false, true],
+        MultiFrameMaskOptions::default(),
+    )
+    .unwrap();
+    // Sample 0: left half confident and 2 vs 2.5 m agree; right half not confident.
+    // Sample 1: confident everywhere; 8 vs 2.5 m disagree on the right.
+    let trusted = vec![
+        1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, //
+        1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0,
+    ];
+    assert_eq!(values(masks.trusted.clone()), trusted);
+    // Sample 1 is augmented: no multi-frame reprojection, consistency everywhere.
+    let mut reprojection = trusted[..8].to_vec();
+    reprojection.extend([0.0; 8]);
+    assert_eq!(values(masks.reprojection.clone()), reprojection);
+    let consistency: Vec<f32> = reprojection.iter().map(|v| 1.0 - v).collect();
+    assert_eq!(values(masks.consistency), consistency);
+
+    // Without motion masking the reprojection is not restricted to the trusted volume.
+    let masks = multi_frame_masks(
+        confidence.clone(),
+        matching.clone(),
+        mono.clone(),
+        &[false, true],
+        MultiFrameMaskOptions {
+            motion_masking: false,
+            matching_augmentation: true,
+        },
+    )
+    .unwrap();
+    assert_eq!(
+        values(masks.trusted),
+        vec![1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    );
+    let mut reprojection = vec![1.0; 8];
+    reprojection.extend([0.0; 8]);
+    assert_eq!(values(masks.reprojection), reprojection);
+
+    let err = multi_frame_masks(confidence, matching, mono, &[false], MultiFrameMaskOptions::default())
+        .unwrap_err();
+    assert!(err.to_string().contains("augmented"), "{err}");
+}
+
+#[test]
+fn consistency_loss_is_the_masked_l1_averaged_over_all_pixels() {
+    let device = Device::flex().autodiff();
+    let multi = t4(vec![1.0, 2.0, 3.0, 4.0], [1, 1, 1, 4], &device).require_grad();
+    let mono = t4(vec![1.5, 2.5, 2.0, 5.0], [1, 1, 1, 4], &device).require_grad();
+    let mask = t4(vec![1.0, 1.0, 0.0, 1.0], [1, 1, 1, 4], &device);
+    let loss = consistency_loss(multi.clone(), mono.clone(), mask).unwrap();
+    // (0.5 + 0.5 + 0 + 1) / 4
+    assert!(close(loss.clone().into_scalar(), 0.5, 1e-7));
+    let grads = loss.backward();
+    assert_eq!(values(multi.grad(&grads).unwrap()), vec![-0.25, -0.25, 0.0, -0.25]);
+    // No gradient into the teacher.
+    assert!(mono.grad(&grads).is_none_or(|g| values(g).iter().all(|&v| v == 0.0)));
+}
+
+#[test]
+fn masked_mean_and_the_released_automask() {
+    let device = Device::flex();
+    let v = t4(vec![1.0, 2.0, 3.0, 4.0], [1, 1, 1, 4], &device);
+    let m = t4(vec![1.0, 0.0, 1.0, 0.0], [1, 1, 1, 4], &device);
+    assert!(close(masked_mean(v, m).into_scalar(), 4.0 / (2.0 + 1e-7), 1e-6));
+    // argmin([warped, identity]) == 0: ties keep the pixel.
+    let warped = t4(vec![0.1, 0.2, 0.3], [1, 1, 1, 3], &device);
+    let identity = t4(vec![0.2, 0.2, 0.1], [1, 1, 1, 3], &device);
+    assert_eq!(values(automask(warped, identity)), vec![1.0, 1.0, 0.0]);
+}
+
+/// ε: the distance of a feature to itself, sqrt(1e-9).
+const EPS_DIST: f64 = 3.162_277_660_168_379_5e-5;
+
+/// Features `[a, a, c]` with a = (1, 0), c = (0.96, 0.28) (unit, |a − c| = sqrt(0.08)),
+/// labels `[0, 0, 1]`, one row. With a 3x3 window (threshold 2), pixels 0 and 1 are anchors
+/// (2 positives, 7 negatives: 6 or 7 of them padding at sqrt(2)); pixel 2 has 1 positive.
+fn three_pixels(device: &Device) -> (Tensor<4>, Tensor<4>) {
+    (
+        t4(vec![1.0, 1.0, 0.96, 0.0, 0.0, 0.28], [1, 2, 1, 3], device),
+        t4(vec![0.0, 0.0, 1.0], [1, 1, 1, 3], device),
+    )
+}
+
+#[test]
+fn triplet_loss_on_a_hand_computed_case() {
+    let device = Device::flex();
+    let (features, labels) = three_pixels(&device);
+    let near = 0.08f64.sqrt(); // pixel 1's hardest negative: pixel 2
+    let config = |isolated, hardest| {
+        TripletLossConfig::new()
+            .with_scales(vec![0])
+            .with_kernel_size(3)
+            .with_isolated(isolated)
+            .with_hardest_negative(hardest)
+    };
+    // Isolated + hardest (released): pixel 0: ε + max(0, 0.35 − √2) = ε;
+    // pixel 1: ε + (0.35 − 0.2828).
+    let loss = config(true, true).compute(&[features.clone()], labels.clone()).unwrap();
+    let expected = EPS_DIST + (0.35 - near) / 2.0;
+    assert!(close(loss.into_scalar(), expected, 1e-6), "{expected}");
+    // Plain triplet + hardest: pixel 0: max(0, 0.35 + ε − √2) = 0; pixel 1: 0.35 + ε − 0.2828.
+    let loss = config(false, true).compute(&[features.clone()], labels.clone()).unwrap();
+    let expected = (0.35 + EPS_DIST - near) / 2.0;
+    assert!(close(loss.into_scalar(), expected, 1e-6), "{expected}");
+    // Mean negative: pixel 1's is (6√2 + 0.2828) / 7 ≈ 1.25 > margin: only ε remains.
+    let loss = config(true, false).compute(&[features.clone()], labels.clone()).unwrap();
+    assert!(close(loss.into_scalar(), EPS_DIST, 1e-6));
+
+    // The same at scale 1: labels at twice the size are read at every 2nd pixel, /2.
+    let labels2 = t4(
+        vec![0.0, 7.0, 0.0, 7.0, 1.0, 7.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0],
+        [1, 1, 2, 6],
+        &device,
+    );
+    let zeros = Tensor::<4>::zeros([1, 2, 2, 6], &device);
+    let loss = config(true, true)
+        .with_scales(vec![1])
+        .compute(&[zeros, features], labels2)
+        .unwrap();
+    let expected = (EPS_DIST + (0.35 - near) / 2.0) / 2.0;
+    assert!(close(loss.into_scalar(), expected, 1e-6), "{expected}");
+}
+
+/// TriDepth's `compute_sgt_loss` for one scale, window by window in f64.
+fn direct_triplet(
+    features: &[f32],
+    labels: &[f32],
+    [b, c, h, w]: [usize; 4],
+    k: usize,
+    margin: f64,
+    isolated: bool,
+    hardest: bool,
+) -> f64 {
+    let p = (k / 2) as isize;
+    let f = |bi: usize, ci: usize, y: usize, x: usize| features[((bi * c + ci) * h + y) * w + x] as f64;
+    let norm = |bi: usize, y: usize, x: usize| {
+        (0..c).map(|ci| f(bi, ci, y, x).powi(2)).sum::<f64>().sqrt().max(1e-12)
+    };
+    let (mut sum, mut count) = (0.0, 0usize);
+    for bi in 0..b {
+        for y in 0..h {
+            for x in 0..w {
+                let centre = labels[(bi * h + y) * w + x];
+                let (mut pos, mut neg) = (Vec::new(), Vec::new());
+                for oy in -p..=p {
+                    for ox in -p..=p {
+                        let (ny, nx) = (y as isize + oy, x as isize + ox);
+                        let inside = ny >= 0 && nx >= 0 && ny < h as isize && nx < w as isize;
+                        let (label, cos) = if inside {
+                            let (ny, nx) = (ny as usize, nx as usize);
+                            let cos: f64 = (0..c)
+                                .map(|ci| f(bi, ci, y, x) * f(bi, ci, ny, nx))
+                                .sum::<f64>()
+                                / (norm(bi, y, x) * norm(bi, ny, nx));
+                            (labels[(bi * h + ny) * w + nx], cos)
+                        } else {
+                            (-1.0, 0.0)
+                        };
+                        let dist = (2.0 - 2.0 * cos).max(1e-9).sqrt();
+                        if label == centre {
+                            pos.push(dist)
+                        } else {
+                            neg.push(dist)
+                        }
+                    }
+                }
+                if pos.len() < k - 1 || neg.len() < k - 1 {
+                    continue;
+                }
+                let pd = pos.iter().sum::<f64>() / pos.len() as f64;
+                let nd = if hardest {
+                    neg.iter().cloned().fold(f64::INFINITY, f64::min)
+                } else {
+                    neg.iter().sum::<f64>() / neg.len() as f64
+                };
+                sum += if isolated {
+                    pd + (margin - nd).max(0.0)
+                } else {
+                    (margin + pd - nd).max(0.0)
+                };
+                count += 1;
+            }
+        }
+    }
+    sum / count as f64
+}
+
+#[test]
+fn triplet_loss_matches_a_direct_window_computation() {
+    let device = Device::flex();
+    let (b, c, h, w) = (2, 4, 6, 7);
+    // Deterministic pseudo-random features and three regions of labels.
+    let features: Vec<f32> = (0..b * c * h * w)
+        .map(|i| ((i as f32 * 0.618).fract() - 0.5) * if i % 5 == 0 { 0.2 } else { 1.0 })
+        .collect();
+    let labels: Vec<f32> = (0..b * h * w)
+        .map(|i| {
+            let (y, x) = ((i / w) % h, i % w);
+            if x + y < 5 {
+                3.0
+            } else if x > 4 {
+                1.0
+            } else {
+                2.0
+            }
+        })
+        .collect();
+    let ft = t4(features.clone(), [b, c, h, w], &device);
+    let lt = t4(labels.clone(), [b, 1, h, w], &device);
+    for (isolated, hardest, margin) in [(true, true, 0.35), (false, true, 0.35), (true, false, 0.65), (false, false, 1.2)] {
+        let loss = TripletLossConfig::new()
+            .with_scales(vec![0])
+            .with_margin(margin)
+            .with_isolated(isolated)
+            .with_hardest_negative(hardest)
+            .compute(&[ft.clone()], lt.clone())
+            .unwrap();
+        let expected = direct_triplet(&features, &labels, [b, c, h, w], 5, margin, isolated, hardest);
+        let got: f32 = loss.into_scalar();
+        // In f32 a unit vector's cosine with itself is 1 − 6e-8, so the self-distance is
+        // sqrt(1.2e-7) ≈ 3e-4 instead of sqrt(1e-9): up to ~3e-5 per anchor.
+        assert!(
+            close(got, expected, 1e-4),
+            "isolated {isolated} hardest {hardest}: {got} vs expected {expected}"
+        );
+    }
+}
+
+#[test]
+fn triplet_loss_has_gradients_and_refuses_bad_inputs() {
+    let device = Device::flex().autodiff();
+    let (features, labels) = three_pixels(&device);
+    let features = features.require_grad();
+    let loss = TripletLossConfig::new()
+        .with_scales(vec![0])
+        .with_kernel_size(3)
+        .compute(&[features.clone()], labels.clone())
+        .unwrap();
+    let grads = loss.backward();
+    let grad = values(features.grad(&grads).unwrap());
+    assert!(grad.iter().all(|v| v.is_finite()) && grad.iter().any(|&v| v != 0.0), "{grad:?}");
+
+    let err = TripletLossConfig::new()
+        .compute(&[features.clone()], labels.clone())
+        .unwrap_err();
+    assert!(err.to_string().contains("scale 3"), "{err}");
+    let err = TripletLossConfig::new()
+        .with_kernel_size(4)
+        .compute(&[features], labels)
+        .unwrap_err();
+    assert!(err.to_string().contains("kernel_size"), "{err}");
+}
