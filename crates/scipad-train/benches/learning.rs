@@ -104,7 +104,8 @@ fn pose_errors(
         let drive: usize = folder.rsplit("drive_").next().unwrap()[..4]
             .parse()
             .unwrap();
-        let poses = read_poses(&poses_cam2_path(root, drive));
+        // Folders are numbered from 1 (`drive_0001`), `poses_cam2_path` takes the index.
+        let poses = read_poses(&poses_cam2_path(root, drive - 1));
         // Ground truth: T_{+1 <- 0} = inv(T_w_{+1}) · T_w_0.
         let gt = mul(&invert_4x4(&poses[frame + 1]).unwrap(), &poses[frame]);
 
