@@ -3,7 +3,8 @@
 #
 #   scripts/fuzz.sh seeds            # (re)write the seed inputs into fuzz/corpus/<target>/seed-*
 #   scripts/fuzz.sh run [SECONDS]    # libFuzzer on every target, SECONDS each (default 60);
-#                                    # needs a nightly toolchain and cargo-fuzz
+#                                    # needs a nightly toolchain and cargo-fuzz; the config
+#                                    # target (it builds burn) only with SCIPAD_FUZZ_CONFIG=1
 #   scripts/fuzz.sh has-nightly      # exit 0 when `run` can work here
 #
 # New inputs libFuzzer finds go into fuzz/corpus/<target>/ (commit the interesting ones: the
@@ -66,7 +67,12 @@ JSON
     has_nightly || { echo "fuzz: needs a nightly toolchain and cargo-fuzz (cargo install cargo-fuzz)" >&2; exit 2; }
     export CARGO_TARGET_DIR="${FUZZ_TARGET_DIR:-$HOME/.cache/scipad/target-fuzz}"
     for t in $targets; do
-      features=(); [ "$t" = config ] && features=(--features train)
+      features=()
+      if [ "$t" = config ]; then
+        # Builds scipad-train and burn under the sanitizer: only when asked.
+        [ "${SCIPAD_FUZZ_CONFIG:-0}" = 1 ] || { echo "== fuzz config skipped (SCIPAD_FUZZ_CONFIG=1 builds it)"; continue; }
+        features=(--features train)
+      fi
       echo "== fuzz $t for ${seconds}s"
       # -malloc_limit_mb: a single allocation above 256 MB is a finding (a lying header).
       cargo +nightly fuzz run --fuzz-dir fuzz "${features[@]}" "$t" "$corpus/$t" -- \
