@@ -304,3 +304,123 @@ fn triplet_loss_has_gradients_and_refuses_bad_inputs() {
         .unwrap_err();
     assert!(err.to_string().contains("kernel_size"), "{err}");
 }
+
+mod framework {
+    use burn::prelude::*;
+    use scipad_objective::framework::{BranchInputs, FrameworkLossConfig, FrameworkLossInputs};
+    use scipad_objective::loss::disp_to_depth;
+
+    const H: usize = 16;
+    const W: usize = 32;
+
+    fn frame(shift: f32, device: &Device) -> Tensor<4> {
+        let mut v = vec![0f32; 3 * H * W];
+        for c in 0..3 {
+            for y in 0..H {
+                for x in 0..W {
+                    let xf = x as f32 - shift;
+                    v[(c * H + y) * W + x] = 0.5 + 0.3 * (0.7 * xf + 0.4 * y as f32 + c as f32).sin();
+                }
+            }
+        }
+        Tensor::from_data(TensorData::new(v, [1, 3, H, W]), device)
+    }
+
+    fn eye(device: &Device) -> Tensor<3> {
+        let mut m = vec![0f32; 16];
+        for i in 0..4 {
+            m[i * 5] = 1.0;
+        }
+        m[3] = 0.1; // a small sideways translation
+        Tensor::from_data(TensorData::new(m, [1, 4, 4]), device)
+    }
+
+    fn k(device: &Device) -> (Tensor<3>, Tensor<3>) {
+        let (f, cx, cy) = (20.0f32, 15.5f32, 7.5f32);
+        let k = vec![f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let ik = vec![1.0 / f, 0.0, -cx / f, 0.0, 0.0, 1.0 / f, -cy / f, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        (
+            Tensor::from_data(TensorData::new(k, [1, 4, 4]), device),
+            Tensor::from_data(TensorData::new(ik, [1, 4, 4]), device),
+        )
+    }
+
+    fn disps(value: f32, device: &Device) -> Vec<Tensor<4>> {
+        (0..4).map(|s| Tensor::full([1, 1, H >> s, W >> s], value, device)).collect()
+    }
+
+    fn inputs(teacher: f32, student: f32, augmented: bool, config: &FrameworkLossConfig, device: &Device) -> FrameworkLossInputs {
+        let (k, inv_k) = k(device);
+        // The cost volume trusts every pixel and agrees with the teacher.
+        let teacher_depth = disp_to_depth(
+            Tensor::<4>::full([1, 1, H / 4, W / 4], teacher, device),
+            config.min_depth,
+            config.max_depth,
+        );
+        FrameworkLossInputs {
+            target: frame(0.0, device),
+            target_pyramid: None,
+            sources: vec![frame(1.0, device), frame(-1.0, device)],
+            k,
+            inv_k,
+            transforms: vec![eye(device), eye(device)],
+            teacher: BranchInputs { disparities: disps(teacher, device), features: None },
+            student: BranchInputs { disparities: disps(student, device), features: None },
+            confidence: Tensor::ones([1, 1, H / 4, W / 4], device),
+            matching_depth: teacher_depth,
+            augmented: vec![augmented],
+            labels: None,
+        }
+    }
+
+    fn scalar(t: Tensor<1>) -> f64 {
+        t.into_scalar::<f32>() as f64
+    }
+
+    #[test]
+    fn identical_branches_share_the_photometric_term_and_need_no_consistency() {
+        let device = Device::flex();
+        let config = FrameworkLossConfig::scipad_release().with_automask(false);
+        let out = config.compute(inputs(0.3, 0.3, false, &config, &device)).unwrap();
+        let (t, s) = (scalar(out.teacher_photometric), scalar(out.student_photometric));
+        assert!(t > 0.0 && (t - s).abs() < 1e-6 * t.max(1.0), "{t} vs {s}");
+        assert_eq!(scalar(out.consistency), 0.0);
+        assert!((scalar(out.multi_frame_fraction) - 1.0).abs() < 1e-6);
+        assert!((scalar(out.total) - 2.0 * t).abs() < 1e-5, "no smoothness, no triplet");
+    }
+
+    #[test]
+    fn an_augmented_sample_gets_only_the_consistency_loss() {
+        let device = Device::flex();
+        let (dt, ds) = (0.25f32, 0.5f32);
+        for (config, scale_sum) in [
+            // 1 + 1/2 + 1/4 + 1/8 (SCIPaD's release) and the mean over 4 scales (ManyDepth).
+            (FrameworkLossConfig::scipad_release(), 1.875),
+            (FrameworkLossConfig::manydepth().with_smoothness_weight(0.0), 1.0),
+        ] {
+            let out = config.compute(inputs(dt, ds, true, &config, &device)).unwrap();
+            let depth = |d: f32| 1.0 / (1.0 / config.max_depth + (1.0 / config.min_depth - 1.0 / config.max_depth) * d as f64);
+            let expected = (depth(ds) - depth(dt)).abs() * scale_sum;
+            assert_eq!(scalar(out.student_photometric), 0.0);
+            assert_eq!(scalar(out.multi_frame_fraction), 0.0);
+            let got = scalar(out.consistency);
+            assert!((got - expected).abs() < 1e-4 * expected, "{got} vs {expected}");
+            assert!((scalar(out.student) - got).abs() < 1e-6 * got.max(1.0));
+        }
+    }
+
+    #[test]
+    fn the_student_does_not_move_the_pose() {
+        let device = Device::flex().autodiff();
+        let config = FrameworkLossConfig::scipad_release().with_train_teacher(false);
+        let mut inputs = inputs(0.3, 0.4, false, &config, &device);
+        let t = eye(&device).require_grad();
+        inputs.transforms = vec![t.clone(), t.clone()];
+        let student = inputs.student.disparities[0].clone().require_grad();
+        inputs.student.disparities[0] = student.clone();
+        let out = config.compute(inputs).unwrap();
+        let grads = out.total.backward();
+        assert!(student.grad(&grads).is_some(), "the student is trained");
+        assert!(t.grad(&grads).is_none_or(|g| g.into_data().iter::<f32>().all(|v| v == 0.0)));
+    }
+}
