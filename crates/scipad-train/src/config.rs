@@ -58,6 +58,9 @@ pub struct DataConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
+    /// `single` (Monodepth2's DepthNet alone) or `manydepth` (ManyDepth's multi-frame
+    /// student trained with the DepthNet as its single-frame teacher; issue 14).
+    pub depth: DepthNetKind,
     /// `scipad` (the paper's PoseNet) or `baseline` (Monodepth2's separate ResNet-18).
     pub pose_net: PoseNetKind,
     /// `full` (the paper) or `tiny` (every width / 4: tests and demos).
@@ -82,10 +85,22 @@ pub struct ModelConfig {
     pub batch_norm: BatchNormMode,
 }
 
-/// `[loss]`: the Monodepth2 objective (defaults are Monodepth2's).
+/// `[loss]`: the objective (defaults are Monodepth2's; `preset` layers another family's).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LossConfig {
+    /// `monodepth2`, `scipad_release`, `manydepth` or `tridepth`: which objective, and (when
+    /// set in a file or `--set`) the configuration layer of that family put under the user's
+    /// keys (see [`preset_layer`]).
+    pub preset: LossPreset,
+    /// Weight of TriDepth's triplet loss (applied when labels are given; 0 = off).
+    pub triplet_weight: f64,
+    /// Its margin.
+    pub triplet_margin: f64,
+    /// ManyDepth's motion masking of the multi-frame reprojection.
+    pub motion_masking: bool,
+    /// ManyDepth's static-frame and zero-pose augmentations, 25 % of the samples each.
+    pub matching_augmentation: bool,
     pub ssim_weight: f64,
     pub l1_weight: f64,
     pub smoothness_weight: f64,
@@ -212,6 +227,100 @@ pub enum IntrinsicsConfig {
     Calibration,
 }
 
+/// Which depth network is trained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DepthNetKind {
+    /// Monodepth2's single-frame DepthNet.
+    Single,
+    /// ManyDepth's multi-frame student with the DepthNet as its teacher.
+    Manydepth,
+}
+
+/// Which objective the step minimises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LossPreset {
+    /// Monodepth2's (`scipad_objective::loss`).
+    Monodepth2,
+    /// SCIPaD's released TriDepth-framework objective (`FrameworkLossConfig::scipad_release`).
+    ScipadRelease,
+    /// ManyDepth's (`FrameworkLossConfig::manydepth`).
+    Manydepth,
+    /// TriDepth's (`FrameworkLossConfig::tridepth`).
+    Tridepth,
+}
+
+impl LossPreset {
+    fn parse(text: &str) -> Option<Self> {
+        match text {
+            "monodepth2" => Some(LossPreset::Monodepth2),
+            "scipad_release" => Some(LossPreset::ScipadRelease),
+            "manydepth" => Some(LossPreset::Manydepth),
+            "tridepth" => Some(LossPreset::Tridepth),
+            _ => None,
+        }
+    }
+}
+
+/// The keys a preset sets under the user's own, with their sources.
+///
+/// - `scipad_release`: fengyi233/SCIPaD (commit 9d24467) `utils/config/defaults.py`
+///   (max_depth 80 at line 48, sgt 0.1 at 30, sgt_isolated_margin 0.35 at 34,
+///   scheduler_step_size 15 at 80), `configs/kitti_raw.yaml` (epochs 30, batch 8 at lines
+///   7-8), and `trainer.py`, which has no smoothness term.
+/// - `manydepth`: nianticlabs/manydepth (commit a36212b) `manydepth/options.py`
+///   (disparity_smoothness 1e-3, max_depth 100, batch_size 12, num_epochs 20,
+///   scheduler_step_size 15); no triplet loss.
+/// - `tridepth`: xingyuuchen/tri-depth (commit 4ae4085) `manydepth/options.py`: ManyDepth's
+///   values plus sgt 0.1 and sgt_isolated_margin 0.65 (lines 27-31).
+/// - `monodepth2`: nothing (the embedded defaults are Monodepth2's).
+pub fn preset_layer(preset: LossPreset) -> &'static str {
+    match preset {
+        LossPreset::Monodepth2 => "",
+        LossPreset::ScipadRelease => {
+            "[model]\ndepth = \"manydepth\"\nmax_depth = 80.0\n\
+             [loss]\nsmoothness_weight = 0.0\ntriplet_weight = 0.1\ntriplet_margin = 0.35\n\
+             [optim]\nbatch_size = 8\nepochs = 30\nlr_milestones = [15]\n"
+        }
+        LossPreset::Manydepth => {
+            "[model]\ndepth = \"manydepth\"\nmax_depth = 100.0\n\
+             [loss]\nsmoothness_weight = 0.001\ntriplet_weight = 0.0\n\
+             [optim]\nbatch_size = 12\nepochs = 20\nlr_milestones = [15]\n"
+        }
+        LossPreset::Tridepth => {
+            "[model]\ndepth = \"manydepth\"\nmax_depth = 100.0\n\
+             [loss]\nsmoothness_weight = 0.001\ntriplet_weight = 0.1\ntriplet_margin = 0.65\n\
+             [optim]\nbatch_size = 12\nepochs = 20\nlr_milestones = [15]\n"
+        }
+    }
+}
+
+/// The preset a user file or the overrides ask for (the last one wins).
+fn requested_preset(user: Option<&toml::Table>, overrides: &[String]) -> Result<Option<LossPreset>> {
+    let mut name = user
+        .and_then(|t| t.get("loss"))
+        .and_then(|l| l.get("preset"))
+        .and_then(|p| p.as_str())
+        .map(str::to_string);
+    for o in overrides {
+        if let Some((key, value)) = o.split_once('=') {
+            if key.trim() == "loss.preset" {
+                name = Some(value.trim().trim_matches('"').to_string());
+            }
+        }
+    }
+    match name {
+        None => Ok(None),
+        Some(n) => LossPreset::parse(&n).map(Some).ok_or_else(|| TrainError::ConfigValue {
+            key: "loss.preset".into(),
+            message: format!(
+                "unknown preset `{n}` (expected monodepth2, scipad_release, manydepth or tridepth)"
+            ),
+        }),
+    }
+}
+
 /// Which PoseNet is trained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -287,13 +396,27 @@ impl TrainConfig {
     pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
         let mut table: toml::Table =
             toml::from_str(DEFAULT_CONFIG_TOML).expect("the embedded default is a TOML table");
-        if let Some(path) = path {
-            let text = std::fs::read_to_string(path).map_err(|source| TrainError::ConfigIo {
-                path: path.to_path_buf(),
-                source,
-            })?;
-            let origin = path.display().to_string();
-            let user: toml::Table = toml::from_str(&text).map_err(|e| parse_error(&origin, e))?;
+        let user = match path {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|source| TrainError::ConfigIo {
+                    path: path.to_path_buf(),
+                    source,
+                })?;
+                let origin = path.display().to_string();
+                let user: toml::Table =
+                    toml::from_str(&text).map_err(|e| parse_error(&origin, e))?;
+                Some((user, origin, text))
+            }
+            None => None,
+        };
+        // A preset's layer goes between the defaults and the user's keys.
+        if let Some(preset) = requested_preset(user.as_ref().map(|u| &u.0), overrides)? {
+            let layer = preset_layer(preset);
+            let layer_table: toml::Table =
+                toml::from_str(layer).expect("the embedded presets are TOML tables");
+            merge(&mut table, layer_table, "", "preset", layer)?;
+        }
+        if let Some((user, origin, text)) = user {
             merge(&mut table, user, "", &origin, &text)?;
         }
         for assignment in overrides {
@@ -358,6 +481,26 @@ impl TrainConfig {
                 "loss.num_scales",
                 format!("{} must be 1 to 4", self.loss.num_scales),
             );
+        }
+        let framework = self.loss.preset != LossPreset::Monodepth2;
+        if framework != (self.model.depth == DepthNetKind::Manydepth) {
+            return bad(
+                "model.depth",
+                format!(
+                    "`{}` needs loss.preset = monodepth2 and `manydepth` one of scipad_release, \
+                     manydepth or tridepth (got loss.preset = {:?})",
+                    if framework { "single" } else { "manydepth" },
+                    self.loss.preset
+                ),
+            );
+        }
+        for (key, v) in [
+            ("loss.triplet_weight", self.loss.triplet_weight),
+            ("loss.triplet_margin", self.loss.triplet_margin),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(key, format!("{v} must be finite and >= 0"));
+            }
         }
         if self.run.keep_last == 0 {
             return bad(

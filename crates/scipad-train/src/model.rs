@@ -1,16 +1,18 @@
-//! The trained module: DepthNet and one PoseNet, built from the `[model]` section.
+//! The trained module: DepthNet, one PoseNet and (with `model.depth = manydepth`) ManyDepth's
+//! multi-frame student, built from the `[model]` section.
 
 use std::path::Path;
 
 use burn::module::Module;
 use burn::tensor::Device;
 use scipad_model::depth_net::{DepthNet, DepthNetConfig};
+use scipad_model::manydepth::{ManyDepthNet, ManyDepthNetConfig};
 use scipad_model::pose_baseline::{BaselinePoseNet, BaselinePoseNetConfig};
 use scipad_model::pose_scipad::{ScipadPoseNet, ScipadPoseNetConfig, TableVAblation};
 use scipad_model::pretrained::load_resnet_weights;
 use scipad_model::resnet::ModelSize;
 
-use crate::config::{ModelConfig, PoseNetKind, SizeConfig};
+use crate::config::{DepthNetKind, ModelConfig, PoseNetKind, SizeConfig};
 use crate::error::{Result, TrainError};
 
 /// The pose network being trained.
@@ -22,11 +24,16 @@ pub enum PoseNet {
     Baseline(BaselinePoseNet),
 }
 
-/// Everything one optimiser updates: DepthNet and the PoseNet.
+/// Everything one optimiser updates: DepthNet, the PoseNet and, in the multi-frame
+/// framework, the student (whose adaptive depth-bin range is a running state inside it,
+/// so checkpoints carry it).
 #[derive(Module, Debug)]
 pub struct ScipadModel {
+    /// The single-frame DepthNet (the teacher when `multi` is present).
     pub depth: DepthNet,
     pub pose: PoseNet,
+    /// ManyDepth's multi-frame student (`model.depth = manydepth`).
+    pub multi: Option<ManyDepthNet>,
 }
 
 impl ModelConfig {
@@ -77,6 +84,18 @@ pub fn build_model(config: &ModelConfig, device: &Device) -> Result<(ScipadModel
         }
     };
 
+    let mut multi = match config.depth {
+        DepthNetKind::Single => None,
+        DepthNetKind::Manydepth => Some(
+            ManyDepthNetConfig::new()
+                .with_size(size)
+                .with_min_depth(config.min_depth)
+                .with_max_depth(config.max_depth)
+                .init(device)
+                .map_err(|e| TrainError::Model(e.to_string()))?,
+        ),
+    };
+
     let mut loaded = Vec::new();
     let pretrained_err =
         |e: scipad_model::pretrained::PretrainedError| TrainError::Model(e.to_string());
@@ -94,6 +113,12 @@ pub fn build_model(config: &ModelConfig, device: &Device) -> Result<(ScipadModel
             loaded.push(format!(
                 "pose encoder: {}",
                 load_resnet_weights(encoder, path).map_err(pretrained_err)?
+            ));
+        }
+        if let Some(net) = &mut multi {
+            loaded.push(format!(
+                "multi-frame encoder: {}",
+                load_resnet_weights(&mut net.encoder, path).map_err(pretrained_err)?
             ));
         }
     }
@@ -119,5 +144,5 @@ pub fn build_model(config: &ModelConfig, device: &Device) -> Result<(ScipadModel
         net.frozen = Some(frozen);
         loaded.push(format!("feature-flow branch: {report}"));
     }
-    Ok((ScipadModel { depth, pose }, loaded))
+    Ok((ScipadModel { depth, pose, multi }, loaded))
 }
