@@ -200,7 +200,7 @@ fn main() {
         pool.set_epoch(r);
         pool.request(&(0..n).collect::<Vec<_>>()).unwrap();
         while let Some(s) = pool.next_sample().unwrap() {
-            std::hint::black_box(s.frame(0)[0]);
+            std::hint::black_box(s.frame(0).len());
         }
     }
     let total = (rounds as usize * n) as f64;

@@ -15,7 +15,7 @@ use scipad_data::dataset::{
 use scipad_data::snippet::{SnippetLoader, SnippetOptions};
 
 use crate::error::{DecodeError, Result};
-use crate::layout::Layout;
+use crate::layout::{Element, Layout};
 
 /// Dataset kind, as in `[data] kind` of the training configuration.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -76,6 +76,10 @@ pub struct DecodeConfig {
     /// Put a checksum of the payload in every header (costs a pass over the bytes).
     #[serde(default)]
     pub checksum: bool,
+    /// Element type of the planes in shared memory: `f32`, or `u8` (a quarter of the
+    /// bytes; the trainer converts while copying, with the same result).
+    #[serde(default)]
+    pub payload: Element,
 }
 
 fn default_offsets() -> Vec<i32> {
@@ -105,6 +109,43 @@ impl DecodeConfig {
             seed: 0,
             pyramid: true,
             checksum: false,
+            payload: Element::F32,
+        }
+    }
+
+    /// The configuration under which a decoder loads what
+    /// `SnippetLoader::new(open_dataset(data, dataset), snippet)` loads in-process (every
+    /// option carried over, so the two cannot drift apart), with the target pyramid and an
+    /// f32 payload.
+    pub fn from_options(
+        data: impl Into<String>,
+        dataset: &DatasetOptions,
+        snippet: &SnippetOptions,
+    ) -> Self {
+        DecodeConfig {
+            data: data.into(),
+            kind: match dataset.kind {
+                None => KindConfig::Auto,
+                Some(DatasetKind::KittiRaw) => KindConfig::Raw,
+                Some(DatasetKind::KittiOdometry) => KindConfig::Odometry,
+                Some(DatasetKind::OwnFrames) => KindConfig::Frames,
+            },
+            split: dataset.split.clone(),
+            offsets: dataset.offsets.clone(),
+            intrinsics: match dataset.intrinsics {
+                IntrinsicsChoice::Monodepth2 => IntrinsicsConfig::Monodepth2,
+                IntrinsicsChoice::Calibration => IntrinsicsConfig::Calibration,
+            },
+            skip_missing: matches!(dataset.missing, MissingNeighbour::Skip),
+            cache_dir: dataset.cache_dir.clone(),
+            intrinsics_file: dataset.intrinsics_file.clone(),
+            height: snippet.height,
+            width: snippet.width,
+            augment: snippet.augment,
+            seed: snippet.seed,
+            pyramid: true,
+            checksum: false,
+            payload: Element::F32,
         }
     }
 
@@ -173,6 +214,7 @@ impl DecodeConfig {
             self.width as usize,
             self.pyramid,
         )
+        .with_element(self.payload)
     }
 
     /// Opens the dataset and builds the loader the trainer would build in-process.

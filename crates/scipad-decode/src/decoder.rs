@@ -18,7 +18,7 @@ use scipad_data::snippet::{Sample, SnippetLoader};
 
 use crate::config::DecodeConfig;
 use crate::error::{ipc, DecodeError, Result};
-use crate::layout::Layout;
+use crate::layout::{Element, Layout};
 use crate::wire::{
     self, SampleHeader, Task, KIND_ERROR, KIND_FATAL, KIND_READY, KIND_SAMPLE, SEQ_SHUTDOWN,
 };
@@ -292,18 +292,23 @@ impl Session<'_> {
         };
         let bytes = self.layout.bytes();
         let mut chunk = self.loan(bytes)?;
+        let p = chunk.payload_mut();
+        assert_eq!(
+            p.as_ptr() as usize % std::mem::align_of::<f32>(),
+            0,
+            "shared-memory payload misaligned"
+        );
         // Safety: the chunk is `bytes` long and 64-byte aligned (the service's payload
-        // alignment), so it holds `bytes / 4` f32 slots; `write_planes` initialises every one.
-        let planes: &mut [MaybeUninit<f32>] = unsafe {
-            let p = chunk.payload_mut();
-            assert_eq!(
-                p.as_ptr() as usize % std::mem::align_of::<f32>(),
-                0,
-                "shared-memory payload misaligned"
-            );
-            std::slice::from_raw_parts_mut(p.as_mut_ptr().cast::<MaybeUninit<f32>>(), bytes / 4)
+        // alignment), so it holds `layout.len()` elements; `write_planes` initialises each.
+        let written = match self.layout.element {
+            Element::F32 => write_planes(&self.layout, &sample, unsafe {
+                std::slice::from_raw_parts_mut(p.as_mut_ptr().cast::<MaybeUninit<f32>>(), bytes / 4)
+            }),
+            Element::U8 => write_planes(&self.layout, &sample, unsafe {
+                std::slice::from_raw_parts_mut(p.as_mut_ptr().cast::<MaybeUninit<u8>>(), bytes)
+            }),
         };
-        if let Err(e) = write_planes(&self.layout, &sample, planes) {
+        if let Err(e) = written {
             drop(chunk);
             return self.send_message(KIND_ERROR, task, &e.to_string());
         }
@@ -338,9 +343,33 @@ pub fn fill_sample_fields(h: &mut SampleHeader, sample: &Sample) {
     }
 }
 
+/// What a plane is made of: f32 (`v as f32 / 255.0`, the arithmetic of
+/// `Rgb8Image::write_chw_f32`) or the u8 value itself.
+pub trait PlaneElement: Copy {
+    fn from_u8(v: u8) -> Self;
+}
+
+impl PlaneElement for f32 {
+    #[inline(always)]
+    fn from_u8(v: u8) -> Self {
+        v as f32 / 255.0
+    }
+}
+
+impl PlaneElement for u8 {
+    #[inline(always)]
+    fn from_u8(v: u8) -> Self {
+        v
+    }
+}
+
 /// [`Layout::write`] into uninitialised memory (the shared-memory chunk), writing every
-/// element. Same arithmetic as `Rgb8Image::write_chw_f32` (`v as f32 / 255.0`).
-pub fn write_planes(layout: &Layout, sample: &Sample, out: &mut [MaybeUninit<f32>]) -> Result<()> {
+/// element of `layout.len()`.
+pub fn write_planes<E: PlaneElement>(
+    layout: &Layout,
+    sample: &Sample,
+    out: &mut [MaybeUninit<E>],
+) -> Result<()> {
     // Layout::write checks sizes; do the same checks, then write in place.
     let (h, w) = sample.size();
     if (h as usize, w as usize) != (layout.height, layout.width)
@@ -354,14 +383,14 @@ pub fn write_planes(layout: &Layout, sample: &Sample, out: &mut [MaybeUninit<f32
             sample.frames.len()
         )));
     }
-    let chw = |img: &scipad_data::decode::Rgb8Image, out: &mut [MaybeUninit<f32>]| {
+    let chw = |img: &scipad_data::decode::Rgb8Image, out: &mut [MaybeUninit<E>]| {
         let plane = img.width as usize * img.height as usize;
         let (r, rest) = out.split_at_mut(plane);
         let (g, b) = rest.split_at_mut(plane);
         for (i, px) in img.data.chunks_exact(3).enumerate() {
-            r[i].write(px[0] as f32 / 255.0);
-            g[i].write(px[1] as f32 / 255.0);
-            b[i].write(px[2] as f32 / 255.0);
+            r[i].write(E::from_u8(px[0]));
+            g[i].write(E::from_u8(px[1]));
+            b[i].write(E::from_u8(px[2]));
         }
     };
     for f in 0..layout.n_frames {

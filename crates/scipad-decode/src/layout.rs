@@ -1,8 +1,10 @@
-//! The payload of one sample in shared memory: planar f32 in [0, 1], what
-//! `transforms.ToTensor()` gives, laid out so the trainer copies each plane straight into
-//! its batch buffer.
+//! The payload of one sample in shared memory: planar, laid out so the trainer copies each
+//! plane straight into its batch buffer. Elements are either f32 in [0, 1] (what
+//! `transforms.ToTensor()` gives) or the u8 pixel values (a quarter of the bytes; the trainer
+//! converts `v as f32 / 255.0` during its one copy, the same arithmetic, so the batch has the
+//! same bits either way).
 //!
-//! # Layout (f32 elements, row-major, no padding)
+//! # Layout (elements, row-major, no padding)
 //! ```text
 //! frames      [n_frames, 3, H, W]   un-augmented (flipped if drawn): the loss's frames
 //! frames_aug  [n_frames, 3, H, W]   colour-jittered: the networks' input
@@ -13,8 +15,30 @@
 //! from_samples` builds it.
 
 use scipad_data::snippet::Sample;
+use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
+
+/// The element type of the payload's planes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Element {
+    /// f32 in [0, 1].
+    #[default]
+    F32,
+    /// The u8 pixel values; the receiver divides by 255.
+    U8,
+}
+
+impl Element {
+    /// Bytes per element.
+    pub fn size(self) -> usize {
+        match self {
+            Element::F32 => 4,
+            Element::U8 => 1,
+        }
+    }
+}
 
 /// Scales of the target pyramid after scale 0 (Monodepth2's scales 1, 2, 3).
 pub const PYRAMID_LEVELS: usize = 3;
@@ -26,16 +50,24 @@ pub struct Layout {
     pub height: usize,
     pub width: usize,
     pub pyramid: bool,
+    pub element: Element,
 }
 
 impl Layout {
+    /// An f32 layout.
     pub fn new(n_frames: usize, height: usize, width: usize, pyramid: bool) -> Self {
         Layout {
             n_frames,
             height,
             width,
             pyramid,
+            element: Element::F32,
         }
+    }
+
+    /// The same planes with elements of type `element`.
+    pub fn with_element(self, element: Element) -> Self {
+        Layout { element, ..self }
     }
 
     /// `3 * H * W`: one frame.
@@ -73,7 +105,7 @@ impl Layout {
         start..start + 3 * h * w
     }
 
-    /// Total f32 elements.
+    /// Total elements.
     pub fn len(&self) -> usize {
         let mut n = 2 * self.n_frames * self.frame_len();
         if self.pyramid {
@@ -88,11 +120,12 @@ impl Layout {
 
     /// Total bytes.
     pub fn bytes(&self) -> usize {
-        4 * self.len()
+        self.element.size() * self.len()
     }
 
-    /// Writes `sample` into `out` (length [`Layout::len`]): every element is written, as the
-    /// decoder writes it into shared memory.
+    /// Writes `sample` as f32 planes into `out` (length [`Layout::len`]) whatever
+    /// `self.element` is: every element is written, as the decoder writes it into shared
+    /// memory.
     ///
     /// # Errors
     /// A sample of another size or frame count, or a failed pyramid resize.
@@ -102,7 +135,7 @@ impl Layout {
         crate::decoder::write_planes(self, sample, out)
     }
 
-    /// `sample` in this layout, in a new buffer.
+    /// `sample` as f32 planes in this layout, in a new buffer.
     pub fn to_vec(&self, sample: &Sample) -> Result<Vec<f32>> {
         let mut out = vec![0f32; self.len()];
         self.write(sample, &mut out)?;

@@ -35,7 +35,7 @@ use iceoryx2::sample::Sample;
 
 use crate::config::DecodeConfig;
 use crate::error::{ipc, DecodeError, Result};
-use crate::layout::{Layout, PYRAMID_LEVELS};
+use crate::layout::{Element, Layout, PYRAMID_LEVELS};
 use crate::wire::{
     self, IpcNode, SampleHeader, SamplesLimits, SamplesService, Task, TasksPublisher, TasksService,
     KIND_ERROR, KIND_FATAL, KIND_READY, KIND_SAMPLE, SEQ_SHUTDOWN,
@@ -62,9 +62,13 @@ pub struct PoolOptions {
     pub stall_timeout: Duration,
     /// A decoder must report ready within this (default 60 s).
     pub ready_timeout: Duration,
-    /// The `scipad-decode` executable (default: `$SCIPAD_DECODE_BIN`, else `scipad-decode`
-    /// next to the current executable, else on `PATH`).
+    /// The `scipad-decode` executable (default: [`set_default_program`]'s, else
+    /// `$SCIPAD_DECODE_BIN`, else `scipad-decode` next to the current executable, else on
+    /// `PATH`).
     pub program: Option<PathBuf>,
+    /// Arguments before the decoder's own (e.g. `decode` for `scipad-worker decode`); only
+    /// with `program`.
+    pub program_args: Vec<String>,
     /// Extra arguments for every spawned decoder (e.g. `--throttle-ms 20` in tests).
     pub decoder_args: Vec<String>,
 }
@@ -81,6 +85,7 @@ impl Default for PoolOptions {
             stall_timeout: Duration::from_secs(120),
             ready_timeout: Duration::from_secs(60),
             program: None,
+            program_args: Vec::new(),
             decoder_args: Vec::new(),
         }
     }
@@ -160,27 +165,80 @@ impl SharedSample {
     pub fn flipped(&self) -> bool {
         self.header().flipped != 0
     }
-    /// The whole payload as f32 (see [`crate::layout`]), in shared memory.
-    pub fn planes(&self) -> &[f32] {
-        bytemuck::cast_slice(&self.sample.payload()[..self.layout.bytes()])
+    /// The whole payload (see [`crate::layout`]), in shared memory.
+    pub fn planes(&self) -> Plane<'_> {
+        let bytes = &self.sample.payload()[..self.layout.bytes()];
+        match self.layout.element {
+            Element::F32 => Plane::F32(bytemuck::cast_slice(bytes)),
+            Element::U8 => Plane::U8(bytes),
+        }
     }
     /// Un-augmented frame `f`, `[3, H, W]`.
-    pub fn frame(&self, f: usize) -> &[f32] {
-        &self.planes()[self.layout.frame_range(f)]
+    pub fn frame(&self, f: usize) -> Plane<'_> {
+        self.planes().range(self.layout.frame_range(f))
     }
     /// Colour-augmented frame `f`, `[3, H, W]`.
-    pub fn frame_aug(&self, f: usize) -> &[f32] {
-        &self.planes()[self.layout.frame_aug_range(f)]
+    pub fn frame_aug(&self, f: usize) -> Plane<'_> {
+        self.planes().range(self.layout.frame_aug_range(f))
     }
     /// Un-augmented target at scale `s` in 1..=3, `[3, H/2^s, W/2^s]` (`None` without a
     /// pyramid).
-    pub fn pyramid_level(&self, s: usize) -> Option<&[f32]> {
+    pub fn pyramid_level(&self, s: usize) -> Option<Plane<'_>> {
         (self.layout.pyramid && (1..=PYRAMID_LEVELS).contains(&s))
-            .then(|| &self.planes()[self.layout.level_range(s)])
+            .then(|| self.planes().range(self.layout.level_range(s)))
     }
     /// Decode time in the decoder.
     pub fn decode_time(&self) -> Duration {
         Duration::from_micros(self.header().decode_us)
+    }
+}
+
+/// Elements of a sample in shared memory, of the layout's element type.
+#[derive(Debug, Clone, Copy)]
+pub enum Plane<'a> {
+    F32(&'a [f32]),
+    U8(&'a [u8]),
+}
+
+impl<'a> Plane<'a> {
+    pub fn len(&self) -> usize {
+        match self {
+            Plane::F32(v) => v.len(),
+            Plane::U8(v) => v.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn range(self, r: std::ops::Range<usize>) -> Plane<'a> {
+        match self {
+            Plane::F32(v) => Plane::F32(&v[r]),
+            Plane::U8(v) => Plane::U8(&v[r]),
+        }
+    }
+
+    /// Copies the elements into `out` (same length) as f32: u8 values become
+    /// `v as f32 / 255.0`, the arithmetic of in-process loading, so both payloads give the
+    /// same bits. The one copy out of shared memory.
+    pub fn copy_to_f32(&self, out: &mut [f32]) {
+        assert_eq!(out.len(), self.len(), "copy_to_f32: lengths differ");
+        match self {
+            Plane::F32(v) => out.copy_from_slice(v),
+            Plane::U8(v) => {
+                for (o, &x) in out.iter_mut().zip(v.iter()) {
+                    *o = x as f32 / 255.0;
+                }
+            }
+        }
+    }
+
+    /// The elements as f32, in a new buffer.
+    pub fn to_f32_vec(&self) -> Vec<f32> {
+        let mut out = vec![0f32; self.len()];
+        self.copy_to_f32(&mut out);
+        out
     }
 }
 
@@ -222,7 +280,7 @@ pub struct DecodePool {
     layout: Layout,
     options: PoolOptions,
     spawned: bool,
-    program: Option<PathBuf>,
+    program: Option<(PathBuf, Vec<String>)>,
     dataset_len: Option<u64>,
     slots: Vec<Slot>,
     requests: BTreeMap<u64, Request>,
@@ -247,7 +305,10 @@ static POOL_COUNTER: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicU
 impl DecodePool {
     /// Starts `k` `scipad-decode` processes decoding `config`'s dataset.
     pub fn spawn(k: usize, config: DecodeConfig, options: PoolOptions) -> Result<Self> {
-        let program = resolve_program(options.program.clone());
+        let program = match &options.program {
+            Some(p) => (p.clone(), options.program_args.clone()),
+            None => resolve_program(),
+        };
         let mut pool = Self::create(k, config, options, true, Some(program))?;
         for s in 0..k {
             pool.start_decoder(s)?;
@@ -275,7 +336,7 @@ impl DecodePool {
         config: DecodeConfig,
         options: PoolOptions,
         spawned: bool,
-        program: Option<PathBuf>,
+        program: Option<(PathBuf, Vec<String>)>,
     ) -> Result<Self> {
         wire::init_ipc_logging();
         config.check()?;
@@ -683,8 +744,9 @@ impl DecodePool {
                         ),
                     });
                 }
-                if bytemuck::try_cast_slice::<u8, f32>(&sample.payload()[..self.layout.bytes()])
-                    .is_err()
+                if self.layout.element == Element::F32
+                    && bytemuck::try_cast_slice::<u8, f32>(&sample.payload()[..self.layout.bytes()])
+                        .is_err()
                 {
                     return Err(ipc(
                         "the payload in shared memory",
@@ -806,7 +868,7 @@ impl DecodePool {
     }
 
     fn start_decoder(&mut self, s: usize) -> Result<()> {
-        let program = self
+        let (program, program_args) = self
             .program
             .clone()
             .expect("spawned pools know their program");
@@ -814,7 +876,8 @@ impl DecodePool {
         let slot = &mut self.slots[s];
         slot.generation += 1;
         let mut cmd = Command::new(&program);
-        cmd.arg("--pool")
+        cmd.args(&program_args)
+            .arg("--pool")
             .arg(&self.name)
             .arg("--slot")
             .arg(s.to_string())
@@ -967,11 +1030,26 @@ fn create_retrying<T>(mut f: impl FnMut() -> Result<T>) -> Result<T> {
     }
 }
 
-/// Where the `scipad-decode` binary is.
-fn resolve_program(explicit: Option<PathBuf>) -> PathBuf {
-    if let Some(p) = explicit {
-        return p;
+static DEFAULT_PROGRAM: std::sync::OnceLock<(PathBuf, Vec<String>)> = std::sync::OnceLock::new();
+
+/// Sets the decoder executable (and the arguments before the decoder's own) of every pool
+/// of this process that names none, e.g. the trainer's own binary and `["decode"]`. The
+/// first call wins.
+pub fn set_default_program(program: PathBuf, args: Vec<String>) {
+    let _ = DEFAULT_PROGRAM.set((program, args));
+}
+
+/// The decoder executable and its leading arguments: [`set_default_program`]'s, else
+/// `$SCIPAD_DECODE_BIN`, else `scipad-decode` next to the current executable (or one folder
+/// up, for test binaries), else `scipad-decode` on `PATH`.
+pub fn resolve_program() -> (PathBuf, Vec<String>) {
+    if let Some(p) = DEFAULT_PROGRAM.get() {
+        return p.clone();
     }
+    (resolve_decode_binary(), Vec::new())
+}
+
+fn resolve_decode_binary() -> PathBuf {
     if let Some(p) = std::env::var_os("SCIPAD_DECODE_BIN") {
         return PathBuf::from(p);
     }

@@ -13,8 +13,7 @@ use scipad_data::resize::resize_lanczos3;
 use scipad_data::snippet::SnippetLoader;
 use scipad_decode::wire::{decoder_node_name, find_nodes, pool_node_name};
 use scipad_decode::{
-    DecodeConfig, DecodeError, DecodePool, HostBatchParts, IntrinsicsConfig, PoolOptions,
-    SharedSample,
+    DecodeConfig, DecodeError, DecodePool, Element, IntrinsicsConfig, PoolOptions, SharedSample,
 };
 use scipad_synth::{generate, SynthOptions};
 
@@ -81,12 +80,12 @@ fn assert_same_as_in_process(loader: &SnippetLoader, s: &SharedSample) {
     assert_eq!(s.header().has_jitter != 0, want.jitter.is_some());
     for f in 0..want.frames.len() {
         assert!(
-            bits(s.frame(f)) == bits(&want.frames[f].to_chw_f32()),
+            bits(&s.frame(f).to_f32_vec()) == bits(&want.frames[f].to_chw_f32()),
             "snippet {} frame {f}",
             s.index()
         );
         assert!(
-            bits(s.frame_aug(f)) == bits(&want.frames_aug[f].to_chw_f32()),
+            bits(&s.frame_aug(f).to_f32_vec()) == bits(&want.frames_aug[f].to_chw_f32()),
             "snippet {} aug frame {f}",
             s.index()
         );
@@ -96,7 +95,7 @@ fn assert_same_as_in_process(loader: &SnippetLoader, s: &SharedSample) {
     for sc in 1..=3 {
         level = resize_lanczos3(&level, W >> sc, H >> sc).unwrap();
         assert!(
-            bits(s.pyramid_level(sc).unwrap()) == bits(&level.to_chw_f32()),
+            bits(&s.pyramid_level(sc).unwrap().to_f32_vec()) == bits(&level.to_chw_f32()),
             "snippet {} scale {sc}",
             s.index()
         );
@@ -162,27 +161,33 @@ fn two_decoders_deliver_every_snippet_once_bit_identical() {
     );
     assert_eq!(pool.stats().delivered, SNIPPETS as u64);
 
-    // A batch: the HostBatch fields, stacked in batch order.
+    // Samples held together (a batch) stay valid; each names its snippet.
     pool.request(&[3, 1, 4]).unwrap();
     let batch: Vec<SharedSample> = (0..3)
         .map(|_| pool.next_sample().unwrap().unwrap())
         .collect();
-    let parts = HostBatchParts::from_shared(&batch).unwrap();
-    assert_eq!(parts.indices, vec![3, 1, 4]);
-    assert_eq!(parts.shape, [3, 3, H as usize, W as usize]);
-    assert_eq!(parts.frames.len(), 3);
-    assert_eq!(parts.target_pyramid.len(), 3);
     assert_eq!(
-        parts.target_pyramid[2].len(),
-        3 * 3 * (H as usize >> 3) * (W as usize >> 3)
+        batch.iter().map(|s| s.index()).collect::<Vec<_>>(),
+        vec![3, 1, 4]
     );
-    let plane = 3 * (H * W) as usize;
-    assert!(bits(&parts.frames_aug[2][plane..2 * plane]) == bits(batch[1].frame_aug(2)));
-    assert_eq!(
-        parts.k[16..32].to_vec(),
-        batch[1].k().iter().flatten().copied().collect::<Vec<_>>()
-    );
+    for s in &batch {
+        assert_same_as_in_process(&loader, s);
+    }
+    drop(batch);
     assert!(pool.next_sample().unwrap().is_none());
+    drop(pool);
+
+    // The u8 payload: a quarter of the bytes, and the same f32 bits after the conversion.
+    let mut cfg = config(dir);
+    cfg.payload = Element::U8;
+    assert_eq!(4 * cfg.layout().bytes(), config(dir).layout().bytes());
+    let mut pool = DecodePool::spawn(2, cfg, options("exact-u8")).expect("u8 pool");
+    pool.request(&order[..8]).unwrap();
+    let got = collect_all(&mut pool, Duration::from_secs(60), |s| {
+        assert!(matches!(s.frame(0), scipad_decode::Plane::U8(_)));
+        assert_same_as_in_process(&loader, &s);
+    });
+    assert_eq!(got, order[..8].to_vec());
 }
 
 #[test]
