@@ -31,6 +31,10 @@ use serde::Serialize;
 use tokio::sync::Notify;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic::{Request, Response, Status};
+use tracing::Instrument;
+
+use scipad_telemetry::metrics;
+use scipad_telemetry::status::{CurvePoint, StatusSnapshot, WorkerRow};
 
 use crate::error::{DistError, Result};
 use crate::{config_digest, CODE_VERSION};
@@ -45,6 +49,10 @@ pub struct CoordinatorOptions {
     pub heartbeat_timeout: Duration,
     /// The world must be complete this long after the coordinator starts.
     pub join_timeout: Duration,
+    /// Where the HTTP server for `/metrics` and the status page listens (`None`: no server).
+    pub metrics: Option<SocketAddr>,
+    /// How long the HTTP server keeps serving after the run ends (Ctrl-C ends it early).
+    pub linger: Duration,
 }
 
 /// One committed step, as the coordinator aggregated it.
@@ -86,6 +94,11 @@ struct Member {
     hostname: String,
     backend: String,
     last_heartbeat: Instant,
+    /// The rank's last committed step and its timings (for the status page).
+    last_step: u64,
+    images_per_second: f64,
+    data_wait_seconds: f64,
+    allreduce_seconds: f64,
 }
 
 #[derive(Default)]
@@ -104,7 +117,7 @@ struct State {
     finished: bool,
 }
 
-struct Shared {
+pub(crate) struct Shared {
     world: usize,
     generation: u64,
     config: TrainConfig,
@@ -120,14 +133,23 @@ struct Shared {
     state: Mutex<State>,
     changed: Notify,
     started: Instant,
+    heartbeat_timeout: Duration,
+    /// The run's name and store, for the status page's evaluation section.
+    pub(crate) run: String,
+    store_url: String,
+    pub(crate) eval_store: Option<Arc<scipad_store::BlockingStore>>,
 }
 
 impl Shared {
-    fn fail(&self, message: String) {
+    /// Ends the run with an error; `kind` labels `scipad_coord_errors_total`.
+    fn fail(&self, kind: &str, message: String) {
         let mut s = self.state.lock().unwrap();
         if s.failure.is_none() && !s.finished {
             tracing::error!(%message, "run failed");
             s.failure = Some(message);
+            let m = metrics::coordinator();
+            m.error(kind);
+            m.run_failed.set(1.0);
         }
         drop(s);
         self.changed.notify_waiters();
@@ -193,6 +215,112 @@ impl Shared {
     fn epoch_of(&self, step: u64) -> u32 {
         ((step - 1) / self.per_epoch) as u32
     }
+
+    /// A rank's health: its label, whether it counts as up, and its heartbeat's age.
+    fn health(&self, s: &State, m: Option<&Member>) -> (&'static str, bool, Option<f64>) {
+        let Some(m) = m else {
+            return ("waiting", false, None);
+        };
+        let age = m.last_heartbeat.elapsed();
+        let label = if s.finished {
+            "finished"
+        } else if !s.complete {
+            "joined"
+        } else if age > self.heartbeat_timeout {
+            "lost"
+        } else if age > self.heartbeat_timeout / 2 {
+            "late"
+        } else {
+            "healthy"
+        };
+        (label, label != "lost", Some(age.as_secs_f64()))
+    }
+
+    /// Sets the gauges that depend on the time of asking (health, heartbeat ages) and
+    /// returns what the status page shows, both from one look at the state.
+    pub(crate) fn snapshot(&self) -> StatusSnapshot {
+        let s = self.state.lock().unwrap();
+        let m = metrics::coordinator();
+        let mut workers = Vec::with_capacity(self.world);
+        for (rank, member) in s.members.iter().enumerate() {
+            let (health, up, age) = self.health(&s, member.as_ref());
+            m.rank(&m.worker_up, rank).set(if up { 1.0 } else { 0.0 });
+            if let Some(a) = age {
+                m.rank(&m.worker_heartbeat_age, rank).set(a);
+            }
+            let mut row = WorkerRow {
+                rank,
+                health: health.into(),
+                up,
+                heartbeat_age_seconds: age,
+                images_per_second: f64::NAN,
+                data_wait_seconds: f64::NAN,
+                allreduce_seconds: f64::NAN,
+                ..Default::default()
+            };
+            if let Some(mb) = member {
+                row.host = mb.hostname.clone();
+                row.address = mb.address.clone();
+                row.backend = mb.backend.clone();
+                row.last_step = mb.last_step;
+                row.images_per_second = mb.images_per_second;
+                row.data_wait_seconds = mb.data_wait_seconds;
+                row.allreduce_seconds = mb.allreduce_seconds;
+            }
+            workers.push(row);
+        }
+        let joined = s.members.iter().filter(|m| m.is_some()).count();
+        let last = s.steps.last();
+        let state = if s.failure.is_some() {
+            "failed"
+        } else if s.finished {
+            "finished"
+        } else if s.complete {
+            "training"
+        } else {
+            "waiting"
+        };
+        StatusSnapshot {
+            run: self.run.clone(),
+            store: self.store_url.clone(),
+            state: state.into(),
+            failure: s.failure.clone(),
+            workers_expected: self.world,
+            workers_joined: joined,
+            committed_step: s.committed,
+            total_steps: self.total_steps,
+            resumed_from: self.resume_step,
+            epoch: last.map(|r| r.epoch).unwrap_or_default(),
+            elapsed_seconds: self.started.elapsed().as_secs_f64(),
+            images_per_second: last.map(|r| r.images_per_second).unwrap_or(f64::NAN),
+            loss: last.map(|r| r.loss).unwrap_or(f64::NAN),
+            photometric: last.map(|r| r.photometric).unwrap_or(f64::NAN),
+            smoothness: last.map(|r| r.smoothness).unwrap_or(f64::NAN),
+            allreduce_seconds: last.map(|r| r.allreduce_seconds).unwrap_or(f64::NAN),
+            data_wait_seconds: if last.is_some() {
+                workers
+                    .iter()
+                    .map(|w| w.data_wait_seconds)
+                    .fold(0.0, f64::max)
+            } else {
+                f64::NAN
+            },
+            curve: s
+                .steps
+                .iter()
+                .map(|r| CurvePoint {
+                    step: r.step,
+                    loss: r.loss,
+                    photometric: r.photometric,
+                    smoothness: r.smoothness,
+                    images_per_second: r.images_per_second,
+                })
+                .collect(),
+            workers,
+            eval: None,
+            eval_error: None,
+        }
+    }
 }
 
 struct Service(Arc<Shared>);
@@ -214,9 +342,11 @@ impl Drop for FreeRankOnDrop {
     }
 }
 
-#[tonic::async_trait]
-impl Coordinator for Service {
-    async fn join(
+/// The stream of `InitialWeights`.
+type WeightsStream = tokio_stream::Iter<std::vec::IntoIter<std::result::Result<Chunk, Status>>>;
+
+impl Service {
+    async fn join_inner(
         &self,
         request: Request<JoinRequest>,
     ) -> std::result::Result<Response<JoinReply>, Status> {
@@ -276,7 +406,14 @@ impl Coordinator for Service {
                 hostname: r.hostname.clone(),
                 backend: r.backend.clone(),
                 last_heartbeat: Instant::now(),
+                last_step: 0,
+                images_per_second: f64::NAN,
+                data_wait_seconds: f64::NAN,
+                allreduce_seconds: f64::NAN,
             });
+            metrics::coordinator()
+                .workers_joined
+                .set(s.members.iter().filter(|m| m.is_some()).count() as f64);
             if s.members.iter().all(Option::is_some) {
                 s.complete = true;
                 // Silence counts from here: workers start their heartbeats when Join returns.
@@ -326,13 +463,10 @@ impl Coordinator for Service {
         }))
     }
 
-    type InitialWeightsStream =
-        tokio_stream::Iter<std::vec::IntoIter<std::result::Result<Chunk, Status>>>;
-
-    async fn initial_weights(
+    async fn initial_weights_inner(
         &self,
         request: Request<WeightsRequest>,
-    ) -> std::result::Result<Response<Self::InitialWeightsStream>, Status> {
+    ) -> std::result::Result<Response<WeightsStream>, Status> {
         let r = request.into_inner();
         self.0.check_member(r.generation, r.rank)?;
         let w = &self.0.weights;
@@ -347,7 +481,7 @@ impl Coordinator for Service {
         Ok(Response::new(tokio_stream::iter(chunks)))
     }
 
-    async fn lease(
+    async fn lease_inner(
         &self,
         request: Request<LeaseRequest>,
     ) -> std::result::Result<Response<LeaseReply>, Status> {
@@ -390,7 +524,7 @@ impl Coordinator for Service {
         }))
     }
 
-    async fn commit(
+    async fn commit_inner(
         &self,
         request: Request<CommitRequest>,
     ) -> std::result::Result<Response<CommitReply>, Status> {
@@ -420,7 +554,7 @@ impl Coordinator for Service {
                     s.pending.iter_mut().map(|c| c.take().unwrap()).collect();
                 if let Err(message) = complete_step(&sh, &mut s, step, &commits) {
                     drop(s);
-                    sh.fail(message);
+                    sh.fail("divergence", message);
                     return Err(Status::aborted(
                         "parameter checksums differ between replicas",
                     ));
@@ -436,7 +570,7 @@ impl Coordinator for Service {
         }))
     }
 
-    async fn heartbeat(
+    async fn heartbeat_inner(
         &self,
         request: Request<HeartbeatRequest>,
     ) -> std::result::Result<Response<HeartbeatReply>, Status> {
@@ -457,7 +591,7 @@ impl Coordinator for Service {
         }))
     }
 
-    async fn abort(
+    async fn abort_inner(
         &self,
         request: Request<AbortRequest>,
     ) -> std::result::Result<Response<AbortReply>, Status> {
@@ -470,11 +604,86 @@ impl Coordinator for Service {
                 .map(|m| m.hostname.clone())
                 .unwrap_or_default()
         };
-        self.0.fail(format!(
+        self.0.fail("worker_failed", format!(
             "worker rank {} ({host}) failed: {}",
             r.rank, r.message
         ));
         Ok(Response::new(AbortReply {}))
+    }
+}
+
+/// Runs one handler inside an `rpc` span and records its status code and time.
+async fn observed<T>(
+    method: &'static str,
+    span: tracing::Span,
+    handler: impl std::future::Future<Output = std::result::Result<Response<T>, Status>>,
+) -> std::result::Result<Response<T>, Status> {
+    let started = Instant::now();
+    let result = handler.instrument(span.clone()).await;
+    let code = match &result {
+        Ok(_) => tonic::Code::Ok,
+        Err(status) => status.code(),
+    };
+    if code != tonic::Code::Ok {
+        span.in_scope(|| tracing::debug!(?code, "rpc failed"));
+    }
+    metrics::coordinator().rpc(method, &format!("{code:?}"), started.elapsed().as_secs_f64());
+    result
+}
+
+#[tonic::async_trait]
+impl Coordinator for Service {
+    async fn join(
+        &self,
+        request: Request<JoinRequest>,
+    ) -> std::result::Result<Response<JoinReply>, Status> {
+        let r = request.get_ref();
+        let span = tracing::info_span!("rpc", method = "Join", host = %r.hostname, requested_rank = r.requested_rank);
+        observed("Join", span, self.join_inner(request)).await
+    }
+
+    type InitialWeightsStream = WeightsStream;
+
+    async fn initial_weights(
+        &self,
+        request: Request<WeightsRequest>,
+    ) -> std::result::Result<Response<Self::InitialWeightsStream>, Status> {
+        let span = tracing::info_span!("rpc", method = "InitialWeights", rank = request.get_ref().rank);
+        observed("InitialWeights", span, self.initial_weights_inner(request)).await
+    }
+
+    async fn lease(
+        &self,
+        request: Request<LeaseRequest>,
+    ) -> std::result::Result<Response<LeaseReply>, Status> {
+        let r = request.get_ref();
+        let span = tracing::info_span!("rpc", method = "Lease", rank = r.rank, step = r.step);
+        observed("Lease", span, self.lease_inner(request)).await
+    }
+
+    async fn commit(
+        &self,
+        request: Request<CommitRequest>,
+    ) -> std::result::Result<Response<CommitReply>, Status> {
+        let r = request.get_ref();
+        let span = tracing::info_span!("rpc", method = "Commit", rank = r.rank, step = r.step);
+        observed("Commit", span, self.commit_inner(request)).await
+    }
+
+    async fn heartbeat(
+        &self,
+        request: Request<HeartbeatRequest>,
+    ) -> std::result::Result<Response<HeartbeatReply>, Status> {
+        let span = tracing::debug_span!("rpc", method = "Heartbeat", rank = request.get_ref().rank);
+        observed("Heartbeat", span, self.heartbeat_inner(request)).await
+    }
+
+    async fn abort(
+        &self,
+        request: Request<AbortRequest>,
+    ) -> std::result::Result<Response<AbortReply>, Status> {
+        let span = tracing::info_span!("rpc", method = "Abort", rank = request.get_ref().rank);
+        observed("Abort", span, self.abort_inner(request)).await
     }
 }
 
@@ -549,10 +758,38 @@ fn complete_step(
             "step committed"
         );
     }
+    for c in commits {
+        if let Some(m) = s.members.get_mut(c.rank as usize).and_then(Option::as_mut) {
+            m.last_step = step;
+            m.images_per_second = c.images_per_second;
+            m.data_wait_seconds = c.data_wait_seconds;
+            m.allreduce_seconds = c.allreduce_seconds;
+        }
+    }
+    let slowest = |f: fn(&CommitRequest) -> f64| commits.iter().map(f).fold(0.0, f64::max);
+    let m = metrics::coordinator();
+    m.steps_committed.inc();
+    m.committed_step.set(step as f64);
+    m.epoch.set(epoch as f64);
+    m.images.inc_by((sh.world * sh.config.optim.batch_size) as u64);
+    m.images_per_second.set(record.images_per_second);
+    m.set_loss(record.loss, record.photometric, record.smoothness);
+    m.allreduce_seconds.observe(record.allreduce_seconds);
+    m.allreduce_last.set(record.allreduce_seconds);
+    let wait = slowest(|c| c.data_wait_seconds);
+    m.data_wait_seconds.observe(wait);
+    m.data_wait_last.set(wait);
+    m.step_seconds.observe(slowest(|c| c.step_seconds));
+    for c in commits {
+        let rank = c.rank as usize;
+        m.rank(&m.worker_images_per_second, rank).set(c.images_per_second);
+        m.rank(&m.worker_last_step, rank).set(step as f64);
+    }
     s.steps.push(record);
     s.committed = step;
     if step >= sh.total_steps {
         s.finished = true;
+        m.run_finished.set(1.0);
     }
     Ok(())
 }
@@ -589,6 +826,16 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             address: options.listen.to_string(),
             message: e.to_string(),
         })?;
+    let http = match options.metrics {
+        Some(a) => Some(scipad_telemetry::http::bind(a).await.map_err(|e| DistError::Listen {
+            address: a.to_string(),
+            message: e.to_string(),
+        })?),
+        None => None,
+    };
+    let m = metrics::coordinator();
+    m.workers_expected.set(options.workers as f64);
+    m.workers_joined.set(0.0);
     let loader = open_training_data(&config)?;
     let snippets = loader.len();
     drop(loader);
@@ -649,6 +896,14 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     };
     let config_toml = config.to_toml();
     let generation = 1;
+    m.total_steps.set(total_steps as f64);
+    m.committed_step.set(resume_step as f64);
+    // The status page reads the evaluations through a store of its own (its calls block).
+    let eval_store = if http.is_some() {
+        Some(Arc::new(scipad_train::checkpoint::open_run_store(&config)?))
+    } else {
+        None
+    };
     let shared = Arc::new(Shared {
         world,
         generation,
@@ -669,6 +924,10 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         }),
         changed: Notify::new(),
         started: Instant::now(),
+        heartbeat_timeout: options.heartbeat_timeout,
+        run: sink.run().to_string(),
+        store_url: sink.store().store().url().to_string(),
+        eval_store,
     });
 
     let address = listener
@@ -676,6 +935,27 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         .map_err(|e| DistError::Io(e.to_string()))?;
     tracing::info!(%address, workers = world, snippets, steps_per_epoch = per_epoch, total_steps, "coordinator listening");
     println!("scipad-coord: listening on {address}");
+
+    // The status page and /metrics, until the run has ended and the linger time is over.
+    let (http_stop, http_stopped) = tokio::sync::oneshot::channel::<()>();
+    let http_task = match http {
+        Some(listener) => {
+            let at = listener
+                .local_addr()
+                .map_err(|e| DistError::Io(e.to_string()))?;
+            tracing::info!(address = %at, "status page and metrics listening");
+            println!("scipad-coord: status page on http://{at}/ (metrics on http://{at}/metrics)");
+            let router = crate::status::router(shared.clone());
+            Some(tokio::spawn(scipad_telemetry::http::serve(
+                listener,
+                router,
+                async {
+                    let _ = http_stopped.await;
+                },
+            )))
+        }
+        None => None,
+    };
 
     // The watchdog: a joined worker that stops sending heartbeats is lost.
     let watchdog = {
@@ -715,7 +995,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
                     }
                 };
                 if let Some(message) = lost {
-                    sh.fail(message);
+                    sh.fail("worker_lost", message);
                     return;
                 }
             }
@@ -740,10 +1020,44 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         .map_err(|e| DistError::Io(format!("gRPC server: {e}")))?;
     watchdog.abort();
 
-    let s = shared.state.lock().unwrap();
-    if let Some(f) = &s.failure {
-        return Err(DistError::RunFailed(f.clone()));
+    let failure = shared.state.lock().unwrap().failure.clone();
+    let result = match failure {
+        Some(f) => Err(DistError::RunFailed(f)),
+        None => write_report(&shared, &sink, generation, batch, resume_step),
+    };
+    if let Some(task) = http_task {
+        if !options.linger.is_zero() {
+            tracing::info!(
+                seconds = options.linger.as_secs_f64(),
+                "the run has ended; the status page stays up (Ctrl-C ends it)"
+            );
+            tokio::select! {
+                _ = tokio::time::sleep(options.linger) => {}
+                _ = tokio::signal::ctrl_c() => {}
+            }
+        }
+        let _ = http_stop.send(());
+        match task.await {
+            Ok(Err(e)) => tracing::warn!("{e}"),
+            Err(e) => tracing::warn!("status page task: {e}"),
+            Ok(Ok(())) => {}
+        }
     }
+    result
+}
+
+/// `<run>/coordinator.json`, once the last step is committed.
+fn write_report(
+    shared: &Shared,
+    sink: &CheckpointSink,
+    generation: u64,
+    batch: usize,
+    resume_step: u64,
+) -> Result<RunReport> {
+    let world = shared.world;
+    let (snippets, per_epoch, total_steps) =
+        (shared.snippets, shared.per_epoch, shared.total_steps);
+    let s = shared.state.lock().unwrap();
     let report = RunReport {
         world_size: world,
         generation,

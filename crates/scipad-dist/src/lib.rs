@@ -3,6 +3,7 @@
 //! - [`coordinator`]: `scipad-coord`'s service: rendezvous, leases, commits, heartbeats.
 //! - [`worker`]: a worker's loop under the coordinator.
 //! - [`ring`]: the bandwidth-optimal ring all-reduce between workers over gRPC streams.
+//! - [`status`]: the coordinator's status page, `/metrics` and report files over HTTP.
 //! - [`flat`]: the model's gradients and BatchNorm buffers as one flat buffer, and back.
 //! - [`env`]: the launchers' environment contracts (torchrun, Kubeflow, Slurm, Indexed Jobs).
 
@@ -11,6 +12,7 @@ pub mod env;
 pub mod error;
 pub mod flat;
 pub mod ring;
+pub mod status;
 pub mod worker;
 
 /// The build every process of a run must share.

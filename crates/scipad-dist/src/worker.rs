@@ -36,6 +36,29 @@ use crate::flat::{
 };
 use crate::ring::{connect_channel, RingInbox, RingMember};
 use crate::CODE_VERSION;
+use scipad_telemetry::metrics;
+
+/// The step's numbers into `scipad_worker_*` (the all-reduce and checkpoint times are
+/// recorded where they are measured).
+fn record_step(
+    step: u64,
+    images: usize,
+    m: &scipad_train::step::StepMetrics,
+    learning_rate: f64,
+    seconds: f64,
+    data_wait_seconds: f64,
+    images_per_second: f64,
+) {
+    let w = metrics::worker();
+    w.steps.inc();
+    w.step.set(step as f64);
+    w.images.inc_by(images as u64);
+    w.images_per_second.set(images_per_second);
+    w.set_loss(m.loss as f64, m.photometric as f64, m.smoothness as f64);
+    w.learning_rate.set(learning_rate);
+    w.step_seconds.observe(seconds);
+    w.data_wait_seconds.observe(data_wait_seconds);
+}
 
 /// How a worker joins a run.
 #[derive(Debug, Clone)]
@@ -145,9 +168,19 @@ pub fn run_worker(
         .into_inner();
     let (rank, world, generation) = (joined.rank, joined.world_size, joined.generation);
     tracing::info!(rank, world, generation, collective = %advertise, "joined the run");
+    let m = metrics::worker();
+    m.rank.set(rank as f64);
+    m.world_size.set(world as f64);
+    m.total_steps.set(joined.total_steps as f64);
 
     let result = train_under_coordinator(&rt, &mut coord, &options, &joined, inbox_rx, observer);
     if let Err(e) = &result {
+        metrics::worker().error(match e {
+            DistError::Train(_) => "train",
+            DistError::Ring(_) => "allreduce",
+            DistError::Connect { .. } | DistError::Refused(_) => "rpc",
+            _ => "run",
+        });
         // Best effort: tell the coordinator, so the others stop at once.
         let _ = rt.block_on(coord.abort(AbortRequest {
             generation,
@@ -367,6 +400,7 @@ fn train_under_coordinator(
             }
             let waited = t0.elapsed().as_secs_f64();
             let step = lease.step;
+            let _step_span = tracing::info_span!("step", step, rank).entered();
             let (grads, metrics) = trainer.gradients(&batch)?;
             let model = trainer.model();
             sync_running_statistics(model);
@@ -376,6 +410,8 @@ fn train_under_coordinator(
             let mut flat = flatten(model, &grads, rank == 0);
             drop(grads);
             let stats = rt.block_on(ring.all_reduce_sum(step, &mut flat.values))?;
+            metrics::worker().allreduce_seconds.observe(stats.seconds);
+            metrics::worker().allreduce_bytes.inc_by(stats.bytes_sent);
             let scale = 1.0 / world as f32;
             flat.values[..flat.gradient_len]
                 .iter_mut()
@@ -393,7 +429,8 @@ fn train_under_coordinator(
                 } else {
                     (lease.epoch, done_in_epoch)
                 };
-                let location = sink.save(
+                let upload = Instant::now();
+                let saved = sink.save(
                     &trainer,
                     &CheckpointState {
                         step,
@@ -402,7 +439,11 @@ fn train_under_coordinator(
                         learning_rate: lease.learning_rate,
                         last: metrics,
                     },
-                )?;
+                );
+                let location = saved.inspect_err(|_| metrics::worker().error("checkpoint"))?;
+                let w = metrics::worker();
+                w.checkpoint_upload_seconds.observe(upload.elapsed().as_secs_f64());
+                w.checkpoints.inc();
                 observer.on_checkpoint(&location, step);
             }
             let checksum = (checksum_every > 0 && step % checksum_every == 0
@@ -430,6 +471,15 @@ fn train_under_coordinator(
                     parameter_checksum: checksum,
                 }))?
                 .into_inner();
+            record_step(
+                step,
+                lease.snippets.len(),
+                &metrics,
+                lease.learning_rate,
+                secs,
+                waited,
+                images_per_second,
+            );
             observer.on_step(&StepReport {
                 step,
                 total_steps: joined.total_steps,

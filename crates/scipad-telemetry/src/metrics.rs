@@ -102,7 +102,7 @@ pub struct CoordinatorMetrics {
     pub allreduce_last: FloatGauge,
     pub data_wait_seconds: Histogram,
     pub data_wait_last: FloatGauge,
-    /// method (gRPC method name) and code (gRPC status, `OK` included).
+    /// method (gRPC method name) and code (tonic's status code name, `Ok` included).
     pub rpc_requests: Family<Labels, Counter>,
     pub rpc_seconds: Family<Labels, Histogram>,
     /// kind = rpc | run_failed | worker_lost | divergence.
@@ -262,7 +262,7 @@ impl CoordinatorMetrics {
         self.errors.get_or_create(&labels([("kind", kind)])).inc();
     }
 
-    /// One served RPC: its method, its status code name (`OK`, `ABORTED`, ...) and its time.
+    /// One served RPC: its method, its status code (tonic's name: `Ok`, `Aborted`, ...) and its time.
     pub fn rpc(&self, method: &str, code: &str, seconds: f64) {
         self.rpc_requests
             .get_or_create(&labels([("method", method), ("code", code)]))
@@ -270,7 +270,7 @@ impl CoordinatorMetrics {
         self.rpc_seconds
             .get_or_create(&labels([("method", method)]))
             .observe(seconds);
-        if code != "OK" {
+        if code != "Ok" {
             self.error("rpc");
         }
     }

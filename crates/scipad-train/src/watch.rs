@@ -24,6 +24,8 @@ use scipad_store::{
     StoreOptions,
 };
 
+use scipad_telemetry::metrics;
+
 use crate::config::BackendKind;
 use crate::evaluate::{
     evaluate_checkpoint, CheckpointEvalOptions, CheckpointReport, EvalError, VeloDepth,
@@ -176,9 +178,11 @@ pub fn watch(options: &WatchOptions) -> Result<WatchSummary> {
     let store = BlockingStore::open(&options.store, &options.store_options)?;
     let mut summary = WatchSummary::default();
     let mut bad: BTreeSet<(String, u64)> = BTreeSet::new();
+    let m = metrics::eval();
     loop {
         summary.polls += 1;
         summary.already_evaluated = 0;
+        m.polls.inc();
         let runs = match &options.run {
             Some(r) => vec![r.clone()],
             None => list_runs(&store)?,
@@ -194,13 +198,25 @@ pub fn watch(options: &WatchOptions) -> Result<WatchSummary> {
                     summary.already_evaluated += 1;
                     continue;
                 }
-                match evaluate_one(&store, options, &run, &info)? {
+                let outcome = evaluate_one(&store, options, &run, &info).inspect_err(|e| {
+                    m.error(match e {
+                        WatchError::Store(_) => "store",
+                        _ => "evaluate",
+                    })
+                })?;
+                match outcome {
                     Outcome::Done => {
                         evaluated_any = true;
                         summary.evaluated.push(key);
+                        m.evaluated.inc();
                     }
-                    Outcome::LostRace => summary.lost_race.push(key),
+                    Outcome::LostRace => {
+                        summary.lost_race.push(key);
+                        m.lost_race.inc();
+                    }
                     Outcome::Corrupt(reason) => {
+                        m.skipped.inc();
+                        m.error("corrupt");
                         tracing::warn!(
                             "skipping checkpoint {} (run {run}, step {}): {reason}",
                             info.location,
@@ -232,11 +248,13 @@ pub fn watch(options: &WatchOptions) -> Result<WatchSummary> {
                         r.deleted
                     );
                 }
+                m.deleted.inc_by(r.deleted.len() as u64);
                 summary
                     .deleted
                     .extend(r.deleted.iter().map(|&s| (run.clone(), s)));
             }
         }
+        m.already_evaluated.set(summary.already_evaluated as f64);
         if options.once {
             return Ok(summary);
         }
@@ -268,6 +286,7 @@ fn evaluate_one(
         info.location,
         info.step
     );
+    let download = std::time::Instant::now();
     let ckpt = match store.read_checkpoint(run, info.step) {
         Ok(c) => c,
         Err(e @ StoreError::Corrupt { .. }) => return Ok(Outcome::Corrupt(e.to_string())),
@@ -285,6 +304,9 @@ fn evaluate_one(
         std::fs::write(&p, bytes).map_err(io(&p))?;
     }
     drop(ckpt);
+    metrics::eval()
+        .download_seconds
+        .observe(download.elapsed().as_secs_f64());
     let result = run_evaluation(store, options, run, info, &dir, &out);
     let _ = std::fs::remove_dir_all(&work);
     result
@@ -312,6 +334,7 @@ fn run_evaluation(
         out: out.to_path_buf(),
         batch_size: options.batch_size,
     };
+    let evaluating = std::time::Instant::now();
     let report = evaluate_checkpoint(&opts, &mut |m| tracing::debug!("{m}"))?;
     std::fs::create_dir_all(out).map_err(io(out))?;
     let json_path = out.join("report.json");
@@ -322,6 +345,10 @@ fn run_evaluation(
         scipad_eval::report::write_report(out, &inputs)
             .map_err(|e| WatchError::Report(e.to_string()))?;
     }
+    metrics::eval()
+        .evaluate_seconds
+        .observe(evaluating.elapsed().as_secs_f64());
+    let uploading = std::time::Instant::now();
     let mut files = Vec::new();
     for entry in std::fs::read_dir(out).map_err(io(out))? {
         let entry = entry.map_err(io(out))?;
@@ -363,6 +390,12 @@ fn run_evaluation(
     }
     let recorded = result.clone();
     store.update_eval_index(run, move |index| index.insert(&recorded))?;
+    let m = metrics::eval();
+    m.upload_seconds.observe(uploading.elapsed().as_secs_f64());
+    m.set_last_step(run, info.step);
+    for (k, v) in &result.metrics {
+        m.set_metric(run, k, *v);
+    }
     tracing::info!(
         "evaluated {} (run {run}, step {}): {}",
         info.location,

@@ -52,22 +52,29 @@ struct Args {
     /// Seconds to wait for all workers to join before giving up.
     #[arg(long, default_value_t = 600)]
     join_timeout: u64,
-    /// Log format on stderr: human or json.
+    /// Log format on stderr: human or json (one object per line, with the `rpc` span of
+    /// each gRPC call); levels from RUST_LOG (default info).
     #[arg(long, default_value = "human")]
     log_format: String,
+    /// Serve the status page on http://ADDR/ and Prometheus metrics on http://ADDR/metrics
+    /// (e.g. 127.0.0.1:9400; port 0 = any free port; the address is printed on stdout)
+    /// [default: off].
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<SocketAddr>,
+    /// Seconds the status page and metrics stay up after the run ends (Ctrl-C ends it
+    /// early), so the final state can be read.
+    #[arg(long, default_value_t = 0.0, value_name = "SECS")]
+    linger: f64,
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
-    match args.log_format.as_str() {
-        "human" => builder.init(),
-        "json" => builder.json().init(),
-        other => anyhow::bail!("--log-format: unknown format `{other}` (expected human or json)"),
-    }
+    let format: scipad_telemetry::LogFormat =
+        args.log_format.parse().map_err(anyhow::Error::msg)?;
+    scipad_telemetry::init_logging(format);
+    anyhow::ensure!(
+        args.linger.is_finite() && args.linger >= 0.0,
+        "--linger must be a number of seconds"
+    );
     let launch = scipad_dist::env::read_launch_env(|k| std::env::var(k).ok())?;
     let mut overrides = args.set.clone();
     if let Some(d) = &args.data {
@@ -104,6 +111,8 @@ fn run(args: Args) -> anyhow::Result<()> {
         listen,
         heartbeat_timeout: Duration::from_secs(args.heartbeat_timeout),
         join_timeout: Duration::from_secs(args.join_timeout),
+        metrics: args.metrics,
+        linger: Duration::from_secs_f64(args.linger),
     };
     let rt = tokio::runtime::Runtime::new()?;
     let report = rt.block_on(scipad_dist::coordinator::run_coordinator(options))?;

@@ -205,6 +205,13 @@ enum Command {
         /// better high, others low).
         #[arg(long, requires = "keep_best")]
         metric: Option<String>,
+        /// Serve Prometheus metrics on http://ADDR/metrics (e.g. 127.0.0.1:9402; port 0 =
+        /// any free port; the address is printed on stdout) [default: off].
+        #[arg(long, value_name = "ADDR")]
+        metrics: Option<std::net::SocketAddr>,
+        /// Log format on stderr: human or json; levels from RUST_LOG (default info).
+        #[arg(long, default_value = "human")]
+        log_format: String,
     },
 }
 
@@ -394,14 +401,22 @@ fn run(args: Args) -> anyhow::Result<()> {
             report_samples,
             keep_best,
             metric,
+            metrics,
+            log_format,
         } => {
-            let _ = tracing_subscriber::fmt()
-                .with_env_filter(
-                    tracing_subscriber::EnvFilter::try_from_default_env()
-                        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-                )
-                .with_writer(std::io::stderr)
-                .try_init();
+            let format: scipad_telemetry::LogFormat =
+                log_format.parse().map_err(anyhow::Error::msg)?;
+            scipad_telemetry::init_logging(format);
+            // Registered before serving, so the first scrape lists every family.
+            let _ = scipad_telemetry::metrics::eval();
+            let _server = match metrics {
+                Some(a) => {
+                    let s = scipad_telemetry::BackgroundServer::start(a)?;
+                    println!("scipad-eval: metrics on http://{}/metrics", s.address);
+                    Some(s)
+                }
+                None => None,
+            };
             let split = resolve_split(&data, split_file.as_deref(), split.as_deref())?;
             let backend = backend.as_deref().map(BackendKind::parse).transpose()?;
             anyhow::ensure!(

@@ -78,6 +78,10 @@ struct Args {
     /// JOB_COMPLETION_INDEX; else the coordinator assigns one].
     #[arg(long)]
     rank: Option<u32>,
+    /// Serve Prometheus metrics on http://ADDR/metrics (e.g. 127.0.0.1:9401; port 0 = any
+    /// free port; the address is printed on stdout) [default: off].
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<std::net::SocketAddr>,
     /// Seconds to keep retrying an unreachable coordinator or peer (with back-off).
     #[arg(long, default_value_t = 60)]
     connect_timeout: u64,
@@ -155,17 +159,10 @@ impl<'a> MakeWriter<'a> for BarAwareStderr {
     }
 }
 
+/// The services' shared set-up (human or JSON, RUST_LOG), writing above the progress bar.
 fn init_logging(format: &str) -> anyhow::Result<()> {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(BarAwareStderr);
-    match format {
-        "human" => builder.init(),
-        "json" => builder.json().init(),
-        other => anyhow::bail!("--log-format: unknown format `{other}` (expected human or json)"),
-    }
+    let format: scipad_telemetry::LogFormat = format.parse().map_err(anyhow::Error::msg)?;
+    scipad_telemetry::init_logging_with(format, BarAwareStderr);
     Ok(())
 }
 
@@ -307,10 +304,58 @@ fn run_distributed(
     Ok(())
 }
 
+/// `--metrics`: the server lives until the returned value is dropped.
+fn serve_metrics(args: &Args) -> anyhow::Result<Option<scipad_telemetry::BackgroundServer>> {
+    let Some(address) = args.metrics else {
+        return Ok(None);
+    };
+    // Registered before serving, so the first scrape lists every family.
+    let _ = scipad_telemetry::metrics::worker();
+    let server = scipad_telemetry::BackgroundServer::start(address)?;
+    println!("scipad-worker: metrics on http://{}/metrics", server.address);
+    Ok(Some(server))
+}
+
+/// Training alone: the steps into `scipad_worker_*` (under a coordinator the distributed
+/// loop records them, with its all-reduce and checkpoint times).
+struct AloneMetrics<'a>(&'a mut dyn TrainObserver);
+
+impl TrainObserver for AloneMetrics<'_> {
+    fn on_start(&mut self, info: &RunInfo) {
+        let m = scipad_telemetry::metrics::worker();
+        m.rank.set(-1.0);
+        m.world_size.set(1.0);
+        m.total_steps.set(info.total_steps as f64);
+        self.0.on_start(info);
+    }
+    fn on_step(&mut self, r: &StepReport) {
+        let m = scipad_telemetry::metrics::worker();
+        m.steps.inc();
+        m.step.set(r.step as f64);
+        m.images
+            .inc_by((r.images_per_second * r.step_seconds).round() as u64);
+        m.images_per_second.set(r.images_per_second);
+        let l = &r.metrics;
+        m.set_loss(l.loss as f64, l.photometric as f64, l.smoothness as f64);
+        m.learning_rate.set(r.learning_rate);
+        m.step_seconds.observe(r.step_seconds);
+        m.data_wait_seconds.observe(r.data_wait_seconds);
+        self.0.on_step(r);
+    }
+    fn on_epoch_end(&mut self, epoch: u32, step: u64) {
+        self.0.on_epoch_end(epoch, step);
+    }
+    fn on_checkpoint(&mut self, location: &str, step: u64) {
+        scipad_telemetry::metrics::worker().checkpoints.inc();
+        self.0.on_checkpoint(location, step);
+    }
+}
+
 fn run(args: Args) -> anyhow::Result<()> {
     let launch = scipad_dist::env::read_launch_env(|k| std::env::var(k).ok())?;
     if let Some(coordinator) = args.coord.clone().or(launch.coordinator.clone()) {
         init_logging(&args.log_format)?;
+        let _metrics = serve_metrics(&args)?;
         return run_distributed(&args, coordinator, &launch);
     }
     let overrides = args.overrides()?;
@@ -333,7 +378,8 @@ fn run(args: Args) -> anyhow::Result<()> {
         show_bar: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         log_every: config.run.log_every,
     };
-    let summary = train(&config, &device, &mut progress)?;
+    let _metrics = serve_metrics(&args)?;
+    let summary = train(&config, &device, &mut AloneMetrics(&mut progress))?;
     if let Some(bar) = BAR.get() {
         bar.finish_and_clear();
     }
