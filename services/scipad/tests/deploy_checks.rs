@@ -43,9 +43,6 @@ fn deploy_files_pass_the_offline_checks() {
         Some(0) => println!("{stdout}"),
         // check.py's "a tool is missing" status; stdout names each one and how to install it.
         Some(77) => skip_or_fail(stdout.into_owned()),
-        _ => panic!(
-            "deploy checks failed ({}):\n{stdout}\n{stderr}",
-            out.status
-        ),
+        _ => panic!("deploy checks failed ({}):\n{stdout}\n{stderr}", out.status),
     }
 }
