@@ -11,8 +11,14 @@ use scipad_data::dataset::{open_dataset, DatasetKind, DatasetOptions, Intrinsics
 use scipad_data::snippet::{SnippetLoader, SnippetOptions};
 use scipad_synth::{Preset, SynthOptions, Trajectory};
 
+mod quickstart;
+
 #[derive(Parser)]
-#[command(name = "scipad", version, about = "Train SCIPaD (self-supervised depth and pose) at scale")]
+#[command(
+    name = "scipad",
+    version,
+    about = "Train SCIPaD (self-supervised depth and pose) at scale"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -20,18 +26,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// The main job on its embedded default: render a small synthetic KITTI-layout dataset,
-    /// read it back through the KITTI readers and print a summary.
-    Quickstart {
-        /// Where to write the dataset.
-        #[arg(long, default_value = "scipad-quickstart")]
-        out: PathBuf,
-        /// Image size preset: tiny (160x48), small (320x96), medium (640x192), kitti (1242x375).
-        #[arg(long, default_value = "small")]
-        preset: String,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-    },
+    /// The whole product on one machine: renders the synthetic KITTI-layout dataset (or
+    /// takes --kitti PATH), starts the coordinator, the workers and the evaluation service as
+    /// separate processes on loopback, trains, evaluates the final checkpoint and prints the
+    /// metrics table and the report's path. Ctrl-C stops every service; running it again
+    /// resumes the run.
+    Quickstart(quickstart::QuickstartArgs),
     /// Render a synthetic dataset in the KITTI Raw and KITTI Odometry layouts.
     Synth(SynthArgs),
     /// Open a dataset (KITTI Raw, KITTI Odometry, own frames; a folder or an s3:// URL),
@@ -133,7 +133,7 @@ enum SizeArg {
     Tiny,
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -141,10 +141,31 @@ fn main() -> Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
-        Command::Quickstart { out, preset, seed } => quickstart(&out, &preset, seed),
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if e.is::<quickstart::Interrupted>() => {
+            std::process::ExitCode::from(quickstart::EXIT_INTERRUPTED)
+        }
+        Err(e) => {
+            eprintln!("scipad: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Quickstart(args) => quickstart::run(&args),
         Command::Synth(args) => synth(&args).map(|_| ()),
-        Command::Inspect { location, split, kind, calib_intrinsics, size, samples, cache } => {
+        Command::Inspect {
+            location,
+            split,
+            kind,
+            calib_intrinsics,
+            size,
+            samples,
+            cache,
+        } => {
             let options = DatasetOptions {
                 kind: kind.map(|k| match k {
                     KindArg::Raw => DatasetKind::KittiRaw,
@@ -179,9 +200,17 @@ fn infer(args: InferArgs) -> Result<()> {
     let out = match args.out {
         Some(o) => o,
         None if args.input.is_dir() => args.input.clone(),
-        None => args.input.parent().map(Path::to_path_buf).unwrap_or_default(),
+        None => args
+            .input
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default(),
     };
-    let backend = args.backend.as_deref().map(scipad_train::config::BackendKind::parse).transpose()?;
+    let backend = args
+        .backend
+        .as_deref()
+        .map(scipad_train::config::BackendKind::parse)
+        .transpose()?;
     let opts = scipad_train::infer::InferOptions {
         checkpoint: args.ckpt,
         input: args.input,
@@ -193,10 +222,20 @@ fn infer(args: InferArgs) -> Result<()> {
     };
     let summary = scipad_train::infer::run_infer(&opts, &mut |m| eprintln!("{m}"))?;
     for f in &summary.frames {
-        println!("{} ({}x{}) -> {}", f.input.display(), f.width, f.height, f.png.display());
+        println!(
+            "{} ({}x{}) -> {}",
+            f.input.display(),
+            f.width,
+            f.height,
+            f.png.display()
+        );
     }
     if let Some(t) = &summary.trajectory {
-        println!("trajectory: {} ({} poses)", t.display(), summary.frames.len());
+        println!(
+            "trajectory: {} ({} poses)",
+            t.display(),
+            summary.frames.len()
+        );
         if let Some(k) = &summary.intrinsics {
             println!("intrinsics: {k}");
         }
@@ -208,53 +247,19 @@ fn parse_size(s: &str) -> Result<(u32, u32)> {
     let (h, w) = s
         .split_once('x')
         .with_context(|| format!("--size `{s}`: expected HEIGHTxWIDTH, e.g. 192x640"))?;
-    let parse = |v: &str| v.trim().parse::<u32>().with_context(|| format!("--size `{s}`: `{v}` is not a number"));
+    let parse = |v: &str| {
+        v.trim()
+            .parse::<u32>()
+            .with_context(|| format!("--size `{s}`: `{v}` is not a number"))
+    };
     Ok((parse(h)?, parse(w)?))
 }
 
-fn quickstart(out: &Path, preset: &str, seed: u64) -> Result<()> {
-    let args = SynthArgs {
-        out: out.to_path_buf(),
-        preset: preset.to_string(),
-        seed,
-        drives: 2,
-        frames: 20,
-        kitti_poses: None,
-        threads: None,
-    };
-    synth(&args)?;
-    let (width, height) = args_size(preset)?;
-    let root = out.to_string_lossy().into_owned();
-    println!();
-    println!("== KITTI Raw, split splits/synth/train_files.txt");
-    let raw = DatasetOptions {
-        split: Some(out.join("splits/synth/train_files.txt")),
-        ..DatasetOptions::default()
-    };
-    inspect(&root, &raw, height, width, 4)?;
-    println!();
-    println!("== KITTI Odometry, split splits/synth_odom/train_files.txt");
-    let odom = DatasetOptions {
-        kind: Some(DatasetKind::KittiOdometry),
-        split: Some(out.join("splits/synth_odom/train_files.txt")),
-        ..DatasetOptions::default()
-    };
-    inspect(&out.join("odometry").to_string_lossy(), &odom, height, width, 4)?;
-    println!();
-    println!("dataset: {}", out.display());
-    Ok(())
-}
-
-/// Training size for a preset: the rendered size rounded down to a multiple of 32 (the
-/// networks' stride), as (width, height).
-fn args_size(preset: &str) -> Result<(u32, u32)> {
-    let p: Preset = preset.parse().map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
-    let (w, h) = p.size();
-    Ok(((w as u32 / 32) * 32, (h as u32 / 32) * 32))
-}
-
 fn synth(args: &SynthArgs) -> Result<scipad_synth::SynthSummary> {
-    let preset: Preset = args.preset.parse().map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+    let preset: Preset = args
+        .preset
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
     let trajectory = match &args.kitti_poses {
         None => Trajectory::Generated,
         Some(spec) => {
@@ -267,8 +272,12 @@ fn synth(args: &SynthArgs) -> Result<scipad_synth::SynthSummary> {
             };
             Trajectory::Kitti {
                 poses_dir: PathBuf::from(dir),
-                sequence: seq.parse().with_context(|| format!("--kitti-poses: bad sequence `{seq}`"))?,
-                start: start.parse().with_context(|| format!("--kitti-poses: bad start `{start}`"))?,
+                sequence: seq
+                    .parse()
+                    .with_context(|| format!("--kitti-poses: bad sequence `{seq}`"))?,
+                start: start
+                    .parse()
+                    .with_context(|| format!("--kitti-poses: bad start `{start}`"))?,
                 step: 1,
             }
         }
@@ -284,8 +293,10 @@ fn synth(args: &SynthArgs) -> Result<scipad_synth::SynthSummary> {
     };
     let total = opts.drives * opts.frames_per_drive;
     let bar = ProgressBar::new(total as u64).with_style(
-        ProgressStyle::with_template("rendering {bar:40} {pos}/{len} frames {elapsed_precise} eta {eta}")
-            .expect("static template"),
+        ProgressStyle::with_template(
+            "rendering {bar:40} {pos}/{len} frames {elapsed_precise} eta {eta}",
+        )
+        .expect("static template"),
     );
     let summary = scipad_synth::generate(&opts, &|done, _| bar.set_position(done as u64))
         .with_context(|| format!("generating the synthetic dataset in {}", args.out.display()))?;
@@ -294,15 +305,30 @@ fn synth(args: &SynthArgs) -> Result<scipad_synth::SynthSummary> {
     Ok(summary)
 }
 
-fn inspect(location: &str, options: &DatasetOptions, height: u32, width: u32, samples: usize) -> Result<()> {
-    let dataset = open_dataset(location, options).with_context(|| format!("opening dataset {location}"))?;
+fn inspect(
+    location: &str,
+    options: &DatasetOptions,
+    height: u32,
+    width: u32,
+    samples: usize,
+) -> Result<()> {
+    let dataset =
+        open_dataset(location, options).with_context(|| format!("opening dataset {location}"))?;
     let dataset: Arc<dyn scipad_data::dataset::Dataset> = Arc::from(dataset);
     println!("{}", dataset.describe());
     println!("snippets: {}", dataset.len());
     if dataset.len() == 0 {
         bail!("{location}: the dataset has no snippets");
     }
-    let loader = SnippetLoader::new(dataset.clone(), SnippetOptions { height, width, augment: true, seed: 0 })?;
+    let loader = SnippetLoader::new(
+        dataset.clone(),
+        SnippetOptions {
+            height,
+            width,
+            augment: true,
+            seed: 0,
+        },
+    )?;
     let n = samples.min(loader.len());
     let start = Instant::now();
     for i in 0..n {
@@ -325,6 +351,9 @@ fn inspect(location: &str, options: &DatasetOptions, height: u32, width: u32, sa
         );
     }
     let secs = start.elapsed().as_secs_f64();
-    println!("loaded {n} snippets (read, decode, resize, augment) in {:.1} ms", secs * 1e3);
+    println!(
+        "loaded {n} snippets (read, decode, resize, augment) in {:.1} ms",
+        secs * 1e3
+    );
     Ok(())
 }
