@@ -350,8 +350,10 @@ def check_chart_variant(rep: Report, name: str, values: dict, docs: list[tuple[s
     k = merged["decoders"]["count"]
     sidecars = k if merged["decoders"]["sidecar"] else 0
     check_trainer_pod(rep, tpod, f"{w} trainer pod", sidecars)
-    if k and not sidecars:
-        rep.ok(arg_value(argv(trainer), "--decoders") == str(k), f"{w}: the trainer must start its {k} decoders (--decoders)")
+    if k:
+        rep.ok(arg_value(argv(trainer), "--decoders") == str(k), f"{w}: the trainer must use its {k} decoders (--decoders)")
+    if sidecars:
+        rep.ok(arg_value(argv(trainer), "--decoder-service") == merged["decoders"]["pool"], f"{w}: the trainer must attach to the sidecars' pool (--decoder-service)")
     if sidecars:
         cm = next(d for d in by_kind["ConfigMap"] if d["metadata"]["name"].endswith("-config"))
         rep.ok("decode.json" in cm["data"], f"{w}: decode sidecars need decode.json in {cm['metadata']['name']}")

@@ -68,7 +68,10 @@ EXAMPLES = ["synthetic.yaml"]
 # Variants whose arguments need a flag that a helper is still wiring (issue 7: the trainer
 # starting its own decoders). Until the binary has it, check.py says so and checks every
 # other property of the variant but not its flags.
-NEEDS_FLAG = {"decoders-in-trainer": ("scipad-worker", None, "decoders")}
+NEEDS_FLAG = {
+    "decoders-in-trainer": ("scipad-worker", None, "decoders"),
+    "decode-sidecars": ("scipad-worker", None, "decoder-service"),
+}
 
 PLAIN = {
     "scipad.yaml": "plain",

@@ -104,7 +104,8 @@ decoders:
   count: 0
   # false: the trainer starts its decoders inside its own container (`scipad-worker
   # --decoders K`). true: one `scipad-decode` container per decoder in the same pod, sharing
-  # /dev/shm and iceoryx2's runtime folder (/tmp/iceoryx2) with the trainer.
+  # /dev/shm and iceoryx2's runtime folder (/tmp/iceoryx2) with the trainer, which attaches
+  # to them (`--decoders K --decoder-service POOL`).
   sidecar: false
   # Sidecar only: the shared-memory pool name and the DecodeConfig JSON the sidecars decode
   # with (must match the run's configuration: `scipad-worker --print-decode-config` writes it).

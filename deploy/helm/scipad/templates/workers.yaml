@@ -48,8 +48,11 @@ spec:
             - --listen=0.0.0.0:{{ .Values.workers.port }}
             - --advertise=$(POD_IP):{{ .Values.workers.port }}
             - --connect-timeout={{ .Values.workers.connectTimeout }}
-            {{- if and (gt $k 0) (not $sidecar) }}
+            {{- if gt $k 0 }}
             - --decoders={{ $k }}
+            {{- if $sidecar }}
+            - --decoder-service={{ .Values.decoders.pool }}
+            {{- end }}
             {{- end }}
             - --log-format=json
             - --no-progress
