@@ -80,7 +80,9 @@ pub fn eval_view(store: &BlockingStore, run: &str) -> Result<Option<EvalView>, S
         .ok_or_else(|| {
             format!(
                 "{}: the index lists step {step}, but it has no {EVAL_RESULTS}",
-                store.store().location(&scipad_store::layout::eval_index_key(run))
+                store
+                    .store()
+                    .location(&scipad_store::layout::eval_index_key(run))
             )
         })?;
     let mut files: Vec<String> = result.details["files"]

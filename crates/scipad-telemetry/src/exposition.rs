@@ -93,7 +93,9 @@ pub fn parse_value(s: &str) -> Option<f64> {
         "NaN" => Some(f64::NAN),
         _ => {
             // Rust's parser accepts "inf"/"infinity"; the format does not.
-            if s.chars().any(|c| c.is_ascii_alphabetic() && c != 'e' && c != 'E') {
+            if s.chars()
+                .any(|c| c.is_ascii_alphabetic() && c != 'e' && c != 'E')
+            {
                 return None;
             }
             s.parse().ok()
@@ -223,7 +225,10 @@ pub fn parse(text: &str) -> Result<Exposition, ParseError> {
                     }
                     let kind = parts.next().unwrap_or_default().trim();
                     if !["counter", "gauge", "histogram", "summary", "untyped"].contains(&kind) {
-                        return Err(err(line, format!("TYPE of `{name}`: unknown type `{kind}`")));
+                        return Err(err(
+                            line,
+                            format!("TYPE of `{name}`: unknown type `{kind}`"),
+                        ));
                     }
                     let f = out.families.entry(name.to_string()).or_default();
                     if !f.kind.is_empty() {
@@ -278,7 +283,10 @@ pub fn parse(text: &str) -> Result<Exposition, ParseError> {
                 .collect::<Vec<_>>(),
         );
         if !seen.insert(key) {
-            return Err(err(line, format!("series `{name}` {labels:?} appears twice")));
+            return Err(err(
+                line,
+                format!("series `{name}` {labels:?} appears twice"),
+            ));
         }
         out.samples.push(Sample {
             name: name.to_string(),
@@ -317,7 +325,10 @@ fn check_histograms(e: &Exposition) -> Result<(), ParseError> {
         for (rest, mut buckets) in groups {
             buckets.sort_by(|a, b| a.0.total_cmp(&b.0));
             if buckets.windows(2).any(|w| w[1].1 < w[0].1) {
-                return Err(err(0, format!("{bucket} {rest:?}: buckets are not cumulative")));
+                return Err(err(
+                    0,
+                    format!("{bucket} {rest:?}: buckets are not cumulative"),
+                ));
             }
             let last = buckets.last().expect("a group has a bucket");
             if last.0 != f64::INFINITY {
@@ -330,7 +341,10 @@ fn check_histograms(e: &Exposition) -> Result<(), ParseError> {
                 if count != last.1 {
                     return Err(err(
                         0,
-                        format!("{count_name} {rest:?} is {count}, the +Inf bucket {}", last.1),
+                        format!(
+                            "{count_name} {rest:?} is {count}, the +Inf bucket {}",
+                            last.1
+                        ),
                     ));
                 }
             }
@@ -373,12 +387,21 @@ mod tests {
             ("# TYPE x widget\n", "unknown type"),
             ("# TYPE 1x gauge\n", "not a metric name"),
             ("# TYPE x gauge\nx{a=\"1\" 1\n", "expected"),
-            ("# TYPE h histogram\nh_bucket{le=\"1\"} 2\nh_bucket{le=\"+Inf\"} 1\n", "cumulative"),
+            (
+                "# TYPE h histogram\nh_bucket{le=\"1\"} 2\nh_bucket{le=\"+Inf\"} 1\n",
+                "cumulative",
+            ),
             ("# TYPE h histogram\nh_bucket{le=\"1\"} 2\n", "+Inf"),
-            ("# TYPE h histogram\nh_bucket{le=\"+Inf\"} 2\nh_count 3\n", "+Inf bucket"),
+            (
+                "# TYPE h histogram\nh_bucket{le=\"+Inf\"} 2\nh_count 3\n",
+                "+Inf bucket",
+            ),
             ("# TYPE c counter\nc_bucket 1\n", "no family"),
             ("# TYPE g gauge\ng_total 1\n", "no family"),
-            ("# TYPE x gauge\nx 1\n# TYPE x_total counter\nx 2\n", "twice"),
+            (
+                "# TYPE x gauge\nx 1\n# TYPE x_total counter\nx 2\n",
+                "twice",
+            ),
             ("x_total 1\n# TYPE x_total counter\n", "no family"),
         ];
         for (text, want) in cases {

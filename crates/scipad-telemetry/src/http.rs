@@ -24,7 +24,11 @@ pub enum HttpError {
 
 /// The process registry as a `/metrics` response.
 pub fn metrics_response() -> Response {
-    ([(CONTENT_TYPE, crate::metrics::CONTENT_TYPE)], crate::metrics::encode()).into_response()
+    (
+        [(CONTENT_TYPE, crate::metrics::CONTENT_TYPE)],
+        crate::metrics::encode(),
+    )
+        .into_response()
 }
 
 /// `/metrics` and `/healthz`.
@@ -118,7 +122,11 @@ mod tests {
     /// A plain HTTP/1.1 GET, so the test does not share the server's HTTP stack.
     fn get(address: SocketAddr, path: &str) -> String {
         let mut s = std::net::TcpStream::connect(address).unwrap();
-        write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
+        write!(
+            s,
+            "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+        )
+        .unwrap();
         let mut out = String::new();
         s.read_to_string(&mut out).unwrap();
         out
@@ -131,7 +139,11 @@ mod tests {
         let reply = get(server.address, "/metrics");
         let (head, body) = reply.split_once("\r\n\r\n").unwrap();
         assert!(head.starts_with("HTTP/1.1 200"), "{head}");
-        assert!(head.to_ascii_lowercase().contains("content-type: text/plain; version=0.0.4"), "{head}");
+        assert!(
+            head.to_ascii_lowercase()
+                .contains("content-type: text/plain; version=0.0.4"),
+            "{head}"
+        );
         let e = crate::exposition::parse(body).unwrap();
         assert!(e.value("scipad_eval_polls_total", &[]).unwrap() >= 1.0);
         assert!(get(server.address, "/healthz").ends_with("ok\n"));
@@ -146,6 +158,9 @@ mod tests {
         let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         let a = taken.local_addr().unwrap();
         let e = BackgroundServer::start(a).err().unwrap().to_string();
-        assert!(e.contains(&a.to_string()) && e.contains("cannot listen"), "{e}");
+        assert!(
+            e.contains(&a.to_string()) && e.contains("cannot listen"),
+            "{e}"
+        );
     }
 }

@@ -157,30 +157,94 @@ static COORDINATOR: LazyLock<CoordinatorMetrics> = LazyLock::new(|| {
     with_registry(|r| {
         let r = r.sub_registry_with_prefix("scipad_coord");
         CoordinatorMetrics {
-            workers_expected: gauge(r, "workers_expected", "Workers the run waits for (--workers)"),
+            workers_expected: gauge(
+                r,
+                "workers_expected",
+                "Workers the run waits for (--workers)",
+            ),
             workers_joined: gauge(r, "workers_joined", "Workers that have joined"),
-            worker_up: gauge_family(r, "worker_up", "1 while the rank's heartbeats arrive in time, else 0"),
-            worker_heartbeat_age: gauge_family(r, "worker_heartbeat_age_seconds", "Seconds since the rank's last heartbeat"),
-            worker_images_per_second: gauge_family(r, "worker_images_per_second", "The rank's throughput in its last committed step"),
-            worker_last_step: gauge_family(r, "worker_last_step", "The last step the rank committed"),
-            steps_committed: counter(r, "steps_committed", "Steps committed by every rank (this coordinator)"),
-            committed_step: gauge(r, "committed_step", "The run's last committed step (counting resumed steps)"),
+            worker_up: gauge_family(
+                r,
+                "worker_up",
+                "1 while the rank's heartbeats arrive in time, else 0",
+            ),
+            worker_heartbeat_age: gauge_family(
+                r,
+                "worker_heartbeat_age_seconds",
+                "Seconds since the rank's last heartbeat",
+            ),
+            worker_images_per_second: gauge_family(
+                r,
+                "worker_images_per_second",
+                "The rank's throughput in its last committed step",
+            ),
+            worker_last_step: gauge_family(
+                r,
+                "worker_last_step",
+                "The last step the rank committed",
+            ),
+            steps_committed: counter(
+                r,
+                "steps_committed",
+                "Steps committed by every rank (this coordinator)",
+            ),
+            committed_step: gauge(
+                r,
+                "committed_step",
+                "The run's last committed step (counting resumed steps)",
+            ),
             total_steps: gauge(r, "total_steps", "Steps the run trains for"),
             epoch: gauge(r, "epoch", "Epoch of the last committed step"),
-            images_per_second: gauge(r, "images_per_second", "Snippets per second over all ranks in the last committed step"),
+            images_per_second: gauge(
+                r,
+                "images_per_second",
+                "Snippets per second over all ranks in the last committed step",
+            ),
             images: counter(r, "images", "Snippets trained on, all ranks"),
-            loss: gauge_family(r, "loss", "Loss of the last committed step, mean over the ranks, by term"),
-            step_seconds: histogram(r, "step_seconds", "Slowest rank's step time (data wait, compute, all-reduce, checkpoint)"),
-            allreduce_seconds: histogram(r, "allreduce_seconds", "Slowest rank's all-reduce time per step"),
-            allreduce_last: gauge(r, "allreduce_last_seconds", "Slowest rank's all-reduce time in the last committed step"),
-            data_wait_seconds: histogram(r, "data_wait_seconds", "Longest wait for a batch (loader or decode workers) per step"),
-            data_wait_last: gauge(r, "data_wait_last_seconds", "Longest wait for a batch in the last committed step"),
-            rpc_requests: counter_family(r, "rpc_requests", "gRPC requests served, by method and status code"),
+            loss: gauge_family(
+                r,
+                "loss",
+                "Loss of the last committed step, mean over the ranks, by term",
+            ),
+            step_seconds: histogram(
+                r,
+                "step_seconds",
+                "Slowest rank's step time (data wait, compute, all-reduce, checkpoint)",
+            ),
+            allreduce_seconds: histogram(
+                r,
+                "allreduce_seconds",
+                "Slowest rank's all-reduce time per step",
+            ),
+            allreduce_last: gauge(
+                r,
+                "allreduce_last_seconds",
+                "Slowest rank's all-reduce time in the last committed step",
+            ),
+            data_wait_seconds: histogram(
+                r,
+                "data_wait_seconds",
+                "Longest wait for a batch (loader or decode workers) per step",
+            ),
+            data_wait_last: gauge(
+                r,
+                "data_wait_last_seconds",
+                "Longest wait for a batch in the last committed step",
+            ),
+            rpc_requests: counter_family(
+                r,
+                "rpc_requests",
+                "gRPC requests served, by method and status code",
+            ),
             rpc_seconds: {
                 let f = Family::<Labels, Histogram>::new_with_constructor(
                     seconds_histogram as fn() -> Histogram,
                 );
-                r.register("rpc_seconds", "gRPC handler time by method (Commit waits for every rank)", f.clone());
+                r.register(
+                    "rpc_seconds",
+                    "gRPC handler time by method (Commit waits for every rank)",
+                    f.clone(),
+                );
                 f
             },
             errors: counter_family(r, "errors", "Errors by kind"),
@@ -194,20 +258,48 @@ static WORKER: LazyLock<WorkerMetrics> = LazyLock::new(|| {
     with_registry(|r| {
         let r = r.sub_registry_with_prefix("scipad_worker");
         WorkerMetrics {
-            rank: gauge(r, "rank", "This worker's rank (-1 before joining or when training alone)"),
-            world_size: gauge(r, "world_size", "Workers in the run (1 when training alone)"),
+            rank: gauge(
+                r,
+                "rank",
+                "This worker's rank (-1 before joining or when training alone)",
+            ),
+            world_size: gauge(
+                r,
+                "world_size",
+                "Workers in the run (1 when training alone)",
+            ),
             steps: counter(r, "steps", "Steps this process applied"),
             step: gauge(r, "step", "The last step applied (counting resumed steps)"),
             total_steps: gauge(r, "total_steps", "Steps the run trains for"),
             images: counter(r, "images", "Snippets this process trained on"),
-            images_per_second: gauge(r, "images_per_second", "This process's throughput in its last step"),
+            images_per_second: gauge(
+                r,
+                "images_per_second",
+                "This process's throughput in its last step",
+            ),
             loss: gauge_family(r, "loss", "This replica's loss in its last step, by term"),
             learning_rate: gauge(r, "learning_rate", "Learning rate of the last step"),
-            step_seconds: histogram(r, "step_seconds", "Wall time per step (data wait, compute, all-reduce, checkpoint)"),
-            data_wait_seconds: histogram(r, "data_wait_seconds", "Time waiting for the next batch (loader threads or decode workers)"),
+            step_seconds: histogram(
+                r,
+                "step_seconds",
+                "Wall time per step (data wait, compute, all-reduce, checkpoint)",
+            ),
+            data_wait_seconds: histogram(
+                r,
+                "data_wait_seconds",
+                "Time waiting for the next batch (loader threads or decode workers)",
+            ),
             allreduce_seconds: histogram(r, "allreduce_seconds", "Ring all-reduce time per step"),
-            allreduce_bytes: counter(r, "allreduce_sent_bytes", "Bytes this rank sent in all-reduces"),
-            checkpoint_upload_seconds: histogram(r, "checkpoint_upload_seconds", "Time to write one checkpoint to the store (all parts and the manifest)"),
+            allreduce_bytes: counter(
+                r,
+                "allreduce_sent_bytes",
+                "Bytes this rank sent in all-reduces",
+            ),
+            checkpoint_upload_seconds: histogram(
+                r,
+                "checkpoint_upload_seconds",
+                "Time to write one checkpoint to the store (all parts and the manifest)",
+            ),
             checkpoints: counter(r, "checkpoints", "Checkpoints this process wrote"),
             errors: counter_family(r, "errors", "Errors by kind"),
         }
@@ -219,16 +311,52 @@ static EVAL: LazyLock<EvalMetrics> = LazyLock::new(|| {
         let r = r.sub_registry_with_prefix("scipad_eval");
         EvalMetrics {
             polls: counter(r, "polls", "Store polls"),
-            evaluated: counter(r, "checkpoints_evaluated", "Checkpoints evaluated and recorded by this process"),
-            already_evaluated: gauge(r, "already_evaluated", "Checkpoints found already evaluated in the last poll"),
-            skipped: counter(r, "checkpoints_skipped", "Checkpoints skipped because they do not verify"),
-            lost_race: counter(r, "lost_races", "Checkpoints another watcher recorded first"),
-            deleted: counter(r, "retention_deleted", "Checkpoints deleted by best-N retention"),
-            download_seconds: histogram(r, "download_seconds", "Time to download and verify one checkpoint"),
-            evaluate_seconds: histogram(r, "evaluate_seconds", "Time to evaluate one checkpoint (inference and scoring, report)"),
-            upload_seconds: histogram(r, "upload_seconds", "Time to write one checkpoint's results, report files and index entry"),
+            evaluated: counter(
+                r,
+                "checkpoints_evaluated",
+                "Checkpoints evaluated and recorded by this process",
+            ),
+            already_evaluated: gauge(
+                r,
+                "already_evaluated",
+                "Checkpoints found already evaluated in the last poll",
+            ),
+            skipped: counter(
+                r,
+                "checkpoints_skipped",
+                "Checkpoints skipped because they do not verify",
+            ),
+            lost_race: counter(
+                r,
+                "lost_races",
+                "Checkpoints another watcher recorded first",
+            ),
+            deleted: counter(
+                r,
+                "retention_deleted",
+                "Checkpoints deleted by best-N retention",
+            ),
+            download_seconds: histogram(
+                r,
+                "download_seconds",
+                "Time to download and verify one checkpoint",
+            ),
+            evaluate_seconds: histogram(
+                r,
+                "evaluate_seconds",
+                "Time to evaluate one checkpoint (inference and scoring, report)",
+            ),
+            upload_seconds: histogram(
+                r,
+                "upload_seconds",
+                "Time to write one checkpoint's results, report files and index entry",
+            ),
             last_step: gauge_family(r, "last_step", "The last step evaluated, by run"),
-            metric: gauge_family(r, "metric", "Latest evaluated value by run and metric (eigen/abs_rel, odom/ate_m, ...)"),
+            metric: gauge_family(
+                r,
+                "metric",
+                "Latest evaluated value by run and metric (eigen/abs_rel, odom/ate_m, ...)",
+            ),
             errors: counter_family(r, "errors", "Errors by kind"),
         }
     })
@@ -251,7 +379,9 @@ pub fn eval() -> &'static EvalMetrics {
 
 impl CoordinatorMetrics {
     pub fn rank(&self, family: &Family<Labels, FloatGauge>, rank: usize) -> FloatGauge {
-        family.get_or_create(&labels([("rank", &rank.to_string())])).clone()
+        family
+            .get_or_create(&labels([("rank", &rank.to_string())]))
+            .clone()
     }
 
     pub fn set_loss(&self, total: f64, photometric: f64, smoothness: f64) {
@@ -333,14 +463,21 @@ mod tests {
             m.value("scipad_worker_loss", &[("term", "photometric")]),
             Some(0.2)
         );
-        assert_eq!(m.family_type("scipad_worker_step_seconds"), Some("histogram"));
+        assert_eq!(
+            m.family_type("scipad_worker_step_seconds"),
+            Some("histogram")
+        );
         assert!(m.value("scipad_worker_step_seconds_count", &[]).unwrap() >= 1.0);
         assert!(
             m.value("scipad_worker_step_seconds_bucket", &[("le", "+Inf")])
                 .unwrap()
                 >= 1.0
         );
-        assert!(m.value("scipad_worker_errors_total", &[("kind", "rpc")]).unwrap() >= 1.0);
+        assert!(
+            m.value("scipad_worker_errors_total", &[("kind", "rpc")])
+                .unwrap()
+                >= 1.0
+        );
         assert_eq!(m.family_type("scipad_worker_steps_total"), Some("counter"));
         assert_eq!(m.family_type("scipad_worker_loss"), Some("gauge"));
     }

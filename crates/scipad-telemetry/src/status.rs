@@ -322,7 +322,11 @@ pub fn render(s: &StatusSnapshot, refresh_seconds: u32) -> String {
         dw = value_span("data-wait-seconds", s.data_wait_seconds),
     );
     if let Some(f) = &s.failure {
-        let _ = write!(h, "<p id=\"failure\" class=\"state-failed\">{}</p>", escape(f));
+        let _ = write!(
+            h,
+            "<p id=\"failure\" class=\"state-failed\">{}</p>",
+            escape(f)
+        );
     }
 
     let _ = write!(
@@ -349,7 +353,11 @@ pub fn render(s: &StatusSnapshot, refresh_seconds: u32) -> String {
             ips = w.images_per_second,
             host = escape(&w.host),
             addr = escape(&w.address),
-            be = escape(if w.backend.is_empty() { "(run's)" } else { &w.backend }),
+            be = escape(if w.backend.is_empty() {
+                "(run's)"
+            } else {
+                &w.backend
+            }),
             age = w
                 .heartbeat_age_seconds
                 .map(|a| format!("{a:.1} s ago"))
@@ -372,23 +380,43 @@ pub fn render(s: &StatusSnapshot, refresh_seconds: u32) -> String {
             "loss (mean over workers)",
             "step",
             &[
-                Series { label: "total", colour: "#1f5fbf", points: pts(|p| p.loss) },
-                Series { label: "photometric", colour: "#d9730d", points: pts(|p| p.photometric) },
-                Series { label: "smoothness ×10", colour: "#2e9e4f", points: pts(|p| p.smoothness * 10.0) },
+                Series {
+                    label: "total",
+                    colour: "#1f5fbf",
+                    points: pts(|p| p.loss)
+                },
+                Series {
+                    label: "photometric",
+                    colour: "#d9730d",
+                    points: pts(|p| p.photometric)
+                },
+                Series {
+                    label: "smoothness ×10",
+                    colour: "#2e9e4f",
+                    points: pts(|p| p.smoothness * 10.0)
+                },
             ],
         ),
         line_chart(
             "throughput-curve",
             "images/s (all workers)",
             "step",
-            &[Series { label: "images/s", colour: "#7b3fbf", points: pts(|p| p.images_per_second) }],
+            &[Series {
+                label: "images/s",
+                colour: "#7b3fbf",
+                points: pts(|p| p.images_per_second)
+            }],
         )
     );
 
     h.push_str("<h2>Latest evaluation</h2>");
     match (&s.eval, &s.eval_error) {
         (_, Some(e)) => {
-            let _ = write!(h, "<p id=\"eval-error\" class=\"state-failed\">{}</p>", escape(e));
+            let _ = write!(
+                h,
+                "<p id=\"eval-error\" class=\"state-failed\">{}</p>",
+                escape(e)
+            );
         }
         (None, None) => h.push_str(
             "<p id=\"eval-none\" class=\"muted\">no evaluation yet (run <code>scipad-eval watch \
@@ -412,7 +440,10 @@ fn render_eval(h: &mut String, e: &EvalView) {
         rep = e
             .report_url
             .as_ref()
-            .map(|u| format!(" · <a id=\"eval-report\" href=\"{}\">full report</a>", escape(u)))
+            .map(|u| format!(
+                " · <a id=\"eval-report\" href=\"{}\">full report</a>",
+                escape(u)
+            ))
             .unwrap_or_default(),
     );
     for (k, v) in &e.metrics {
@@ -440,7 +471,11 @@ fn render_eval(h: &mut String, e: &EvalView) {
                 id,
                 &format!("{metric} by checkpoint"),
                 "step",
-                &[Series { label: metric, colour, points }],
+                &[Series {
+                    label: metric,
+                    colour,
+                    points,
+                }],
             ));
         }
     }
@@ -495,13 +530,19 @@ mod tests {
                 ..Default::default()
             }],
             curve: (1..=7)
-                .map(|i| CurvePoint { step: i, loss: 1.0 / i as f64, ..Default::default() })
+                .map(|i| CurvePoint {
+                    step: i,
+                    loss: 1.0 / i as f64,
+                    ..Default::default()
+                })
                 .collect(),
             ..Default::default()
         };
         let h = render(&s, 0);
         // The attribute parses back to the very same f64.
-        let at = h.find("id=\"loss-total\" class=\"value\" data-value=\"").unwrap();
+        let at = h
+            .find("id=\"loss-total\" class=\"value\" data-value=\"")
+            .unwrap();
         let rest = &h[at..];
         let v = rest.split('"').nth(5).unwrap();
         assert_eq!(v.parse::<f64>().unwrap(), s.loss, "{v}");
@@ -520,13 +561,26 @@ mod tests {
     #[test]
     fn charts_survive_no_data_one_point_and_nan() {
         assert!(line_chart("c", "t", "x", &[]).contains("no data yet"));
-        let one = line_chart("c", "t", "x", &[Series { label: "a", colour: "#000", points: vec![(1.0, 2.0)] }]);
+        let one = line_chart(
+            "c",
+            "t",
+            "x",
+            &[Series {
+                label: "a",
+                colour: "#000",
+                points: vec![(1.0, 2.0)],
+            }],
+        );
         assert!(one.contains("<circle"), "{one}");
         let nan = line_chart(
             "c",
             "t",
             "x",
-            &[Series { label: "a", colour: "#000", points: vec![(1.0, f64::NAN), (2.0, 1.0), (3.0, 2.0)] }],
+            &[Series {
+                label: "a",
+                colour: "#000",
+                points: vec![(1.0, f64::NAN), (2.0, 1.0), (3.0, 2.0)],
+            }],
         );
         assert!(!nan.contains("NaN") && nan.contains("<polyline"), "{nan}");
         assert_eq!(human(f64::NAN), "—");
