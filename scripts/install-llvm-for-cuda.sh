@@ -22,7 +22,10 @@ fi
 bundle="${XDG_DATA_HOME:-$HOME/.local/share}/tracel/tracel-llvm-$BUNDLE_VERSION"
 mkdir -p "$bundle"
 for d in bin lib include; do ln -sfn "$LLVM/$d" "$bundle/$d"; done
-touch "$bundle/.tracel-llvm-installed"
+# Only when missing: tracel-llvm-bundler's build script watches this marker
+# (rerun-if-changed), so a fresh mtime rebuilds cubecl-llvm and with it every cubecl/burn
+# crate above it (about an hour on the 2-core VM).
+[ -e "$bundle/.tracel-llvm-installed" ] || touch "$bundle/.tracel-llvm-installed"
 
 z3=$("$LLVM/bin/llvm-config" --link-static --system-libs | tr ' ' '\n' | grep '/libz3\.so' || true)
 if [ -n "$z3" ]; then ln -sf "$z3" "$LLVM/lib/liblibz3.so"; fi
