@@ -791,6 +791,10 @@ fn notable(line: &str) -> bool {
         "error",
         "panicked",
     ];
+    // The configuration dump is one long JSON line (it is in the log).
+    if line.contains("effective configuration") {
+        return false;
+    }
     line.starts_with("WARN")
         || line.starts_with("ERROR")
         || MILESTONES.iter().any(|m| line.contains(m))
@@ -1068,7 +1072,11 @@ fn train(
         match sup.next(Duration::from_millis(100), &not_eval) {
             Err(stop) => return Err(sup.fail(stop, &hint)),
             Ok(Some(Event::Line { child, text, .. })) => {
-                if child == coord && text.contains("step committed") {
+                // The fields after the message (the span before it has its own `step=`).
+                if let (true, Some((_, fields))) =
+                    (child == coord, text.split_once("step committed"))
+                {
+                    let text = format!(" {fields}");
                     if let Some(step) = field(&text, "step").and_then(|s| s.parse::<u64>().ok()) {
                         if !training {
                             training = true;
