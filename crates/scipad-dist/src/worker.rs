@@ -7,21 +7,18 @@
 //! lease asks for one, then the commit, which returns when every replica has applied the step.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::sync_channel;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use burn::module::Module;
 use burn::store::ModuleRecord;
-use rayon::prelude::*;
 use scipad_proto::v1::coordinator_client::CoordinatorClient;
 use scipad_proto::v1::*;
 use scipad_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use scipad_train::backend::open_device;
-use scipad_train::batch::HostBatch;
+use scipad_train::batch_source::{BatchSource, Decoders, SourcePlan, WaitStats};
 use scipad_train::checkpoint::CheckpointSink;
 use scipad_train::config::{BackendKind, TrainConfig};
-use scipad_train::error::TrainError;
 use scipad_train::trainer::{
     open_training_data, CheckpointState, RunInfo, StepReport, TrainObserver, Trainer,
 };
@@ -74,6 +71,10 @@ pub struct WorkerOptions {
     pub backend: Option<BackendKind>,
     pub data: Option<String>,
     pub store: Option<String>,
+    /// Decode processes (`data.decoders`) and sidecar pool (`data.decoder_service`) of this
+    /// worker: how it loads its batches does not change them, so each worker chooses.
+    pub decoders: Option<Decoders>,
+    pub decoder_service: Option<String>,
     /// A rank from the launcher, or the coordinator chooses.
     pub rank: Option<u32>,
     /// Digest of a configuration file given to this worker ([`crate::config_digest`]).
@@ -89,6 +90,8 @@ pub struct WorkerSummary {
     pub world_size: u32,
     pub steps: u64,
     pub last_checksum: String,
+    /// Time the loop was blocked waiting for batches.
+    pub data_wait: WaitStats,
 }
 
 fn hostname() -> String {
@@ -213,6 +216,12 @@ fn train_under_coordinator(
     if let Some(s) = &options.store {
         config.run.store = s.clone();
     }
+    if let Some(d) = options.decoders {
+        config.data.decoders = d;
+    }
+    if let Some(s) = &options.decoder_service {
+        config.data.decoder_service = s.clone();
+    }
 
     // Heartbeats start at once: loading the weights, the model and the dataset can take a
     // while, and the coordinator counts silence from the moment the world is complete.
@@ -318,6 +327,33 @@ fn train_under_coordinator(
     } else {
         None
     };
+    // Leases and their batches, fetched ahead on the batch source's thread: the leases are
+    // deterministic, so the decoders (or loader threads) work on the next steps' snippets
+    // while this one computes and all-reduces.
+    let leases = {
+        let mut c = coord.clone();
+        let handle = rt.handle().clone();
+        let mut step = joined.resume_step;
+        std::iter::from_fn(move || {
+            step += 1;
+            match handle.block_on(c.lease(LeaseRequest {
+                generation,
+                rank,
+                step,
+            })) {
+                Ok(r) => {
+                    let lease = r.into_inner();
+                    let group = lease.snippets.iter().map(|&i| i as usize).collect();
+                    (!lease.done).then_some(Ok((lease, group)))
+                }
+                Err(s) => Some(Err(DistError::from(s))),
+            }
+        })
+        .fuse()
+    };
+    let plan = SourcePlan::from_config(&config, loader.clone())?;
+    let mut source = BatchSource::start(plan, leases, config.data.prefetch_batches)?;
+    tracing::info!(rank, source = source.description(), "batches");
     observer.on_start(&RunInfo {
         dataset: loader.dataset().describe(),
         snippets: loader.len(),
@@ -326,63 +362,8 @@ fn train_under_coordinator(
         run_location: sink.as_ref().map(|s| s.run_location()).unwrap_or_default(),
         pretrained: Vec::new(),
         resumed_from: (joined.resume_step > 0).then_some(joined.resume_step),
+        data_source: source.description().to_string(),
     });
-
-    // Leases and their batches, fetched ahead on a loader thread.
-    let (tx, rx) = sync_channel::<Result<(LeaseReply, Option<HostBatch>)>>(
-        config.data.prefetch_batches.max(1),
-    );
-    let first_step = joined.resume_step + 1;
-    let prefetch = {
-        let mut c = coord.clone();
-        let handle = rt.handle().clone();
-        let loader = loader.clone();
-        let threads = config.data.loader_threads;
-        std::thread::Builder::new()
-            .name("scipad-lease".into())
-            .spawn(move || {
-                let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
-                    Ok(p) => p,
-                    Err(e) => {
-                        let _ = tx.send(Err(DistError::Io(format!(
-                            "cannot start loader threads: {e}"
-                        ))));
-                        return;
-                    }
-                };
-                for step in first_step.. {
-                    let lease = match handle.block_on(c.lease(LeaseRequest {
-                        generation,
-                        rank,
-                        step,
-                    })) {
-                        Ok(r) => r.into_inner(),
-                        Err(s) => {
-                            let _ = tx.send(Err(s.into()));
-                            return;
-                        }
-                    };
-                    if lease.done {
-                        let _ = tx.send(Ok((lease, None)));
-                        return;
-                    }
-                    let batch = pool.install(|| {
-                        lease
-                            .snippets
-                            .par_iter()
-                            .map(|&i| loader.load(i as usize).map_err(TrainError::from))
-                            .collect::<std::result::Result<Vec<_>, _>>()
-                            .and_then(|samples| HostBatch::from_samples(&samples))
-                    });
-                    let item = batch.map(|b| (lease, Some(b))).map_err(DistError::from);
-                    let failed = item.is_err();
-                    if tx.send(item).is_err() || failed {
-                        return;
-                    }
-                }
-            })
-            .map_err(|e| DistError::Io(format!("cannot start the lease thread: {e}")))?
-    };
 
     let checksum_every = config.run.checksum_every;
     let mut last_checksum = String::new();
@@ -390,18 +371,19 @@ fn train_under_coordinator(
     let result = (|| -> Result<()> {
         loop {
             let t0 = Instant::now();
-            let (lease, batch) = match rx.recv() {
-                Ok(item) => item?,
-                Err(_) => return Err(DistError::RunFailed("the lease thread ended".into())),
+            // The source ends where the leases say the run is done.
+            let Some((item, waited)) = source.next_batch() else {
+                return Ok(());
             };
-            let Some(batch) = batch else { return Ok(()) };
+            let (lease, batch) = item?;
             if stopped.load(Ordering::SeqCst) {
                 return Err(DistError::RunFailed("the coordinator ended the run".into()));
             }
-            let waited = t0.elapsed().as_secs_f64();
+            let waited = waited.as_secs_f64();
             let step = lease.step;
             let _step_span = tracing::info_span!("step", step, rank).entered();
-            let (grads, metrics) = trainer.gradients(&batch)?;
+            let snippets = batch.indices.len();
+            let (grads, metrics) = trainer.gradients(batch)?;
             let model = trainer.model();
             sync_running_statistics(model);
             let device = gradient_device(model, &grads).ok_or_else(|| {
@@ -453,7 +435,7 @@ fn train_under_coordinator(
                 last_checksum = c.clone();
             }
             let secs = t0.elapsed().as_secs_f64();
-            let images_per_second = batch.indices.len() as f64 / secs.max(1e-9);
+            let images_per_second = snippets as f64 / secs.max(1e-9);
             let reply = rt
                 .block_on(coord.commit(CommitRequest {
                     generation,
@@ -495,8 +477,8 @@ fn train_under_coordinator(
             }
         }
     })();
-    drop(rx);
-    let _ = prefetch.join();
+    let data_wait = source.wait();
+    drop(source);
     heartbeat.abort();
     result?;
     Ok(WorkerSummary {
@@ -504,5 +486,6 @@ fn train_under_coordinator(
         world_size: world,
         steps,
         last_checksum,
+        data_wait,
     })
 }

@@ -1,16 +1,14 @@
 //! Batches: samples from the data layer stacked into host buffers, then into tensors.
 //!
-//! [`HostBatch`] is plain memory (what loader threads, and later shared-memory decode
-//! workers, produce); [`HostBatch::to_device`] makes the one copy into the backend.
-
-use std::sync::mpsc::{sync_channel, Receiver};
-use std::sync::Arc;
-use std::thread::JoinHandle;
+//! [`HostBatch`] is plain memory, built by loader threads ([`HostBatch::from_samples`]) or
+//! out of the decode workers' shared memory ([`HostBatch::from_shared`], the one copy);
+//! [`HostBatch::into_device`] hands its buffers to the backend without another host copy
+//! (flex takes them as they are; a GPU backend uploads them).
 
 use burn::tensor::{Device, Tensor, TensorData};
-use rayon::prelude::*;
 use scipad_data::resize::resize_lanczos3;
-use scipad_data::snippet::{Sample, SnippetLoader};
+use scipad_data::snippet::Sample;
+use scipad_decode::SharedSample;
 
 use crate::error::{Result, TrainError};
 
@@ -118,32 +116,175 @@ impl HostBatch {
         })
     }
 
-    /// Copies the batch onto `device`.
+    /// Stacks decoded snippets from shared memory, in the order given: each plane is copied
+    /// once, straight from shared memory into the batch buffer (a u8 payload converted to
+    /// f32 on the way, with the arithmetic of [`HostBatch::from_samples`], so both give the
+    /// same bits); K is inverted as there.
+    ///
+    /// # Errors
+    /// Samples of different layouts or offsets, or a singular K (naming the snippet).
+    pub fn from_shared(samples: &[SharedSample]) -> Result<Self> {
+        let first = samples
+            .first()
+            .ok_or_else(|| TrainError::Batch("a batch needs at least one sample".into()))?;
+        let mut builder = SharedBatchBuilder::new(first, samples.len());
+        for s in samples {
+            builder.push(s)?;
+        }
+        builder.finish()
+    }
+
+    /// Copies the batch onto `device` (a host copy, then [`HostBatch::into_device`]).
     pub fn to_device(&self, device: &Device) -> Batch {
-        let image =
-            |v: &Vec<f32>| Tensor::<4>::from_data(TensorData::new(v.clone(), self.shape), device);
-        let [b, _, h, w] = self.shape;
-        let frames: Vec<Tensor<4>> = self.frames.iter().map(image).collect();
+        self.clone().into_device(device)
+    }
+
+    /// Moves the batch onto `device`: the buffers become the tensors' data, with no host
+    /// copy on the CPU backends.
+    pub fn into_device(self, device: &Device) -> Batch {
+        let shape = self.shape;
+        let [b, _, h, w] = shape;
+        let image = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, shape), device);
+        let frames: Vec<Tensor<4>> = self.frames.into_iter().map(image).collect();
         let target = self.offsets.iter().position(|&o| o == 0).unwrap_or(0);
         let target_pyramid = (!self.target_pyramid.is_empty()).then(|| {
             let mut levels = vec![frames[target].clone()];
-            for (i, v) in self.target_pyramid.iter().enumerate() {
+            for (i, v) in self.target_pyramid.into_iter().enumerate() {
                 let sc = i + 1;
                 levels.push(Tensor::from_data(
-                    TensorData::new(v.clone(), [b, 3, h >> sc, w >> sc]),
+                    TensorData::new(v, [b, 3, h >> sc, w >> sc]),
                     device,
                 ));
             }
             levels
         });
         Batch {
-            offsets: self.offsets.clone(),
+            offsets: self.offsets,
             frames,
-            frames_aug: self.frames_aug.iter().map(image).collect(),
+            frames_aug: self.frames_aug.into_iter().map(image).collect(),
             target_pyramid,
-            k: Tensor::from_data(TensorData::new(self.k.clone(), [b, 4, 4]), device),
-            inv_k: Tensor::from_data(TensorData::new(self.inv_k.clone(), [b, 4, 4]), device),
+            k: Tensor::from_data(TensorData::new(self.k, [b, 4, 4]), device),
+            inv_k: Tensor::from_data(TensorData::new(self.inv_k, [b, 4, 4]), device),
         }
+    }
+}
+
+/// A host batch on its way to a device: [`Trainer::gradients`](crate::trainer::Trainer::gradients)
+/// takes either a borrowed batch (copied, e.g. a benchmark's batch used again) or an owned
+/// one (moved: the training loop's).
+pub trait IntoDeviceBatch {
+    fn into_device_batch(self, device: &Device) -> Batch;
+}
+
+impl IntoDeviceBatch for HostBatch {
+    fn into_device_batch(self, device: &Device) -> Batch {
+        self.into_device(device)
+    }
+}
+
+impl IntoDeviceBatch for &HostBatch {
+    fn into_device_batch(self, device: &Device) -> Batch {
+        self.to_device(device)
+    }
+}
+
+/// Builds a [`HostBatch`] one shared sample at a time, so each sample's chunk can go back
+/// to its decoder right after its copy.
+pub struct SharedBatchBuilder {
+    batch: HostBatch,
+    layout: scipad_decode::Layout,
+    pushed: usize,
+}
+
+impl SharedBatchBuilder {
+    /// Buffers for `n` samples of `first`'s layout and offsets.
+    pub fn new(first: &SharedSample, n: usize) -> Self {
+        let layout = *first.layout();
+        let (h, w) = (layout.height, layout.width);
+        let plane = layout.frame_len();
+        let nf = layout.n_frames;
+        let target_pyramid = if layout.pyramid {
+            (1..PYRAMID_SCALES)
+                .map(|sc| vec![0f32; n * 3 * (h >> sc) * (w >> sc)])
+                .collect()
+        } else {
+            Vec::new()
+        };
+        SharedBatchBuilder {
+            batch: HostBatch {
+                indices: Vec::with_capacity(n),
+                offsets: first.offsets().to_vec(),
+                shape: [n, 3, h, w],
+                frames: vec![vec![0f32; n * plane]; nf],
+                frames_aug: vec![vec![0f32; n * plane]; nf],
+                target_pyramid,
+                k: Vec::with_capacity(16 * n),
+                inv_k: Vec::with_capacity(16 * n),
+            },
+            layout,
+            pushed: 0,
+        }
+    }
+
+    /// Copies `s` into the next batch position.
+    ///
+    /// # Errors
+    /// Another layout or offsets than the first sample's, more samples than planned, a
+    /// singular K.
+    pub fn push(&mut self, s: &SharedSample) -> Result<()> {
+        let b = self.pushed;
+        let n = self.batch.shape[0];
+        if b >= n {
+            return Err(TrainError::Batch(format!(
+                "snippet {}: the batch holds {n} snippets",
+                s.index()
+            )));
+        }
+        if *s.layout() != self.layout || s.offsets() != &self.batch.offsets[..] {
+            return Err(TrainError::Batch(format!(
+                "snippet {} has layout {:?} and offsets {:?}, the batch {:?} and {:?}",
+                s.index(),
+                s.layout(),
+                s.offsets(),
+                self.layout,
+                self.batch.offsets
+            )));
+        }
+        let plane = self.layout.frame_len();
+        let dst = b * plane..(b + 1) * plane;
+        for f in 0..self.layout.n_frames {
+            s.frame(f).copy_to_f32(&mut self.batch.frames[f][dst.clone()]);
+            s.frame_aug(f)
+                .copy_to_f32(&mut self.batch.frames_aug[f][dst.clone()]);
+        }
+        for (i, out) in self.batch.target_pyramid.iter_mut().enumerate() {
+            let level = s.pyramid_level(i + 1).expect("the layout has a pyramid");
+            let len = level.len();
+            level.copy_to_f32(&mut out[b * len..(b + 1) * len]);
+        }
+        let k = s.k();
+        let inv = invert_4x4(&k).ok_or_else(|| {
+            TrainError::Batch(format!("snippet {}: K {:?} is singular", s.index(), k))
+        })?;
+        self.batch.k.extend(k.iter().flatten());
+        self.batch.inv_k.extend(inv.iter().flatten());
+        self.batch.indices.push(s.index());
+        self.pushed += 1;
+        Ok(())
+    }
+
+    /// The batch, once every planned sample was pushed.
+    ///
+    /// # Errors
+    /// Fewer samples than planned.
+    pub fn finish(self) -> Result<HostBatch> {
+        if self.pushed != self.batch.shape[0] {
+            return Err(TrainError::Batch(format!(
+                "the batch got {} of its {} snippets",
+                self.pushed, self.batch.shape[0]
+            )));
+        }
+        Ok(self.batch)
     }
 }
 
@@ -237,67 +378,4 @@ pub fn invert_4x4(m: &[[f32; 4]; 4]) -> Option<[[f32; 4]; 4]> {
         }
     }
     Some(out)
-}
-
-/// Loads the batches of a list of index groups on background threads, `prefetch` ahead of
-/// the consumer (a slow trainer blocks the loader rather than piling up batches).
-pub struct Prefetcher {
-    rx: Receiver<Result<HostBatch>>,
-    handle: Option<JoinHandle<()>>,
-}
-
-impl Prefetcher {
-    /// Starts loading `groups` (one `Vec` of dataset indices per batch) with `threads` rayon
-    /// threads (0 = all cores).
-    pub fn start(
-        loader: Arc<SnippetLoader>,
-        groups: Vec<Vec<usize>>,
-        threads: usize,
-        prefetch: usize,
-    ) -> Result<Self> {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(|i| format!("scipad-loader-{i}"))
-            .build()
-            .map_err(|e| TrainError::Runtime(format!("cannot start loader threads: {e}")))?;
-        let (tx, rx) = sync_channel(prefetch.max(1));
-        let handle = std::thread::Builder::new()
-            .name("scipad-prefetch".into())
-            .spawn(move || {
-                for group in groups {
-                    let batch = pool.install(|| {
-                        group
-                            .par_iter()
-                            .map(|&i| loader.load(i).map_err(TrainError::from))
-                            .collect::<Result<Vec<_>>>()
-                            .and_then(|samples| HostBatch::from_samples(&samples))
-                    });
-                    let failed = batch.is_err();
-                    if tx.send(batch).is_err() || failed {
-                        return; // consumer gone, or the error is delivered: stop.
-                    }
-                }
-            })
-            .map_err(|e| TrainError::Runtime(format!("cannot start the prefetch thread: {e}")))?;
-        Ok(Prefetcher {
-            rx,
-            handle: Some(handle),
-        })
-    }
-
-    /// The next batch, `None` when all groups were delivered.
-    pub fn next_batch(&mut self) -> Option<Result<HostBatch>> {
-        self.rx.recv().ok()
-    }
-}
-
-impl Drop for Prefetcher {
-    fn drop(&mut self) {
-        // Dropping the receiver makes the thread's next send fail, so it ends.
-        let (_tx, rx) = sync_channel(1);
-        drop(std::mem::replace(&mut self.rx, rx));
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
-    }
 }

@@ -37,7 +37,8 @@ pub const STATE_PART: &str = "state.json";
 pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
 
 /// SHA-256 (hex) of the run-wide configuration: the TOML with the worker-local keys
-/// (`data.path`, `run.backend`, `run.store`, `data.loader_threads`, `[store]`) and
+/// (`data.path`, `run.backend`, `run.store`, `data.loader_threads`, `data.decoders`,
+/// `data.decoder_service`, `[store]`) and
 /// `run.resume` blanked, since each process may mount the data and the store, pick its backend
 /// and size its loader differently. The coordinator compares workers' configurations by it,
 /// and every manifest records it.
@@ -46,6 +47,8 @@ pub fn config_digest(config: &TrainConfig) -> String {
     c.data.path.clear();
     c.run.store.clear();
     c.data.loader_threads = 0;
+    c.data.decoders = Default::default();
+    c.data.decoder_service.clear();
     c.run.backend = crate::config::BackendKind::Flex;
     c.run.resume = ResumeMode::Never;
     c.store = Default::default();
@@ -61,6 +64,8 @@ fn resume_table(config: &TrainConfig) -> toml::Table {
     c.data.path.clear();
     c.run.store.clear();
     c.data.loader_threads = 0;
+    c.data.decoders = Default::default();
+    c.data.decoder_service.clear();
     c.data.prefetch_batches = 0;
     c.run.backend = crate::config::BackendKind::Flex;
     c.run.resume = ResumeMode::Never;

@@ -52,6 +52,12 @@ pub struct DataConfig {
     pub loader_threads: usize,
     /// Batches prepared ahead of the trainer.
     pub prefetch_batches: usize,
+    /// Decode processes feeding the trainer through shared memory: `"auto"` (from the
+    /// cores), or K; 0 = decode in-process on `loader_threads`.
+    pub decoders: crate::batch_source::Decoders,
+    /// Connect to `decoders` sidecars started under this pool name instead of starting
+    /// them ("" = start our own).
+    pub decoder_service: String,
 }
 
 /// `[model]`: the networks.

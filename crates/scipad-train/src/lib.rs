@@ -3,7 +3,8 @@
 //! - [`config`]: the TOML configuration (every hyperparameter, documented defaults).
 //! - [`backend`]: flex / ndarray / wgpu / cuda chosen at run time.
 //! - [`model`]: DepthNet + the chosen PoseNet as one module.
-//! - [`batch`]: samples → host batches → device tensors, and a prefetching loader.
+//! - [`batch`]: samples → host batches → device tensors; [`batch_source`]: batches loaded
+//!   ahead, in-process or by decode workers through shared memory.
 //! - [`sampler`]: the data order (DistributedSampler semantics); [`schedule`]: the rate.
 //! - [`step`]: forward, objective, gradients; [`trainer`]: Adam, the loop, resume.
 //! - [`checkpoint`]: checkpoints in the run's store (scipad-store), retention, resume.
@@ -11,6 +12,7 @@
 
 pub mod backend;
 pub mod batch;
+pub mod batch_source;
 pub mod checkpoint;
 pub mod config;
 pub mod error;

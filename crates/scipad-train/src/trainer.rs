@@ -18,7 +18,8 @@ use scipad_data::snippet::{SnippetLoader, SnippetOptions};
 use scipad_model::precision;
 use serde::{Deserialize, Serialize};
 
-use crate::batch::{HostBatch, Prefetcher};
+use crate::batch::IntoDeviceBatch;
+use crate::batch_source::{BatchSource, SourcePlan, WaitStats};
 use crate::checkpoint::{find_resume, CheckpointSink, MODEL_PART, OPTIMIZER_PART};
 use crate::config::{
     BatchNormMode, DatasetKindConfig, IntrinsicsConfig, OptimizerKind, TrainConfig,
@@ -123,10 +124,13 @@ impl Trainer {
     /// The device's random generator (the auto-mask's tie-breaking noise) is seeded from
     /// `(run.seed, step)` first, so a step's draws do not depend on the steps before it: a
     /// resumed run draws what an uninterrupted one would.
-    pub fn gradients(&self, batch: &HostBatch) -> Result<(GradientsParams, StepMetrics)> {
+    ///
+    /// `batch` is a [`HostBatch`](crate::batch::HostBatch) (moved onto the device without a host copy) or a
+    /// `&HostBatch` (copied).
+    pub fn gradients(&self, batch: impl IntoDeviceBatch) -> Result<(GradientsParams, StepMetrics)> {
         self.device
             .seed(step_seed(self.config.run.seed, self.step + 1));
-        let batch = batch.to_device(&self.device);
+        let batch = batch.into_device_batch(&self.device);
         let _precision = precision::scope(self.config.run.precision);
         self.step_fn.gradients(self.model(), &batch, self.step + 1)
     }
@@ -145,7 +149,7 @@ impl Trainer {
     ///
     /// # Errors
     /// See [`TrainStep::gradients`]; the weights are untouched on error.
-    pub fn train_step(&mut self, batch: &HostBatch, lr: f64) -> Result<StepMetrics> {
+    pub fn train_step(&mut self, batch: impl IntoDeviceBatch, lr: f64) -> Result<StepMetrics> {
         let (grads, metrics) = self.gradients(batch)?;
         self.apply(grads, lr);
         Ok(metrics)
@@ -275,7 +279,8 @@ pub struct StepReport {
     pub metrics: StepMetrics,
     /// Wall time of this step, including waiting for data.
     pub step_seconds: f64,
-    /// Time this step waited for its batch.
+    /// Time this step was blocked waiting for its batch (the loader or the decoders were
+    /// behind); what a metrics endpoint reports as the trainer's data wait.
     pub data_wait_seconds: f64,
     /// Snippets per second over this step.
     pub images_per_second: f64,
@@ -293,6 +298,8 @@ pub struct RunInfo {
     pub pretrained: Vec<String>,
     /// The checkpoint step the run resumed from.
     pub resumed_from: Option<u64>,
+    /// Where the batches come from (in-process loader threads or decode workers).
+    pub data_source: String,
 }
 
 /// Receives progress; every method has an empty default.
@@ -318,6 +325,35 @@ pub struct RunSummary {
     /// URL of the last checkpoint written.
     pub last_checkpoint: Option<String>,
     pub seconds: f64,
+    /// Time the loop was blocked waiting for batches.
+    pub data_wait: WaitStats,
+}
+
+/// The data layer's options for `[data]` and `run.seed`: what [`open_training_data`] opens
+/// and, through [`crate::batch_source::decode_config`], what the decode workers open.
+pub fn loader_options(config: &TrainConfig) -> (DatasetOptions, SnippetOptions) {
+    let d = &config.data;
+    let dataset = DatasetOptions {
+        kind: match d.kind {
+            DatasetKindConfig::Auto => None,
+            DatasetKindConfig::Raw => Some(DatasetKind::KittiRaw),
+            DatasetKindConfig::Odometry => Some(DatasetKind::KittiOdometry),
+            DatasetKindConfig::Frames => Some(DatasetKind::OwnFrames),
+        },
+        split: (!d.split.is_empty()).then(|| PathBuf::from(&d.split)),
+        intrinsics: match d.intrinsics {
+            IntrinsicsConfig::Monodepth2 => IntrinsicsChoice::Monodepth2,
+            IntrinsicsConfig::Calibration => IntrinsicsChoice::Calibration,
+        },
+        ..DatasetOptions::default()
+    };
+    let snippet = SnippetOptions {
+        height: d.height,
+        width: d.width,
+        augment: d.augment,
+        seed: config.run.seed,
+    };
+    (dataset, snippet)
 }
 
 /// Opens the dataset of `[data]` (the path may be overridden by `data.path`).
@@ -332,30 +368,9 @@ pub fn open_training_data(config: &TrainConfig) -> Result<Arc<SnippetLoader>> {
             message: "no dataset given (set data.path or pass --data DIR)".into(),
         });
     }
-    let options = DatasetOptions {
-        kind: match d.kind {
-            DatasetKindConfig::Auto => None,
-            DatasetKindConfig::Raw => Some(DatasetKind::KittiRaw),
-            DatasetKindConfig::Odometry => Some(DatasetKind::KittiOdometry),
-            DatasetKindConfig::Frames => Some(DatasetKind::OwnFrames),
-        },
-        split: (!d.split.is_empty()).then(|| PathBuf::from(&d.split)),
-        intrinsics: match d.intrinsics {
-            IntrinsicsConfig::Monodepth2 => IntrinsicsChoice::Monodepth2,
-            IntrinsicsConfig::Calibration => IntrinsicsChoice::Calibration,
-        },
-        ..DatasetOptions::default()
-    };
+    let (options, snippet) = loader_options(config);
     let dataset: Arc<dyn Dataset> = Arc::from(open_dataset(&d.path, &options)?);
-    let loader = SnippetLoader::new(
-        dataset,
-        SnippetOptions {
-            height: d.height,
-            width: d.width,
-            augment: d.augment,
-            seed: config.run.seed,
-        },
-    )?;
+    let loader = SnippetLoader::new(dataset, snippet)?;
     Ok(Arc::new(loader))
 }
 
@@ -420,6 +435,22 @@ pub fn train(
         trainer.restore(&r.model, &r.optimizer, s.step, &r.location)?;
         (epoch, skip) = (s.epoch, s.batches_done);
     }
+    // One source for the whole run, so decoders start once and work across epoch ends:
+    // every remaining batch of every epoch, in order, tagged with its epoch.
+    let groups = {
+        let (seed, first_epoch, first_skip) = (config.run.seed, epoch, skip as usize);
+        (first_epoch..)
+            .flat_map(move |e| {
+                let skip = if e == first_epoch { first_skip } else { 0 };
+                epoch_batches(n, seed, e as u64, 0, 1, batch_size)
+                    .into_iter()
+                    .skip(skip)
+                    .map(move |g| Ok::<_, TrainError>((e, g)))
+            })
+            .take((total_steps - trainer.step) as usize)
+    };
+    let plan = SourcePlan::from_config(config, loader.clone())?;
+    let mut source = BatchSource::start(plan, groups, config.data.prefetch_batches)?;
     observer.on_start(&RunInfo {
         dataset: loader.dataset().describe(),
         snippets: n,
@@ -428,6 +459,7 @@ pub fn train(
         run_location: sink.run_location(),
         pretrained,
         resumed_from: resume.as_ref().map(|r| r.state.step),
+        data_source: source.description().to_string(),
     });
     let mut last = resume.as_ref().map(|r| r.state.last).unwrap_or_default();
     drop(resume);
@@ -450,29 +482,27 @@ pub fn train(
             config.optim.lr_gamma,
             epoch,
         );
-        let groups = epoch_batches(n, config.run.seed, epoch as u64, 0, 1, batch_size);
-        let remaining = (total_steps - trainer.step) as usize;
         // A resumed epoch continues after the batches its checkpoint had applied.
-        let groups: Vec<_> = groups
-            .into_iter()
-            .skip(skip as usize)
-            .take(remaining)
-            .collect();
+        let in_epoch = (per_epoch - skip).min(total_steps - trainer.step);
         let mut batches_done = std::mem::take(&mut skip);
-        let mut prefetch = Prefetcher::start(
-            loader.clone(),
-            groups,
-            config.data.loader_threads,
-            config.data.prefetch_batches,
-        )?;
-        loop {
+        for _ in 0..in_epoch {
             let t0 = Instant::now();
-            let Some(batch) = prefetch.next_batch() else {
-                break;
+            let Some((item, waited)) = source.next_batch() else {
+                return Err(TrainError::Runtime(format!(
+                    "the batch source ended before step {}",
+                    trainer.step + 1
+                )));
             };
-            let batch = batch?;
-            let waited = t0.elapsed().as_secs_f64();
-            let metrics = trainer.train_step(&batch, lr)?;
+            let (batch_epoch, batch) = item?;
+            if batch_epoch != epoch {
+                return Err(TrainError::Runtime(format!(
+                    "step {}: a batch of epoch {batch_epoch} arrived in epoch {epoch}",
+                    trainer.step + 1
+                )));
+            }
+            let waited = waited.as_secs_f64();
+            let snippets = batch.indices.len();
+            let metrics = trainer.train_step(batch, lr)?;
             batches_done += 1;
             let secs = t0.elapsed().as_secs_f64();
             first.get_or_insert(metrics);
@@ -485,7 +515,7 @@ pub fn train(
                 metrics,
                 step_seconds: secs,
                 data_wait_seconds: waited,
-                images_per_second: batch.indices.len() as f64 / secs.max(1e-9),
+                images_per_second: snippets as f64 / secs.max(1e-9),
             });
             let periodic =
                 config.run.checkpoint_every > 0 && trainer.step % config.run.checkpoint_every == 0;
@@ -503,7 +533,6 @@ pub fn train(
                 )?;
             }
         }
-        drop(prefetch);
         let epoch_done = batches_done == per_epoch;
         observer.on_epoch_end(epoch, trainer.step);
         // Checkpoint at each epoch end and at the end of the run.
@@ -527,6 +556,8 @@ pub fn train(
         }
         epoch += 1;
     }
+    let data_wait = source.wait();
+    drop(source);
     Ok(RunSummary {
         steps: trainer.step,
         epochs_started: epoch,
@@ -534,5 +565,6 @@ pub fn train(
         last,
         last_checkpoint,
         seconds: started.elapsed().as_secs_f64(),
+        data_wait,
     })
 }

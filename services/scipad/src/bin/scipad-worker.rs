@@ -1,6 +1,10 @@
 //! `scipad-worker`: trains SCIPaD. With `--coord ADDR` (or a launcher's `MASTER_ADDR`) it
 //! joins a data-parallel run; without, it trains on its own on a dataset path. Either way it
 //! exits 0 when the run is done.
+//!
+//! `scipad-worker decode --pool NAME --slot I --config decode.json` runs one decode worker
+//! (the `scipad-decode` command line): the trainer starts its `--decoders` that way, and a
+//! sidecar can run the same image.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -10,6 +14,7 @@ use anyhow::Context;
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use scipad_train::backend::{compiled_backends, open_device};
+use scipad_train::batch_source::{decode_config, use_own_binary_for_decoders, Decoders};
 use scipad_train::config::BackendKind;
 use scipad_train::trainer::{train, RunInfo, StepReport, TrainObserver};
 use scipad_train::TrainConfig;
@@ -85,6 +90,18 @@ struct Args {
     /// Seconds to keep retrying an unreachable coordinator or peer (with back-off).
     #[arg(long, default_value_t = 60)]
     connect_timeout: u64,
+    /// Decode processes feeding the trainer through shared memory: K, or auto (the cores
+    /// less two, at most 12; none on two cores); 0 = decode in-process [config: data.decoders].
+    #[arg(long, value_name = "K|auto")]
+    decoders: Option<String>,
+    /// Connect to K decoders started separately (sidecars: `scipad-worker decode --pool NAME
+    /// --slot I --config decode.json` for I in 0..K) instead of starting them
+    /// [config: data.decoder_service].
+    #[arg(long, value_name = "NAME")]
+    decoder_service: Option<String>,
+    /// Print the decoders' configuration (the JSON a sidecar's --config reads) and exit.
+    #[arg(long)]
+    print_decode_config: bool,
 }
 
 impl Args {
@@ -114,7 +131,20 @@ impl Args {
         if self.resume {
             all.push("run.resume=\"always\"".into());
         }
+        if let Some(d) = self.decoders()? {
+            all.push(format!("data.decoders={}", quote(&d.to_string())));
+        }
+        if let Some(s) = &self.decoder_service {
+            all.push(format!("data.decoder_service={}", quote(s)));
+        }
         Ok(all)
+    }
+
+    fn decoders(&self) -> anyhow::Result<Option<Decoders>> {
+        self.decoders
+            .as_deref()
+            .map(|d| d.parse::<Decoders>().map_err(|e| anyhow::anyhow!("--decoders: {e}")))
+            .transpose()
     }
 }
 
@@ -181,6 +211,7 @@ impl TrainObserver for Progress {
             total_steps = info.total_steps,
             run = %info.run_location,
             resumed_from = info.resumed_from.unwrap_or(0),
+            data = %info.data_source,
             "training starts"
         );
         for line in &info.pretrained {
@@ -210,6 +241,13 @@ impl TrainObserver for Progress {
                 r.metrics.loss, r.images_per_second
             ));
         }
+        // Every step's wait for its batch (RUST_LOG=debug); the step lines below carry it too.
+        tracing::debug!(
+            step = r.step,
+            data_wait_ms = format!("{:.2}", r.data_wait_seconds * 1e3),
+            step_ms = format!("{:.1}", r.step_seconds * 1e3),
+            "step timing"
+        );
         if r.step % self.log_every == 0 || r.step == r.total_steps {
             tracing::info!(
                 step = r.step,
@@ -246,10 +284,12 @@ fn run_distributed(
         || args.batch_size.is_some()
         || args.name.is_some()
         || args.resume
+        || args.print_decode_config
     {
         anyhow::bail!(
-            "--set, --max-steps, --batch-size, --name and --resume belong to the coordinator, which sends the run's \
-             configuration; give them to scipad-coord"
+            "--set, --max-steps, --batch-size, --name, --resume and --print-decode-config belong to the \
+             coordinator, which sends the run's configuration; give them to scipad-coord (for \
+             --print-decode-config: scipad-worker --config RUN.toml --print-decode-config)"
         );
     }
     let backend = args
@@ -283,6 +323,8 @@ fn run_distributed(
         data: args.data.clone(),
         store: args.store.clone(),
         rank: args.rank.or(launch.rank),
+        decoders: args.decoders()?,
+        decoder_service: args.decoder_service.clone(),
         config_digest,
         connect_patience: std::time::Duration::from_secs(args.connect_timeout),
     };
@@ -299,6 +341,9 @@ fn run_distributed(
         world = summary.world_size,
         steps = summary.steps,
         checksum = %summary.last_checksum,
+        data_wait_s = format!("{:.2}", summary.data_wait.total_seconds),
+        data_wait_mean_ms = format!("{:.1}", summary.data_wait.mean_seconds() * 1e3),
+        data_wait_max_ms = format!("{:.1}", summary.data_wait.max_seconds * 1e3),
         "run done"
     );
     Ok(())
@@ -364,6 +409,14 @@ fn run(args: Args) -> anyhow::Result<()> {
         print!("{}", config.to_toml());
         return Ok(());
     }
+    if args.print_decode_config {
+        let decode = decode_config(&config)?;
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&decode).expect("a DecodeConfig serialises")
+        );
+        return Ok(());
+    }
     init_logging(&args.log_format)?;
     tracing::info!(config = %config.to_json(), "effective configuration");
     let compiled: Vec<&str> = compiled_backends().iter().map(|b| b.name()).collect();
@@ -388,6 +441,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         first_loss = summary.first.loss,
         last_loss = summary.last.loss,
         seconds = format!("{:.1}", summary.seconds),
+        data_wait_s = format!("{:.2}", summary.data_wait.total_seconds),
+        data_wait_mean_ms = format!("{:.1}", summary.data_wait.mean_seconds() * 1e3),
+        data_wait_max_ms = format!("{:.1}", summary.data_wait.max_seconds * 1e3),
         checkpoint = summary.last_checkpoint.as_deref().unwrap_or_default(),
         "training done"
     );
@@ -395,6 +451,16 @@ fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
+    // `scipad-worker decode ...`: one decode worker, started by our own pool or as a sidecar.
+    if std::env::args_os().nth(1).is_some_and(|a| a == "decode") {
+        let args = std::iter::once(std::ffi::OsString::from("scipad-worker decode"))
+            .chain(std::env::args_os().skip(2));
+        return scipad_decode::cli::main_with_args(args);
+    }
+    // Our decoders are this binary (`SCIPAD_DECODE_BIN` picks another, e.g. scipad-decode).
+    if std::env::var_os("SCIPAD_DECODE_BIN").is_none() {
+        use_own_binary_for_decoders("decode");
+    }
     let args = Args::parse();
     match run(args) {
         Ok(()) => std::process::ExitCode::SUCCESS,
