@@ -577,9 +577,13 @@ mod tests {
     }
 
     #[test]
-    #[ignore = "flaky: in one of three CI runs the teacher decoder got no gradient (all samples augmented?); see the session-5 note"]
     fn framework_step_reaches_every_network_and_moves_the_depth_range() {
-        let c = config(&[]);
+        // Auto-masking off: on this tiny batch at random initialisation the identity error can
+        // beat the warped error at every pixel of a scale (or of all of them), and the release
+        // preset has no smoothness term, so that scale's decoder head (or the whole teacher)
+        // gets no gradient. That happened for 3 of 24 seeds (the flex generator is one per
+        // process, so tests running beside this one change its draws).
+        let c = config(&["loss.automask=false"]);
         let device = Device::flex().autodiff();
         device.seed(3);
         let (model, _) = build_model(&c.model, &device).unwrap();
