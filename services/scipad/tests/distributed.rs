@@ -475,8 +475,9 @@ fn one_step_on_wgpu() {
     assert!(finish(c, "coordinator", LIMIT).status.success());
 }
 
-/// Runs a coordinator and two workers to the end; returns the coordinator's log.
-fn run_two(dir: &Path, extra: &[&str]) -> String {
+/// Runs a coordinator and two workers (`workers[r]`: extra flags of worker r) to the end;
+/// returns the coordinator's log and the workers' logs.
+fn run_two(dir: &Path, extra: &[&str], workers: [&[&str]; 2]) -> (String, Vec<String>) {
     let port = free_port();
     let mut a = args(&[
         "--workers",
@@ -494,25 +495,44 @@ fn run_two(dir: &Path, extra: &[&str]) -> String {
     ]);
     a.extend_from_slice(extra);
     let c = coord(&a, port, dir);
-    let ws: Vec<Child> = (0..2)
-        .map(|_| worker(&["--data", "synth", "--store", "store"], port, dir))
+    let ws: Vec<Child> = workers
+        .iter()
+        .map(|own| {
+            let mut a = vec!["--data", "synth", "--store", "store"];
+            a.extend_from_slice(own);
+            worker(&a, port, dir)
+        })
         .collect();
+    let mut logs = Vec::new();
     for w in ws {
         let o = finish(w, "worker", LIMIT);
         assert!(o.status.success(), "worker:\n{}", text(&o));
+        logs.push(text(&o));
     }
     let o = finish(c, "coordinator", LIMIT);
     assert!(o.status.success(), "coordinator:\n{}", text(&o));
-    text(&o)
+    (text(&o), logs)
 }
 
+/// Also the decode workers' check in a data-parallel run: the uninterrupted reference run
+/// loads its batches through decoders (rank by rank: 1 and 2 decoder processes), the other
+/// in-process, and both must end on the same bits.
 #[test]
 fn a_resumed_distributed_run_continues_the_leases_and_ends_on_the_same_weights() {
     let dir = tempfile::tempdir().unwrap();
     // 6 snippets, 2 workers × batch 1: 3 steps per epoch, 6 in all.
     synth(dir.path(), 8);
-    run_two(dir.path(), &["--set", "run.name=part", "--max-steps", "4"]);
-    let log = run_two(dir.path(), &["--set", "run.name=part", "--resume"]);
+    let in_process: [&[&str]; 2] = [&["--decoders", "0"], &["--decoders", "0"]];
+    run_two(
+        dir.path(),
+        &["--set", "run.name=part", "--max-steps", "4"],
+        in_process,
+    );
+    let (log, _) = run_two(
+        dir.path(),
+        &["--set", "run.name=part", "--resume"],
+        in_process,
+    );
     assert!(log.contains("resuming"), "{log}");
     let report: serde_json::Value = serde_json::from_slice(
         &std::fs::read(dir.path().join("store/runs/part/coordinator.json")).unwrap(),
@@ -523,7 +543,17 @@ fn a_resumed_distributed_run_continues_the_leases_and_ends_on_the_same_weights()
     // This coordinator served steps 5 and 6: the last two batches of epoch 1.
     assert_eq!(report["steps"].as_array().unwrap().len(), 2);
     assert_eq!(report["ledger"][1].as_array().unwrap().len(), 4);
-    run_two(dir.path(), &["--set", "run.name=full"]);
+    let (_, logs) = run_two(
+        dir.path(),
+        &["--set", "run.name=full"],
+        [&["--decoders", "1"], &["--decoders", "2"]],
+    );
+    for (log, k) in logs.iter().zip([1, 2]) {
+        assert!(
+            log.contains(&format!("{k} decoder process(es)")),
+            "a worker did not use its decoders:\n{log}"
+        );
+    }
     let store = dir.path().join("store");
     let (part, full) = (parameters(&store, "part", 6), parameters(&store, "full", 6));
     assert_eq!(part.len(), full.len());
@@ -531,6 +561,7 @@ fn a_resumed_distributed_run_continues_the_leases_and_ends_on_the_same_weights()
         part.iter()
             .zip(&full)
             .all(|(a, b)| a.to_bits() == b.to_bits()),
-        "the resumed run's weights differ from the uninterrupted run's"
+        "the resumed run's weights (in-process loading) differ from the uninterrupted run's \
+         (decode workers)"
     );
 }
