@@ -1,7 +1,11 @@
-//! Shared by the observability tests (metrics.rs, status_page.rs): real processes on
-//! loopback, plain HTTP/1.1 requests, and waiting with deadlines.
+//! Shared by the observability tests (metrics.rs, status_page.rs, quickstart*.rs): real
+//! processes on loopback, plain HTTP/1.1 requests, and waiting with deadlines; the browser
+//! in `browser`, the quickstart's runs in `quickstart`.
 
 #![allow(dead_code)]
+
+pub mod browser;
+pub mod quickstart;
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::SocketAddr;
