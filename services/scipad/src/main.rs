@@ -29,8 +29,9 @@ enum Command {
     /// The whole product on one machine: renders the synthetic KITTI-layout dataset (or
     /// takes --kitti PATH), starts the coordinator, the workers and the evaluation service as
     /// separate processes on loopback, trains, evaluates the final checkpoint and prints the
-    /// metrics table and the report's path. Ctrl-C stops every service; running it again
-    /// resumes the run.
+    /// metrics table and the report's path. The coordinator's status page and metrics are
+    /// served meanwhile on a printed URL (--status; --linger keeps them up after the table).
+    /// Ctrl-C stops every service; running it again resumes the run.
     Quickstart(quickstart::QuickstartArgs),
     /// Render a synthetic dataset in the KITTI Raw and KITTI Odometry layouts.
     Synth(SynthArgs),

@@ -8,6 +8,13 @@
 //! evaluation service's result of the final checkpoint, stops the service and prints the
 //! metrics table and the HTML report's path.
 //!
+//! `--status ADDR` (default: a free loopback port) is the coordinator's `--metrics`: its
+//! status page and Prometheus metrics, printed as a URL once it is up; each worker and the
+//! evaluation service serve their own `/metrics` on a free port of the same host. The
+//! coordinator then keeps serving after the run ends (its `--linger`) until the quickstart
+//! has printed the table and waited `--linger SECS`, and stops it with SIGINT, which ends a
+//! coordinator's linger cleanly.
+//!
 //! Every child runs in its own process group (a terminal's Ctrl-C reaches only this
 //! process, which then stops each group in order) and dies with this process
 //! (`PR_SET_PDEATHSIG`). Their output goes, whole lines, into `<out>/logs/<name>.log`; the
@@ -21,6 +28,7 @@
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::fs::File;
 use std::io::{BufRead, BufReader, IsTerminal, Read, Write};
+use std::net::SocketAddr;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -41,6 +49,9 @@ pub const RUN: &str = "quickstart";
 const TAIL_LINES: usize = 25;
 /// Exit status after Ctrl-C (128 + SIGINT, the shell's convention).
 pub const EXIT_INTERRUPTED: u8 = 130;
+/// The coordinator's `--linger` with `--status`: longer than any run, since the quickstart
+/// ends it (SIGINT) once the evaluation is printed and its own `--linger` is over.
+const COORD_LINGER_SECS: u64 = 7 * 24 * 3600;
 
 /// `scipad quickstart`: train and evaluate on one machine with every service as its own
 /// process.
@@ -105,9 +116,31 @@ pub struct QuickstartArgs {
     /// (repeatable; `scipad-worker --print-config` lists them).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+    /// Serve the coordinator's status page on http://ADDR/ and its Prometheus metrics on
+    /// http://ADDR/metrics (port 0 = a free port; the URL is printed); each worker and the
+    /// evaluation service also serve /metrics on a free port of the same host. `off`: no
+    /// HTTP servers.
+    #[arg(long, default_value = "127.0.0.1:0", value_name = "ADDR|off")]
+    pub status: String,
+    /// Keep the status page up this many seconds after the metrics table is printed
+    /// (Ctrl-C ends it early, with exit status 0).
+    #[arg(long, default_value_t = 0, value_name = "SECS")]
+    pub linger: u64,
     /// Show every line the services log (they are always in <out>/logs/).
     #[arg(long, short)]
     pub verbose: bool,
+}
+
+/// `--status`: an address, or `off`.
+fn parse_status(s: &str) -> Result<Option<SocketAddr>> {
+    if s.eq_ignore_ascii_case("off") {
+        return Ok(None);
+    }
+    s.parse().map(Some).map_err(|_| {
+        anyhow::anyhow!(
+            "--status `{s}`: expected HOST:PORT (e.g. 127.0.0.1:8787; port 0 = any free port) or off"
+        )
+    })
 }
 
 /// The four binaries of the `scipad` package, next to each other.
@@ -674,8 +707,17 @@ impl Supervisor {
     /// Stops every service still running: SIGTERM to its process group, SIGKILL after a
     /// grace period, then reaps it. Later services first (evaluator, workers, coordinator).
     fn stop_all(&mut self) {
-        let running: Vec<usize> = (0..self.services.len())
+        let all: Vec<usize> = (0..self.services.len()).collect();
+        self.stop(&all);
+        self.bar.finish_and_clear();
+    }
+
+    /// Stops the services `which` (indices in start order) as `stop_all` does.
+    fn stop(&mut self, which: &[usize]) {
+        let running: Vec<usize> = which
+            .iter()
             .rev()
+            .copied()
             .filter(|&i| self.services[i].status.is_none())
             .collect();
         for &i in &running {
@@ -698,11 +740,29 @@ impl Supervisor {
             }
         }
         // Anything a service started in its group (decode workers) goes with it.
-        for s in &self.services {
-            signal_group(s, libc::SIGKILL);
+        for &i in which {
+            signal_group(&self.services[i], libc::SIGKILL);
         }
         self.drain(Duration::from_secs(2));
-        self.bar.finish_and_clear();
+    }
+
+    /// Ends the coordinator's linger (SIGINT: it stops serving and exits 0), waits for it
+    /// briefly, then stops whatever is left as `stop_all` does.
+    fn stop_coordinator(&mut self, coord: usize) {
+        signal_group(&self.services[coord], libc::SIGINT);
+        let until = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < until {
+            if let Ok(Some(st)) = self.services[coord].child.try_wait() {
+                self.services[coord].status = Some(st);
+                break;
+            }
+            match self.rx.recv_timeout(Duration::from_millis(50)) {
+                Ok(Event::Line { child, text, .. }) => self.echo(child, &text),
+                Ok(Event::Eof { child }) => self.services[child].open_streams -= 1,
+                Err(_) => {}
+            }
+        }
+        self.stop_all();
     }
 
     /// Stops everything and turns `stop` into the error (or interruption) to report.
@@ -779,8 +839,9 @@ fn strip_timestamp(line: &str) -> &str {
 
 /// The lines shown without --verbose: warnings, errors and the services' milestones.
 fn notable(line: &str) -> bool {
-    const MILESTONES: [&str; 10] = [
+    const MILESTONES: [&str; 11] = [
         "coordinator listening",
+        "metrics on http://",
         "worker joined",
         "rendezvous complete",
         "resum",
@@ -833,6 +894,10 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
     }
     if args.steps == 0 {
         bail!("--steps must be at least 1");
+    }
+    let status = parse_status(&args.status)?;
+    if status.is_none() && args.linger > 0 {
+        bail!("--linger keeps the status page up, which --status off turns off");
     }
     let preset: Preset = args
         .preset
@@ -936,6 +1001,9 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
             ]
             .map(String::from),
         );
+        if let Some(s) = status {
+            a.extend(["--metrics".into(), SocketAddr::new(s.ip(), 0).to_string()]);
+        }
         if once {
             a.push("--once".into());
         }
@@ -943,6 +1011,8 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
     };
 
     let mut sup = Supervisor::new(PathBuf::from("logs"), args.verbose);
+    // The coordinator while it still serves the status page, and the page's URL.
+    let mut serving: Option<(usize, String)> = None;
     let final_step = match resumed {
         Some(step) if step >= total => {
             eprintln!("[quickstart] already done: run {RUN} is at step {step} of {total} ({})", abs(Path::new("store")).display());
@@ -959,11 +1029,11 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
                 Some(step) => eprintln!("[quickstart] resuming run {RUN} from its checkpoint at step {step} (of {total})"),
                 None => eprintln!("[quickstart] training run {RUN}: {total} steps, {} workers x batch {} at {height}x{width}, {snippets} snippets ({per_epoch} steps per epoch), backend {}", args.workers, args.batch_size, args.backend),
             }
-            train(&mut sup, &bins, &args, &data, &overrides, &store, total, resumed, &eval_args(false))?;
+            serving = train(&mut sup, &bins, &args, status, &data, &overrides, &store, total, resumed, &eval_args(false))?;
             total
         }
     };
-    drop(sup);
+    sup.bar.finish_and_clear();
     let result = eval_result(&store, final_step)?
         .with_context(|| format!("step {final_step} has no evaluation result in the store"))?;
     print_metrics(&result, &data);
@@ -980,23 +1050,59 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
         bail!("the evaluation of step {final_step} wrote no report ({} is missing)", abs(&report).display());
     }
     println!("logs: {}", abs(Path::new("logs")).display());
+    match serving {
+        Some((coord, url)) => {
+            linger(&mut sup, coord, &url, args.linger)?;
+            sup.stop_coordinator(coord);
+            eprintln!("[quickstart] the status page is down (coordinator stopped)");
+        }
+        None if args.linger > 0 => {
+            eprintln!("[quickstart] --linger: no status page to keep up (the run was already done, so no coordinator ran)");
+        }
+        None => {}
+    }
+    Ok(())
+}
+
+/// `--linger`: the coordinator keeps serving the status page for `secs` seconds, or until
+/// Ctrl-C (which here ends only the wait: the run is done, so the exit status stays 0).
+fn linger(sup: &mut Supervisor, coord: usize, url: &str, secs: u64) -> Result<()> {
+    if secs == 0 {
+        return Ok(());
+    }
+    eprintln!("[quickstart] lingering: the status page stays up at {url} for {secs} s (Ctrl-C ends it)");
+    let until = Instant::now() + Duration::from_secs(secs);
+    while Instant::now() < until && sup.services[coord].status.is_none() {
+        match sup.next(Duration::from_millis(100), &|i| i == coord) {
+            Err(Stop::Interrupted(_)) => {
+                STOP_SIGNAL.store(0, Ordering::SeqCst);
+                eprintln!("[quickstart] interrupted: ending the linger early");
+                break;
+            }
+            Err(stop) => return Err(sup.fail(stop, "The run and its evaluation are complete.")),
+            Ok(Some(Event::Line { child, text, .. })) => sup.echo(child, &text),
+            Ok(_) => {}
+        }
+    }
     Ok(())
 }
 
 /// Coordinator, workers, evaluation service: trains to `total` and waits for the final
-/// checkpoint's evaluation.
+/// checkpoint's evaluation. With `status`, the coordinator is left serving its status page:
+/// returns its index and the page's URL.
 #[allow(clippy::too_many_arguments)]
 fn train(
     sup: &mut Supervisor,
     bins: &Bins,
     args: &QuickstartArgs,
+    status: Option<SocketAddr>,
     data: &DataPlan,
     overrides: &[String],
     store: &BlockingStore,
     total: u64,
     resumed: Option<u64>,
     eval_args: &[String],
-) -> Result<()> {
+) -> Result<Option<(usize, String)>> {
     let hint = format!(
         "Run the same command again to resume from the last checkpoint ({}).",
         abs(Path::new("store")).display()
@@ -1007,6 +1113,14 @@ fn train(
         "--listen".into(),
         "127.0.0.1:0".into(),
     ];
+    if let Some(s) = status {
+        coord_args.extend([
+            "--metrics".into(),
+            s.to_string(),
+            "--linger".into(),
+            COORD_LINGER_SECS.to_string(),
+        ]);
+    }
     for o in overrides {
         coord_args.push("--set".into());
         coord_args.push(o.clone());
@@ -1022,21 +1136,32 @@ fn train(
     sup.bar.set_message("coordinator: indexing the dataset, building the initial weights");
     sup.bar.enable_steady_tick(Duration::from_millis(200));
 
-    // The coordinator prints its bound address once it is ready for workers.
-    let address = loop {
+    // The coordinator prints its bound address once it is ready for workers, then (with
+    // --metrics) its status page's.
+    let mut address: Option<String> = None;
+    let mut status_url: Option<String> = None;
+    while address.is_none() || (status.is_some() && status_url.is_none()) {
         match sup.next(Duration::from_millis(100), &|_| false) {
             Err(stop) => return Err(sup.fail(stop, &hint)),
             Ok(Some(Event::Line { child, stdout, text })) => {
                 if child == coord && stdout {
                     if let Some(a) = text.strip_prefix("scipad-coord: listening on ") {
-                        break a.trim().to_string();
+                        address = Some(a.trim().to_string());
+                        continue;
+                    }
+                    if let Some(rest) = text.strip_prefix("scipad-coord: status page on ") {
+                        let url = rest.split_whitespace().next().unwrap_or(rest).to_string();
+                        sup.say(&format!("[quickstart] status page: {url} (metrics: {url}metrics)"));
+                        status_url = Some(url);
+                        continue;
                     }
                 }
                 sup.echo(child, &text);
             }
             Ok(_) => {}
         }
-    };
+    }
+    let address = address.expect("the loop ends with an address");
     let mut workers = Vec::new();
     for rank in 0..args.workers {
         let w: Vec<String> = [
@@ -1056,6 +1181,9 @@ fn train(
         if let Some(k) = &args.decoders {
             w.extend(["--decoders".to_string(), k.clone()]);
         }
+        if let Some(s) = status {
+            w.extend(["--metrics".to_string(), SocketAddr::new(s.ip(), 0).to_string()]);
+        }
         workers.push(sup.start(&format!("worker{rank}"), &bins.worker, &w)?);
     }
     let eval = sup.start("eval", &bins.eval, eval_args)?;
@@ -1068,10 +1196,22 @@ fn train(
     // Workers leave right after the last commit, possibly before the coordinator; one that
     // left early would be reported by the coordinator (missed heartbeats).
     let not_eval = |i: usize| i != eval;
+    // With --status the coordinator lingers after the run: its `run complete` line ends
+    // training (it is logged after coordinator.json is written).
+    let mut run_complete = false;
     loop {
         match sup.next(Duration::from_millis(100), &not_eval) {
             Err(stop) => return Err(sup.fail(stop, &hint)),
             Ok(Some(Event::Line { child, text, .. })) => {
+                if child == coord && status.is_some() {
+                    if text.contains(" run complete") {
+                        run_complete = true;
+                    } else if text.contains(" run failed") {
+                        // It would linger with the failure: SIGINT ends that, it exits
+                        // non-zero, and the next round reports it with its log.
+                        signal_group(&sup.services[coord], libc::SIGINT);
+                    }
+                }
                 // The fields after the message (the span before it has its own `step=`).
                 if let (true, Some((_, fields))) =
                     (child == coord, text.split_once("step committed"))
@@ -1098,7 +1238,7 @@ fn train(
             }
             Ok(_) => {}
         }
-        if sup.services[coord].status.is_some() {
+        if run_complete || sup.services[coord].status.is_some() {
             break;
         }
     }
@@ -1137,9 +1277,16 @@ fn train(
             Ok(_) => {}
         }
     }
-    // The evaluation service has nothing left to do: stop it.
-    sup.stop_all();
-    Ok(())
+    // The evaluation service has nothing left to do: stop it (and with --status, leave the
+    // coordinator serving the page).
+    if status.is_some() && sup.services[coord].status.is_none() {
+        sup.stop(&[eval]);
+        sup.bar.finish_and_clear();
+        Ok(status_url.map(|url| (coord, url)))
+    } else {
+        sup.stop_all();
+        Ok(None)
+    }
 }
 
 // ---------------------------------------------------------------------------------------
