@@ -78,6 +78,36 @@ fn check_shape(
     }
 }
 
+/// `a · b` for a small inner dimension (the 3×3 / 3×4 camera matrices), written as a sum of
+/// broadcast products instead of a matmul.
+///
+/// GPU matmul kernels (cubecl's tensor-core tiles) read f32 operands as TF32, a 10-bit
+/// mantissa: `K · T · points` then moves a projected pixel by up to ~0.3 px at 640 px, and
+/// `K⁻¹ · [x; y; 1]` bends the rays alike. Element-wise products and sums stay f32 on every
+/// backend, and with an inner dimension of 3 or 4 they are also cheaper than a GEMM tile.
+/// Batch dimensions of size 1 broadcast.
+///
+/// # Shapes
+/// - `a`: `[B or 1, M, K]`, `b`: `[B or 1, K, N]`
+/// - returns `[B, M, N]`
+///
+/// # Panics
+/// If the inner dimensions differ or are zero.
+pub fn small_matmul(a: Tensor<3>, b: Tensor<3>) -> Tensor<3> {
+    let [ba, m, k] = a.dims();
+    let [bb, kb, n] = b.dims();
+    assert!(
+        k == kb && k > 0,
+        "small_matmul: inner dimensions {k} and {kb} must agree and be non-zero"
+    );
+    (0..k)
+        .map(|j| {
+            a.clone().slice([0..ba, 0..m, j..j + 1]) * b.clone().slice([0..bb, j..j + 1, 0..n])
+        })
+        .reduce(|acc, term| acc + term) // [B, M, N]
+        .expect("k > 0")
+}
+
 /// Turns a depth map into homogeneous camera-frame points: `P = depth · K⁻¹ · [x, y, 1]ᵀ`.
 #[derive(Debug, Clone)]
 pub struct BackprojectDepth {
@@ -141,11 +171,8 @@ impl BackprojectDepth {
         )?;
         let n = self.height * self.width;
         let device = depth.device();
-        let grid = self
-            .pixel_grid(&device)
-            .unsqueeze_dim::<3>(0)
-            .repeat_dim(0, b); // [B, 3, HW]
-        let rays = inv_k.slice([0..b, 0..3, 0..3]).matmul(grid); // [B, 3, HW]
+        let grid = self.pixel_grid(&device).unsqueeze_dim::<3>(0); // [1, 3, HW]
+        let rays = small_matmul(inv_k.slice([0..b, 0..3, 0..3]), grid); // [B, 3, HW]
         let points = depth.reshape([b, 1, n]) * rays; // [B, 3, HW]
         let ones = Tensor::<3>::ones([b, 1, n], &device);
         Ok(Tensor::cat(vec![points, ones], 1)) // [B, 4, HW]
@@ -196,8 +223,8 @@ impl Project3D {
         )?;
         check_shape("Project3D k", &[Some(b), Some(4), Some(4)], &k.dims())?;
         check_shape("Project3D t", &[Some(b), Some(4), Some(4)], &t.dims())?;
-        let p = k.matmul(t).slice([0..b, 0..3, 0..4]); // [B, 3, 4]
-        let cam = p.matmul(points); // [B, 3, HW]
+        let p = small_matmul(k.slice([0..b, 0..3, 0..4]), t); // [B, 3, 4]
+        let cam = small_matmul(p, points); // [B, 3, HW]
         let xy = cam.clone().slice([0..b, 0..2, 0..h * w]); // [B, 2, HW]
         let z = cam.slice([0..b, 2..3, 0..h * w]).add_scalar(self.eps); // [B, 1, HW]
         let pix = (xy / z).reshape([b, 2, h, w]).permute([0, 2, 3, 1]); // [B, H, W, 2]

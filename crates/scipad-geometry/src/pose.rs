@@ -18,6 +18,8 @@
 
 use burn::prelude::*;
 
+use crate::camera::small_matmul;
+
 /// Monodepth2's guard against dividing by a zero angle.
 pub const AXISANGLE_EPS: f64 = 1e-7;
 
@@ -120,11 +122,12 @@ pub fn transformation_from_parameters(
     invert: bool,
 ) -> Tensor<3> {
     let r = rot_from_axisangle(axisangle);
+    // Element-wise products, not a matmul: f32 on every backend (see `small_matmul`).
     if invert {
         let r_t = r.swap_dims(1, 2);
         let t = translation_matrix(translation.neg());
-        r_t.matmul(t)
+        small_matmul(r_t, t)
     } else {
-        translation_matrix(translation).matmul(r)
+        small_matmul(translation_matrix(translation), r)
     }
 }

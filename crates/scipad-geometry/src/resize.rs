@@ -12,7 +12,10 @@
 //! where each row of `Ry` / `Rx` holds the (at most two) interpolation weights of one output
 //! row / column. Matrix products have a backward on every backend, so the gradient is correct
 //! everywhere. The matrices are built on the host (and cached per `(in, out, align_corners)`)
-//! and uploaded to the input's device at each call.
+//! and uploaded to the input's device at each call. Upsampling by an integer factor with
+//! `align_corners = false` (the loss's disparities) skips the matrices: each output sample is
+//! a blend of two shifted copies of the input, the same weights in plain f32 (a GPU matmul
+//! would read its f32 operands as TF32, a 10-bit mantissa) and O(output) work.
 //!
 //! # Conventions (identical to PyTorch's `F.interpolate(mode="bilinear", antialias=False)`
 //! with an explicit output size)
@@ -151,6 +154,26 @@ pub fn resize_bilinear(
             output: output_size,
         });
     }
+    // Integer-factor upsampling with half-pixel centres (the loss's disparities: ×2, ×4, ×8)
+    // as per-phase blends of shifted copies: plain f32 (GPU matmuls read f32 as TF32), and
+    // two reads per output sample instead of a dense row of `in` weights.
+    let integer =
+        |input: usize, output: usize| !align_corners && output > input && output % input == 0;
+    if integer(in_h, out_h) || integer(in_w, out_w) {
+        let x = if integer(in_w, out_w) {
+            upsample_integer(x, 3, out_w / in_w)
+        } else {
+            x
+        };
+        let x = if integer(in_h, out_h) {
+            upsample_integer(x, 2, out_h / in_h)
+        } else {
+            x
+        };
+        // Any axis left over (not an integer upsampling) goes through the matrices.
+        return resize_bilinear(x, output_size, align_corners);
+    }
+
     let device = x.device();
     let n = batch * channels;
 
@@ -177,6 +200,41 @@ pub fn resize_bilinear(
     };
 
     Ok(x.reshape([batch, channels, out_h, out_w]))
+}
+
+/// Upsampling by an integer `factor` along `dim` (2 = height, 3 = width) with half-pixel
+/// centres, exactly PyTorch's rule (and [`interpolation_matrix`]'s weights): output sample
+/// `i · factor + r` reads `src = i + δ_r` with `δ_r = (r + 0.5) / factor − 0.5`, i.e. blends
+/// input `i` with its left (`δ_r < 0`) or right neighbour, edges clamped (replicated).
+fn upsample_integer(x: Tensor<4>, dim: usize, factor: usize) -> Tensor<4> {
+    let mut dims = x.dims();
+    let n = dims[dim];
+    let padded = Tensor::cat(
+        vec![
+            x.clone().narrow(dim, 0, 1),
+            x.clone(),
+            x.narrow(dim, n - 1, 1),
+        ],
+        dim,
+    ); // n + 2 along dim
+    let left = padded.clone().narrow(dim, 0, n); // input i − 1
+    let centre = padded.clone().narrow(dim, 1, n); // input i
+    let right = padded.narrow(dim, 2, n); // input i + 1
+    let phases: Vec<Tensor<5>> = (0..factor)
+        .map(|r| {
+            let delta = (r as f64 + 0.5) / factor as f64 - 0.5;
+            let (a, b, lambda) = if delta < 0.0 {
+                (&left, &centre, 1.0 + delta)
+            } else {
+                (&centre, &right, delta)
+            };
+            // The weights as f32, like the matrix entries.
+            let (wa, wb) = ((1.0 - lambda) as f32, lambda as f32);
+            (a.clone().mul_scalar(wa) + b.clone().mul_scalar(wb)).unsqueeze_dim::<5>(dim + 1)
+        })
+        .collect();
+    dims[dim] = n * factor;
+    Tensor::cat(phases, dim + 1).reshape(dims) // [.., n, factor, ..] -> [.., n · factor, ..]
 }
 
 /// The `[output, input]` interpolation matrix as a (constant) tensor on `device`.

@@ -273,3 +273,22 @@ fn pose_gradient_matches_finite_differences_on_flex() {
 fn pose_gradient_matches_finite_differences_on_ndarray() {
     check_pose_gradient(Device::ndarray());
 }
+
+/// `small_matmul` (the element-wise product sum the geometry uses instead of a GPU matmul)
+/// equals `matmul`, with the batch dimension broadcast from either side.
+#[test]
+fn small_matmul_equals_matmul_and_broadcasts_the_batch() {
+    use scipad_geometry::camera::small_matmul;
+    let device = Device::flex();
+    let a = Tensor::<3>::random([3, 3, 4], Distribution::Uniform(-2.0, 2.0), &device);
+    let b = Tensor::<3>::random([1, 4, 5], Distribution::Uniform(-2.0, 2.0), &device);
+    let expected = values(a.clone().matmul(b.clone().repeat_dim(0, 3)));
+    let got = small_matmul(a.clone(), b.clone());
+    assert_eq!(got.dims(), [3, 3, 5]);
+    let expected64: Vec<f64> = expected.iter().map(|&v| v as f64).collect();
+    assert_close(&values(got), &expected64, 1e-5, "a · b");
+    let got = small_matmul(b.clone().swap_dims(1, 2), a.clone().swap_dims(1, 2)); // [1,5,4]·[3,4,3]
+    let expected = values(b.swap_dims(1, 2).repeat_dim(0, 3).matmul(a.swap_dims(1, 2)));
+    let expected64: Vec<f64> = expected.iter().map(|&v| v as f64).collect();
+    assert_close(&values(got), &expected64, 1e-5, "broadcast lhs");
+}

@@ -89,7 +89,19 @@ fn half_size_without_alignment_is_two_by_two_average_pooling() {
 fn matches_burn_interpolate_forward() {
     let device = Device::flex();
     let x = Tensor::<4>::random([2, 3, 6, 10], Distribution::Default, &device);
-    for &size in &[[12, 20], [9, 17], [3, 5], [4, 7], [6, 10], [13, 4]] {
+    // [12, 20], [18, 30], [48, 80]: integer upsampling (the blend path); [24, 15]: integer
+    // height, matrix width; the rest: the matrices.
+    for &size in &[
+        [12, 20],
+        [18, 30],
+        [48, 80],
+        [24, 15],
+        [9, 17],
+        [3, 5],
+        [4, 7],
+        [6, 10],
+        [13, 4],
+    ] {
         for align in [false, true] {
             let ours = resize_bilinear(x.clone(), size, align).unwrap();
             let theirs = interpolate(
@@ -130,8 +142,12 @@ fn same_result_on_ndarray_and_flex() {
 /// Resizing is linear, so central differences are exact up to rounding.
 fn check_gradient(device: Device) {
     let ad = device.clone().autodiff();
-    let (h, w, oh, ow) = (4usize, 5usize, 7usize, 3usize);
-    for align in [false, true] {
+    // 4x5 -> 7x3 through the matrices; 3x4 -> 12x8 through the integer blends (align false).
+    for (h, w, oh, ow, align) in [
+        (4usize, 5usize, 7usize, 3usize, false),
+        (4, 5, 7, 3, true),
+        (3, 4, 12, 8, false),
+    ] {
         let x0: Vec<f32> = (0..2 * h * w)
             .map(|i| ((i * 13) % 7) as f32 / 7.0)
             .collect();
