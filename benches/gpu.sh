@@ -8,22 +8,23 @@
 #   target-cuda/release/deps and xz them into .device-bin/<name>.xz (git-ignored).
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
-#   benches/gpu.sh check|more|learn OUT_DIR
+#   benches/gpu.sh check|fast|agree|more|learn OUT_DIR
 #
 # check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
 #        the PyTorch reference at the same settings (eager, TF32 on and off).
+# fast:  the step profile, the step at every size, agreement, PyTorch eager b8.
 # more:  batch 12 and 320x1024; torch.compile.
 # learn: the learning benchmark (SCIPaD and baseline PoseNet; f32 and bf16) at 192x640.
 # Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
 set -u
-mode=${1:?check|more|learn}
+mode=${1:?check|fast|agree|more|learn}
 out=${2:?OUT_DIR}
 work=/tmp/scipad-gpu
 bin=/tmp/scipad-bin
 mkdir -p "$out" "$work" "$bin"
 here=$(cd "$(dirname "$0")/.." && pwd)
 cd "$here"
-for b in train_step learning backend_agreement; do
+for b in train_step learning backend_agreement step_profile shm_transport scipad-decode; do
   # carried per mode (the 64 MiB limit): .device-bin/ or .device-bin-<mode>/
   src=$(ls .device-bin*/$b.xz 2>/dev/null | head -1)
   [ -n "$src" ] || continue
@@ -82,6 +83,27 @@ case $mode in
     torch scipad-192x640-b8-eager-tf32off --pose scipad --height 192 --width 640 --batch 8 --tf32 off
     torch baseline-192x640-b8-eager-tf32on --pose baseline --height 192 --width 640 --batch 8 --tf32 on
     torch scipad-192x640-b8-eager-bf16conv --pose scipad --height 192 --width 640 --batch 8 --tf32 on --dtype bf16-conv
+    ;;
+  fast)
+    # After turning on autotune + fusion: where the step's time goes, the step at every
+    # size, agreement with ndarray, and PyTorch eager at 192x640 b8 on this same machine.
+    run profile-scipad-192x640-b12 240 $bin/step_profile --backend cuda --pose scipad --height 192 --width 640 \
+      --batch 12 --warmup 2 --reps 5 --json "$work/profile.full.json"
+    step scipad-192x640-b8-f32 scipad 192 640 8 f32
+    step scipad-192x640-b8-bf16 scipad 192 640 8 bf16
+    step scipad-192x640-b12-f32 scipad 192 640 12 f32
+    step baseline-192x640-b8-f32 baseline 192 640 8 f32
+    step scipad-320x1024-b8-f32 scipad 320 1024 8 f32
+    torch scipad-192x640-b8-eager-tf32on --pose scipad --height 192 --width 640 --batch 8 --tf32 on
+    ;;
+  agree)
+    # The decode transport, then agreement with ndarray (the autotuned build).
+    # Decode workers' shared-memory transport and decode rate on this machine's idle cores.
+    [ -x $bin/shm_transport ] && SCIPAD_DECODE_BIN=$bin/scipad-decode timeout 150 $bin/shm_transport \
+      > "$out/shm-transport.txt" 2>&1; echo "shm-transport rc=$?" | tee -a "$summary"
+    agree="--reference ndarray --height 96 --width 320 --batch 2"
+    run agree-cuda-scipad 190 $bin/backend_agreement --backend cuda --pose scipad $agree
+    run agree-cuda-baseline 190 $bin/backend_agreement --backend cuda --pose baseline $agree
     ;;
   more)
     step scipad-192x640-b12-f32 scipad 192 640 12 f32

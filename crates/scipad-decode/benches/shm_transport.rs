@@ -189,7 +189,12 @@ fn main() {
     let mut cfg = DecodeConfig::new(dir.path().display().to_string(), 192, 640);
     cfg.intrinsics = IntrinsicsConfig::Calibration;
     let options = PoolOptions {
-        program: Some(env!("CARGO_BIN_EXE_scipad-decode").into()),
+        // SCIPAD_DECODE_BIN: the binary copied to another machine (the GPU machine has no toolchain).
+        program: Some(
+            std::env::var_os("SCIPAD_DECODE_BIN")
+                .map(Into::into)
+                .unwrap_or_else(|| env!("CARGO_BIN_EXE_scipad-decode").into()),
+        ),
         ..PoolOptions::default()
     };
     let mut pool = DecodePool::spawn(1, cfg, options).unwrap();
