@@ -85,16 +85,16 @@ case $mode in
     torch scipad-192x640-b8-eager-bf16conv --pose scipad --height 192 --width 640 --batch 8 --tf32 on --dtype bf16-conv
     ;;
   fast)
-    # After turning on autotune + fusion: where the step's time goes, the step at every
-    # size, agreement with ndarray, and PyTorch eager at 192x640 b8 on this same machine.
-    run profile-scipad-192x640-b12 240 $bin/step_profile --backend cuda --pose scipad --height 192 --width 640 \
-      --batch 12 --warmup 2 --reps 5 --json "$work/profile.full.json"
+    # After turning on autotune + fusion: the headline step and PyTorch eager on this same
+    # machine first, then where the step's time goes, then the other sizes.
     step scipad-192x640-b8-f32 scipad 192 640 8 f32
-    step scipad-192x640-b8-bf16 scipad 192 640 8 bf16
-    step scipad-192x640-b12-f32 scipad 192 640 12 f32
-    step baseline-192x640-b8-f32 baseline 192 640 8 f32
-    step scipad-320x1024-b8-f32 scipad 320 1024 8 f32
     torch scipad-192x640-b8-eager-tf32on --pose scipad --height 192 --width 640 --batch 8 --tf32 on
+    run profile-scipad-192x640-b8 200 $bin/step_profile --backend cuda --pose scipad --height 192 --width 640 \
+      --batch 8 --warmup 1 --reps 3 --json "$work/profile.full.json"
+    step scipad-192x640-b8-bf16 scipad 192 640 8 bf16
+    step baseline-192x640-b8-f32 baseline 192 640 8 f32
+    step scipad-192x640-b12-f32 scipad 192 640 12 f32
+    step scipad-320x1024-b8-f32 scipad 320 1024 8 f32
     ;;
   agree)
     # The decode transport, then agreement with ndarray (the autotuned build).
