@@ -180,6 +180,78 @@ fn max_abs_diff(a: Tensor<4>, b: Tensor<4>) -> f32 {
 }
 
 #[test]
+fn frame0_features_computed_once_give_the_same_poses() {
+    let device = Device::flex();
+    for backward_query in [false, true] {
+        // Gates open: at their initial 0 the frozen branch would not reach the pose at all.
+        let net = open_gates(
+            ScipadPoseNetConfig::tiny()
+                .with_released_backward_query(backward_query)
+                .init(&device)
+                .unwrap(),
+            &device,
+        );
+        let (frame0, next, depth0, inv_k) = inputs(6, 2, H, W, &device);
+        let (_, previous, _, _) = inputs(7, 2, H, W, &device);
+        let cached = net
+            .frame0_features(frame0.clone())
+            .unwrap()
+            .expect("a frozen branch");
+        for (source, s) in [(next, SourceFrame::Next), (previous, SourceFrame::Previous)] {
+            let input = ScipadPoseInput {
+                frame0: frame0.clone(),
+                source,
+                source_frame: s,
+                depth0: depth0.clone(),
+                inv_k: inv_k.clone(),
+            };
+            let plain = net.forward(input.clone()).unwrap().pose;
+            let shared = net.forward_with(input, Some(&cached)).unwrap().pose;
+            for (a, b) in [
+                (plain.axisangle, shared.axisangle),
+                (plain.translation, shared.translation),
+            ] {
+                assert_eq!(
+                    max_abs_diff(a.unsqueeze(), b.unsqueeze()),
+                    0.0,
+                    "{s:?}, backward_query {backward_query}"
+                );
+            }
+        }
+        // The features are used: another frame's features move the pose.
+        let (other, source, _, _) = inputs(10, 2, H, W, &device);
+        let other = net.frame0_features(other).unwrap().unwrap();
+        let input = ScipadPoseInput {
+            frame0: frame0.clone(),
+            source,
+            source_frame: SourceFrame::Next,
+            depth0: depth0.clone(),
+            inv_k: inv_k.clone(),
+        };
+        let a = net.forward(input.clone()).unwrap().pose.translation;
+        let b = net
+            .forward_with(input, Some(&other))
+            .unwrap()
+            .pose
+            .translation;
+        assert!(max_abs_diff(a.unsqueeze(), b.unsqueeze()) > 0.0);
+        // Features of another batch size are refused, not broadcast.
+        let (one, _, _, _) = inputs(8, 1, H, W, &device);
+        let wrong = net.frame0_features(one).unwrap().unwrap();
+        let (f0, src, d, ik) = inputs(9, 2, H, W, &device);
+        let input = ScipadPoseInput {
+            frame0: f0,
+            source: src,
+            source_frame: SourceFrame::Next,
+            depth0: d,
+            inv_k: ik,
+        };
+        let err = net.forward_with(input, Some(&wrong)).unwrap_err();
+        assert!(err.to_string().contains("frame0_features"), "{err}");
+    }
+}
+
+#[test]
 fn frame_roles_follow_temporal_order_and_the_frame0_query() {
     let device = Device::flex();
     let net = ScipadPoseNetConfig::tiny().init(&device).unwrap();
@@ -305,7 +377,12 @@ fn check_gradients(config: ScipadPoseNetConfig, device: &Device, name: &str) {
 /// As [`check_gradients`], but `exempt` parameters may legitimately get a zero gradient
 /// (e.g. the first point-embedding conv's weight when the released code feeds zero points:
 /// d(loss)/dW = input × upstream = 0 there, while its bias still learns).
-fn check_gradients_except(config: ScipadPoseNetConfig, device: &Device, name: &str, exempt: &[&str]) {
+fn check_gradients_except(
+    config: ScipadPoseNetConfig,
+    device: &Device,
+    name: &str,
+    exempt: &[&str],
+) {
     let net = open_gates(config.init(device).unwrap(), device);
     let mut inp = input(8, 2, SourceFrame::Previous, device);
     inp.depth0 = inp.depth0.require_grad();
@@ -315,7 +392,11 @@ fn check_gradients_except(config: ScipadPoseNetConfig, device: &Device, name: &s
     for e in exempt {
         let before = coverage.trainable_without_grad.len();
         coverage.trainable_without_grad.retain(|p| p != e);
-        assert_eq!(before, coverage.trainable_without_grad.len() + 1, "{name}: `{e}` was expected to get no gradient");
+        assert_eq!(
+            before,
+            coverage.trainable_without_grad.len() + 1,
+            "{name}: `{e}` was expected to get no gradient"
+        );
     }
     assert!(coverage.is_complete(), "{name}: {coverage:?}");
     assert!(coverage.trainable > 0, "{name}");

@@ -190,6 +190,13 @@ impl TrainStep {
             sources: Vec::new(),
             transforms: Vec::new(),
         };
+        // Frame 0's frozen ResNet-50 features, once for every source.
+        let frame0_features = match &model.pose {
+            PoseNet::Scipad(net) => net
+                .frame0_features(batch.frames_aug[target].clone())
+                .map_err(|e| model_err(&e))?,
+            PoseNet::Baseline(_) => None,
+        };
         for (i, &offset) in batch.offsets.iter().enumerate() {
             if offset == 0 {
                 continue;
@@ -208,17 +215,20 @@ impl TrainStep {
                 }
                 PoseNet::Scipad(net) => {
                     let out = net
-                        .forward(ScipadPoseInput {
-                            frame0,
-                            source,
-                            source_frame: if offset < 0 {
-                                SourceFrame::Previous
-                            } else {
-                                SourceFrame::Next
+                        .forward_with(
+                            ScipadPoseInput {
+                                frame0,
+                                source,
+                                source_frame: if offset < 0 {
+                                    SourceFrame::Previous
+                                } else {
+                                    SourceFrame::Next
+                                },
+                                depth0: depth0.clone(),
+                                inv_k: batch.inv_k.clone(),
                             },
-                            depth0: depth0.clone(),
-                            inv_k: batch.inv_k.clone(),
-                        })
+                            frame0_features.as_ref(),
+                        )
                         .map_err(|e| model_err(&e))?;
                     (out.pose, out.invert)
                 }

@@ -220,6 +220,10 @@ pub struct ScipadPoseInput {
     pub inv_k: Tensor<3>,
 }
 
+/// Frame 0's frozen-branch features at H/4, H/8, H/16 ([`ScipadPoseNet::frame0_features`]).
+#[derive(Debug, Clone)]
+pub struct Frame0Features([Tensor<4>; 3]);
+
 /// The pose of one pair.
 #[derive(Debug, Clone)]
 pub struct ScipadPoseOutput {
@@ -445,7 +449,37 @@ impl ScipadPoseNet {
     /// Images of different shapes, not 3 channels or not multiples of 32; depth or intrinsics
     /// of the wrong shape.
     pub fn forward(&self, input: ScipadPoseInput) -> Result<ScipadPoseOutput, ScipadPoseError> {
-        Ok(self.forward_detailed(input)?.output)
+        Ok(self.forward_detailed_with(input, None)?.output)
+    }
+
+    /// Frame 0's features of the frozen branch (`None` without the branch). A step has a pair
+    /// per source and frame 0 is in each: computing them once and passing them to
+    /// [`Self::forward_with`] saves one ResNet-50 pass per extra source (of four per
+    /// 3-frame snippet), with the same result.
+    ///
+    /// # Errors
+    /// An image the encoder cannot take.
+    pub fn frame0_features(
+        &self,
+        frame0: Tensor<4>,
+    ) -> Result<Option<Frame0Features>, ScipadPoseError> {
+        match &self.frozen {
+            Some(frozen) => Ok(Some(Frame0Features(frozen.forward(frame0)?))),
+            None => Ok(None),
+        }
+    }
+
+    /// [`Self::forward`] with frame 0's frozen features from [`Self::frame0_features`] (of
+    /// the same `frame0`).
+    ///
+    /// # Errors
+    /// As [`Self::forward`].
+    pub fn forward_with(
+        &self,
+        input: ScipadPoseInput,
+        frame0_features: Option<&Frame0Features>,
+    ) -> Result<ScipadPoseOutput, ScipadPoseError> {
+        Ok(self.forward_detailed_with(input, frame0_features)?.output)
     }
 
     /// [`Self::forward`], also returning every intermediate.
@@ -455,6 +489,14 @@ impl ScipadPoseNet {
     pub fn forward_detailed(
         &self,
         input: ScipadPoseInput,
+    ) -> Result<ScipadPoseDetails, ScipadPoseError> {
+        self.forward_detailed_with(input, None)
+    }
+
+    fn forward_detailed_with(
+        &self,
+        input: ScipadPoseInput,
+        frame0_features: Option<&Frame0Features>,
     ) -> Result<ScipadPoseDetails, ScipadPoseError> {
         let ScipadPoseInput {
             frame0,
@@ -510,13 +552,25 @@ impl ScipadPoseNet {
         let sizes = [[h / 4, w / 4], [h / 8, w / 8], [h / 16, w / 16]];
         let (flows, points, positional) = match (&self.frozen, &self.pca) {
             (Some(frozen), Some(pca)) => {
-                let (query, reference) = if previous && self.settings.backward_query {
-                    (source, frame0)
-                } else {
-                    (frame0, source)
+                let f0 = match frame0_features {
+                    Some(Frame0Features(f)) => {
+                        if f[0].dims()[0] != b {
+                            return Err(ScipadPoseError::BadShape {
+                                name: "frame0_features",
+                                shape: f[0].dims().to_vec(),
+                                expected: format!("frame 0's features for a batch of {b}"),
+                            });
+                        }
+                        f.clone()
+                    }
+                    None => frozen.forward(frame0)?,
                 };
-                let fq = frozen.forward(query)?;
-                let fr = frozen.forward(reference)?;
+                let fs = frozen.forward(source)?;
+                let (fq, fr) = if previous && self.settings.backward_query {
+                    (fs, f0)
+                } else {
+                    (f0, fs)
+                };
                 let points = if !self.settings.use_points {
                     None
                 } else if self.settings.zero_points {
