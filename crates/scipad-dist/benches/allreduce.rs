@@ -121,9 +121,17 @@ async fn ring(world: usize) -> Vec<RingMember> {
     let mut members = Vec::new();
     for (rank, rx) in rxs.into_iter().enumerate() {
         members.push(
-            RingMember::connect(rank, world, 1, &peers, rx, Duration::from_secs(10))
-                .await
-                .unwrap(),
+            RingMember::connect(
+                rank,
+                world,
+                1,
+                &peers,
+                rx,
+                Duration::from_secs(10),
+                &scipad_dist::security::Security::insecure(),
+            )
+            .await
+            .unwrap(),
         );
     }
     members

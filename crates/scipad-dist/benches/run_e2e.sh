@@ -17,10 +17,10 @@ common=(--data "$work/synth" --store "$work/store" --max-steps "$steps" --set mo
         --set optim.batch_size=2 --set run.log_every=1000)
 for n in 1 2; do
   port=$((29500 + n))
-  "$dir/scipad-coord" --workers $n --listen 127.0.0.1:$port "${common[@]}" --set run.name=\"e2e-$n\" 2>"$work/coord-$n.log" &
+  "$dir/scipad-coord" --workers $n --listen 127.0.0.1:$port --insecure "${common[@]}" --set run.name=\"e2e-$n\" 2>"$work/coord-$n.log" &
   coord=$!
   for _ in $(seq $n); do
-    "$dir/scipad-worker" --coord 127.0.0.1:$port --data "$work/synth" --store "$work/store" --no-progress 2>>"$work/workers-$n.log" &
+    "$dir/scipad-worker" --coord 127.0.0.1:$port --insecure --data "$work/synth" --store "$work/store" --no-progress 2>>"$work/workers-$n.log" &
   done
   wait $coord
   wait

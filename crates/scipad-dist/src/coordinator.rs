@@ -53,6 +53,8 @@ pub struct CoordinatorOptions {
     pub metrics: Option<SocketAddr>,
     /// How long the HTTP server keeps serving after the run ends (Ctrl-C ends it early).
     pub linger: Duration,
+    /// Who may call: the token checked on every RPC, TLS, or loopback-only plaintext.
+    pub security: crate::security::Security,
 }
 
 /// One committed step, as the coordinator aggregated it.
@@ -604,10 +606,10 @@ impl Service {
                 .map(|m| m.hostname.clone())
                 .unwrap_or_default()
         };
-        self.0.fail("worker_failed", format!(
-            "worker rank {} ({host}) failed: {}",
-            r.rank, r.message
-        ));
+        self.0.fail(
+            "worker_failed",
+            format!("worker rank {} ({host}) failed: {}", r.rank, r.message),
+        );
         Ok(Response::new(AbortReply {}))
     }
 }
@@ -627,7 +629,11 @@ async fn observed<T>(
     if code != tonic::Code::Ok {
         span.in_scope(|| tracing::debug!(?code, "rpc failed"));
     }
-    metrics::coordinator().rpc(method, &format!("{code:?}"), started.elapsed().as_secs_f64());
+    metrics::coordinator().rpc(
+        method,
+        &format!("{code:?}"),
+        started.elapsed().as_secs_f64(),
+    );
     result
 }
 
@@ -648,7 +654,11 @@ impl Coordinator for Service {
         &self,
         request: Request<WeightsRequest>,
     ) -> std::result::Result<Response<Self::InitialWeightsStream>, Status> {
-        let span = tracing::info_span!("rpc", method = "InitialWeights", rank = request.get_ref().rank);
+        let span = tracing::info_span!(
+            "rpc",
+            method = "InitialWeights",
+            rank = request.get_ref().rank
+        );
         observed("InitialWeights", span, self.initial_weights_inner(request)).await
     }
 
@@ -771,7 +781,8 @@ fn complete_step(
     m.steps_committed.inc();
     m.committed_step.set(step as f64);
     m.epoch.set(epoch as f64);
-    m.images.inc_by((sh.world * sh.config.optim.batch_size) as u64);
+    m.images
+        .inc_by((sh.world * sh.config.optim.batch_size) as u64);
     m.images_per_second.set(record.images_per_second);
     m.set_loss(record.loss, record.photometric, record.smoothness);
     m.allreduce_seconds.observe(record.allreduce_seconds);
@@ -782,7 +793,8 @@ fn complete_step(
     m.step_seconds.observe(slowest(|c| c.step_seconds));
     for c in commits {
         let rank = c.rank as usize;
-        m.rank(&m.worker_images_per_second, rank).set(c.images_per_second);
+        m.rank(&m.worker_images_per_second, rank)
+            .set(c.images_per_second);
         m.rank(&m.worker_last_step, rank).set(step as f64);
     }
     s.steps.push(record);
@@ -820,6 +832,8 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     // Bound first: the preparation below (the dataset index, the initial or resumed weights)
     // takes a while, and an address chosen free by the launcher must not be taken meanwhile.
     // Workers that connect early wait in the backlog.
+    options.security.check_listen(options.listen, "--listen")?;
+    let mut grpc = options.security.server_builder()?;
     let listener = tokio::net::TcpListener::bind(options.listen)
         .await
         .map_err(|e| DistError::Listen {
@@ -827,10 +841,14 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             message: e.to_string(),
         })?;
     let http = match options.metrics {
-        Some(a) => Some(scipad_telemetry::http::bind(a).await.map_err(|e| DistError::Listen {
-            address: a.to_string(),
-            message: e.to_string(),
-        })?),
+        Some(a) => Some(
+            scipad_telemetry::http::bind(a)
+                .await
+                .map_err(|e| DistError::Listen {
+                    address: a.to_string(),
+                    message: e.to_string(),
+                })?,
+        ),
         None => None,
     };
     let m = metrics::coordinator();
@@ -1013,8 +1031,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             tokio::time::sleep(Duration::from_millis(500)).await;
         }
     };
-    crate::ring::server_builder()
-        .add_service(service)
+    grpc.add_service(options.security.guard(service))
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), ended)
         .await
         .map_err(|e| DistError::Io(format!("gRPC server: {e}")))?;

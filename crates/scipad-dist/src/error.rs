@@ -19,6 +19,11 @@ pub enum DistError {
     #[error(transparent)]
     Train(#[from] scipad_train::error::TrainError),
     #[error("{0}")]
+    Security(String),
+    /// A server refused this client's credentials (gRPC `Unauthenticated`).
+    #[error("unauthenticated: {0}")]
+    Unauthenticated(String),
+    #[error("{0}")]
     Io(String),
 }
 
@@ -30,6 +35,7 @@ impl From<tonic::Status> for DistError {
             tonic::Code::InvalidArgument
             | tonic::Code::AlreadyExists
             | tonic::Code::FailedPrecondition => DistError::Refused(s.message().to_string()),
+            tonic::Code::Unauthenticated => DistError::Unauthenticated(s.message().to_string()),
             _ => DistError::RunFailed(s.message().to_string()),
         }
     }

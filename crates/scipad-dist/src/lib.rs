@@ -5,6 +5,7 @@
 //! - [`ring`]: the bandwidth-optimal ring all-reduce between workers over gRPC streams.
 //! - [`status`]: the coordinator's status page, `/metrics` and report files over HTTP.
 //! - [`flat`]: the model's gradients and BatchNorm buffers as one flat buffer, and back.
+//! - [`security`]: the shared secret on every RPC, mutual TLS, and the loopback-only plaintext.
 //! - [`env`]: the launchers' environment contracts (torchrun, Kubeflow, Slurm, Indexed Jobs).
 
 pub mod coordinator;
@@ -12,6 +13,7 @@ pub mod env;
 pub mod error;
 pub mod flat;
 pub mod ring;
+pub mod security;
 pub mod status;
 pub mod worker;
 

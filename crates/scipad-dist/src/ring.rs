@@ -25,10 +25,10 @@ use scipad_proto::MAX_MESSAGE_BYTES;
 use tokio::sync::{mpsc, Mutex};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::StreamExt;
-use tonic::transport::Channel;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::error::{DistError, Result};
+use crate::security::{AuthChannel, Security};
 
 /// Elements per chunk: 1 MiB of float32.
 pub const CHUNK_ELEMENTS: usize = 1 << 18;
@@ -104,7 +104,7 @@ pub struct RingMember {
     pub rank: usize,
     pub world: usize,
     pub generation: u64,
-    next: Option<CollectiveClient<Channel>>,
+    next: Option<CollectiveClient<AuthChannel>>,
     next_address: String,
     inbox: Arc<Mutex<mpsc::UnboundedReceiver<RingChunk>>>,
     /// How long to wait for the previous rank's next chunk before giving up.
@@ -114,13 +114,14 @@ pub struct RingMember {
     pub abort: Arc<AtomicBool>,
 }
 
-/// Connects to `address` (a `host:port`), retrying with back-off for up to `patience`.
-pub async fn connect_channel(address: &str, patience: Duration) -> Result<Channel> {
-    let url = if address.starts_with("http") {
-        address.to_string()
-    } else {
-        format!("http://{address}")
-    };
+/// Connects to `address` (a `host:port`), retrying with back-off for up to `patience`; with
+/// `security`'s TLS settings, and its token on every request.
+pub async fn connect_channel(
+    address: &str,
+    patience: Duration,
+    security: &Security,
+) -> Result<AuthChannel> {
+    let url = security.url(address);
     let endpoint = tonic::transport::Endpoint::from_shared(url.clone())
         .map_err(|e| DistError::Connect {
             address: address.to_string(),
@@ -131,11 +132,17 @@ pub async fn connect_channel(address: &str, patience: Duration) -> Result<Channe
         .initial_stream_window_size(Some(HTTP2_STREAM_WINDOW))
         .initial_connection_window_size(Some(HTTP2_CONNECTION_WINDOW))
         .max_frame_size(HTTP2_MAX_FRAME);
+    let endpoint = security.endpoint(endpoint)?;
     let started = Instant::now();
     let mut wait = Duration::from_millis(100);
     loop {
         match endpoint.connect().await {
-            Ok(ch) => return Ok(ch),
+            Ok(ch) => {
+                return Ok(tonic::service::interceptor::InterceptedService::new(
+                    ch,
+                    security.attach(),
+                ))
+            }
             Err(e) if started.elapsed() < patience => {
                 tracing::debug!(address, error = %e, retry_in_ms = wait.as_millis() as u64, "connect failed, retrying");
                 tokio::time::sleep(wait).await;
@@ -163,11 +170,12 @@ impl RingMember {
         peers: &[String],
         inbox: mpsc::UnboundedReceiver<RingChunk>,
         patience: Duration,
+        security: &Security,
     ) -> Result<Self> {
         assert_eq!(peers.len(), world, "one collective address per rank");
         let next_address = peers[(rank + 1) % world].clone();
         let next = if world > 1 {
-            let ch = connect_channel(&next_address, patience).await?;
+            let ch = connect_channel(&next_address, patience, security).await?;
             Some(
                 CollectiveClient::new(ch)
                     .max_decoding_message_size(MAX_MESSAGE_BYTES)

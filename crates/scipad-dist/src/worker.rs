@@ -24,7 +24,6 @@ use scipad_train::trainer::{
 };
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_stream::StreamExt;
-use tonic::transport::Channel;
 
 use crate::error::{DistError, Result};
 use crate::flat::{
@@ -32,6 +31,7 @@ use crate::flat::{
     unflatten,
 };
 use crate::ring::{connect_channel, RingInbox, RingMember};
+use crate::security::{AuthChannel, Security};
 use crate::CODE_VERSION;
 use scipad_telemetry::metrics;
 
@@ -81,6 +81,9 @@ pub struct WorkerOptions {
     pub config_digest: Option<String>,
     /// How long to keep retrying the coordinator.
     pub connect_patience: Duration,
+    /// Who may call this worker's collective service, and how it calls the coordinator and
+    /// its peer (the run's token, TLS, or loopback-only plaintext).
+    pub security: Security,
 }
 
 /// What a worker did.
@@ -103,7 +106,7 @@ fn hostname() -> String {
         .unwrap_or_else(|| "localhost".into())
 }
 
-fn client(ch: Channel) -> CoordinatorClient<Channel> {
+fn client(ch: AuthChannel) -> CoordinatorClient<AuthChannel> {
     CoordinatorClient::new(ch)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
@@ -126,6 +129,8 @@ pub fn run_worker(
         .map_err(|e| DistError::Io(format!("cannot start the async runtime: {e}")))?;
 
     // The collective service listens before joining, so peers can reach it at once.
+    options.security.check_listen(options.listen, "--listen")?;
+    let mut grpc = options.security.server_builder()?;
     let listener = rt
         .block_on(tokio::net::TcpListener::bind(options.listen))
         .map_err(|e| DistError::Listen {
@@ -144,14 +149,14 @@ pub fn run_worker(
     });
     let (inbox, inbox_rx) = RingInbox::new();
     let server = rt.spawn(
-        crate::ring::server_builder()
-            .add_service(inbox.into_service())
+        grpc.add_service(options.security.guard(inbox.into_service()))
             .serve_with_incoming(TcpListenerStream::new(listener)),
     );
 
     let channel = rt.block_on(connect_channel(
         &options.coordinator,
         options.connect_patience,
+        &options.security,
     ))?;
     let mut coord = client(channel);
     let backend = options
@@ -181,7 +186,9 @@ pub fn run_worker(
         metrics::worker().error(match e {
             DistError::Train(_) => "train",
             DistError::Ring(_) => "allreduce",
-            DistError::Connect { .. } | DistError::Refused(_) => "rpc",
+            DistError::Connect { .. } | DistError::Refused(_) | DistError::Unauthenticated(_) => {
+                "rpc"
+            }
             _ => "run",
         });
         // Best effort: tell the coordinator, so the others stop at once.
@@ -198,7 +205,7 @@ pub fn run_worker(
 
 fn train_under_coordinator(
     rt: &tokio::runtime::Runtime,
-    coord: &mut CoordinatorClient<Channel>,
+    coord: &mut CoordinatorClient<AuthChannel>,
     options: &WorkerOptions,
     joined: &JoinReply,
     inbox_rx: tokio::sync::mpsc::UnboundedReceiver<RingChunk>,
@@ -318,6 +325,7 @@ fn train_under_coordinator(
         &joined.peers,
         inbox_rx,
         options.connect_patience,
+        &options.security,
     ))?;
     ring.abort = stopped.clone();
 
@@ -424,7 +432,8 @@ fn train_under_coordinator(
                 );
                 let location = saved.inspect_err(|_| metrics::worker().error("checkpoint"))?;
                 let w = metrics::worker();
-                w.checkpoint_upload_seconds.observe(upload.elapsed().as_secs_f64());
+                w.checkpoint_upload_seconds
+                    .observe(upload.elapsed().as_secs_f64());
                 w.checkpoints.inc();
                 observer.on_checkpoint(&location, step);
             }

@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use scipad_dist::env::read_launch_env;
 use scipad_dist::ring::{RingInbox, RingMember, CHUNK_ELEMENTS};
+use scipad_dist::security::Security;
 use tokio_stream::wrappers::TcpListenerStream;
 
 /// Starts `world` ring members on loopback, each with its own gRPC server.
@@ -29,9 +30,17 @@ async fn ring(world: usize) -> Vec<RingMember> {
     let mut members = Vec::new();
     for (rank, rx) in inboxes.into_iter().enumerate() {
         members.push(
-            RingMember::connect(rank, world, 7, &peers, rx, Duration::from_secs(10))
-                .await
-                .unwrap(),
+            RingMember::connect(
+                rank,
+                world,
+                7,
+                &peers,
+                rx,
+                Duration::from_secs(10),
+                &Security::insecure(),
+            )
+            .await
+            .unwrap(),
         );
     }
     members
@@ -122,11 +131,19 @@ async fn an_unreachable_peer_is_a_clear_error() {
     drop(l);
     let (_inbox, rx) = RingInbox::new();
     let peers = vec!["127.0.0.1:1".to_string(), dead.clone()];
-    let err = RingMember::connect(0, 2, 1, &peers, rx, Duration::from_millis(500))
-        .await
-        .err()
-        .expect("nobody listens there")
-        .to_string();
+    let err = RingMember::connect(
+        0,
+        2,
+        1,
+        &peers,
+        rx,
+        Duration::from_millis(500),
+        &Security::insecure(),
+    )
+    .await
+    .err()
+    .expect("nobody listens there")
+    .to_string();
     assert!(err.contains(&dead) && err.contains("cannot reach"), "{err}");
 }
 

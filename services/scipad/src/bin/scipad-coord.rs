@@ -24,7 +24,8 @@ struct Args {
     /// Dataset the run trains on (the workers need the same data at their --data) [config: data.path].
     #[arg(long)]
     data: Option<String>,
-    /// Address to listen on [default: 0.0.0.0:MASTER_PORT, or 0.0.0.0:29400].
+    /// Address to listen on [default: 127.0.0.1:MASTER_PORT, or 127.0.0.1:29400: loopback
+    /// only; workers on other hosts need e.g. --listen 0.0.0.0:29400 with a token or TLS].
     #[arg(long)]
     listen: Option<SocketAddr>,
     /// Stop after this many steps; 0 = all epochs [config: run.max_steps].
@@ -65,6 +66,8 @@ struct Args {
     /// early), so the final state can be read.
     #[arg(long, default_value_t = 0.0, value_name = "SECS")]
     linger: f64,
+    #[command(flatten)]
+    security: scipad_dist::security::SecurityArgs,
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
@@ -75,6 +78,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         args.linger.is_finite() && args.linger >= 0.0,
         "--linger must be a number of seconds"
     );
+    let security = scipad_dist::security::Security::from_args(&args.security)?;
     let launch = scipad_dist::env::read_launch_env(|k| std::env::var(k).ok())?;
     let mut overrides = args.set.clone();
     if let Some(d) = &args.data {
@@ -102,7 +106,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 .ok()
                 .and_then(|p| p.parse().ok())
                 .unwrap_or(scipad_dist::DEFAULT_PORT);
-            SocketAddr::from(([0, 0, 0, 0], port))
+            SocketAddr::from(([127, 0, 0, 1], port))
         }
     };
     let options = scipad_dist::coordinator::CoordinatorOptions {
@@ -113,6 +117,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         join_timeout: Duration::from_secs(args.join_timeout),
         metrics: args.metrics,
         linger: Duration::from_secs_f64(args.linger),
+        security,
     };
     let rt = tokio::runtime::Runtime::new()?;
     let report = rt.block_on(scipad_dist::coordinator::run_coordinator(options))?;

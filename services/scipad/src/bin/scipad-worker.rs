@@ -71,8 +71,9 @@ struct Args {
     /// sends the configuration; only --backend, --data and --store stay local.
     #[arg(long, value_name = "HOST:PORT")]
     coord: Option<String>,
-    /// Where this worker's all-reduce service listens [default: 127.0.0.1:0 for a loopback
-    /// coordinator, else 0.0.0.0:0; port 0 = any free port].
+    /// Where this worker's all-reduce service listens [default: 127.0.0.1:0, loopback only;
+    /// with a coordinator on another host give e.g. --listen 0.0.0.0:29401 (peers must reach
+    /// it) with a token or TLS; port 0 = any free port].
     #[arg(long, value_name = "ADDR")]
     listen: Option<std::net::SocketAddr>,
     /// The HOST:PORT peers use to reach this worker [default: the listen address, or the
@@ -102,6 +103,8 @@ struct Args {
     /// Print the decoders' configuration (the JSON a sidecar's --config reads) and exit.
     #[arg(long)]
     print_decode_config: bool,
+    #[command(flatten)]
+    security: scipad_dist::security::SecurityArgs,
 }
 
 impl Args {
@@ -143,7 +146,10 @@ impl Args {
     fn decoders(&self) -> anyhow::Result<Option<Decoders>> {
         self.decoders
             .as_deref()
-            .map(|d| d.parse::<Decoders>().map_err(|e| anyhow::anyhow!("--decoders: {e}")))
+            .map(|d| {
+                d.parse::<Decoders>()
+                    .map_err(|e| anyhow::anyhow!("--decoders: {e}"))
+            })
             .transpose()
     }
 }
@@ -308,13 +314,17 @@ fn run_distributed(
     let loopback = coordinator.starts_with("127.")
         || coordinator.starts_with("localhost")
         || coordinator.starts_with("[::1]");
-    let listen = args.listen.unwrap_or_else(|| {
-        if loopback {
-            "127.0.0.1:0".parse().unwrap()
-        } else {
-            "0.0.0.0:0".parse().unwrap()
-        }
-    });
+    // Loopback unless told otherwise: with a coordinator elsewhere the peers could not reach
+    // a loopback service, so the address must be given.
+    let listen = match args.listen {
+        Some(a) => a,
+        None if loopback => "127.0.0.1:0".parse().unwrap(),
+        None => anyhow::bail!(
+            "the coordinator {coordinator} is not on loopback, so peers on other hosts must reach \
+             this worker: give --listen (e.g. 0.0.0.0:29401) with --auth-token-file or TLS"
+        ),
+    };
+    let security = scipad_dist::security::Security::from_args(&args.security)?;
     let options = scipad_dist::worker::WorkerOptions {
         coordinator,
         listen,
@@ -327,6 +337,7 @@ fn run_distributed(
         decoder_service: args.decoder_service.clone(),
         config_digest,
         connect_patience: std::time::Duration::from_secs(args.connect_timeout),
+        security,
     };
     let mut progress = Progress {
         show_bar: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
@@ -357,7 +368,10 @@ fn serve_metrics(args: &Args) -> anyhow::Result<Option<scipad_telemetry::Backgro
     // Registered before serving, so the first scrape lists every family.
     let _ = scipad_telemetry::metrics::worker();
     let server = scipad_telemetry::BackgroundServer::start(address)?;
-    println!("scipad-worker: metrics on http://{}/metrics", server.address);
+    println!(
+        "scipad-worker: metrics on http://{}/metrics",
+        server.address
+    );
     Ok(Some(server))
 }
 
