@@ -464,6 +464,32 @@ impl Service {
     }
 }
 
+/// The run's token file in the output folder.
+const TOKEN_FILE: &str = "auth-token";
+
+/// Writes 32 random bytes (hex) to `path`, readable by its owner only; returns its absolute path.
+fn write_token_file(path: &Path) -> Result<PathBuf> {
+    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+    let mut bytes = [0u8; 32];
+    File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut bytes))
+        .context("cannot read /dev/urandom for the run's token")?;
+    let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+    let shown = abs(path);
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .truncate(true)
+        .mode(0o600)
+        .open(path)
+        .with_context(|| format!("cannot write {}", shown.display()))?;
+    // An older file keeps its mode through open(): set it.
+    file.set_permissions(std::fs::Permissions::from_mode(0o600))
+        .and_then(|()| file.write_all(hex.as_bytes()))
+        .with_context(|| format!("cannot write {}", shown.display()))?;
+    Ok(shown)
+}
+
 /// Starts one service. `RUST_LOG` and `RAYON_NUM_THREADS` pass through; colour is off so
 /// the log files stay plain text.
 fn spawn(
@@ -1107,11 +1133,17 @@ fn train(
         "Run the same command again to resume from the last checkpoint ({}).",
         abs(Path::new("store")).display()
     );
+    // A fresh random token for this run's coordinator and workers (mode 0600): every RPC
+    // between them carries it, so nothing else on the machine can join or read the run.
+    let token = write_token_file(Path::new(TOKEN_FILE))?;
+    let token = token.to_string_lossy().into_owned();
     let mut coord_args: Vec<String> = vec![
         "--workers".into(),
         args.workers.to_string(),
         "--listen".into(),
         "127.0.0.1:0".into(),
+        "--auth-token-file".into(),
+        token.clone(),
     ];
     if let Some(s) = status {
         coord_args.extend([
@@ -1174,6 +1206,8 @@ fn train(
             "--store",
             "store",
             "--no-progress",
+            "--auth-token-file",
+            token.as_str(),
         ]
         .map(String::from)
         .to_vec();
