@@ -54,7 +54,12 @@ fn spawn(bin: &str, args: &[String], cwd: &Path) -> Child {
 }
 
 fn coord(args: &[&str], port: u16, cwd: &Path) -> Child {
-    let mut all: Vec<String> = vec!["--listen".into(), format!("127.0.0.1:{port}")];
+    // Loopback, no token: --insecure (tests/security.rs covers the token and TLS).
+    let mut all: Vec<String> = vec![
+        "--listen".into(),
+        format!("127.0.0.1:{port}"),
+        "--insecure".into(),
+    ];
     all.extend(args.iter().map(|s| s.to_string()));
     spawn(env!("CARGO_BIN_EXE_scipad-coord"), &all, cwd)
 }
@@ -64,6 +69,7 @@ fn worker(args: &[&str], port: u16, cwd: &Path) -> Child {
         "--coord".into(),
         format!("127.0.0.1:{port}"),
         "--no-progress".into(),
+        "--insecure".into(),
     ];
     all.extend(args.iter().map(|s| s.to_string()));
     spawn(env!("CARGO_BIN_EXE_scipad-worker"), &all, cwd)

@@ -31,6 +31,7 @@ fn coordinator_worker_and_evaluator_expose_parseable_metrics_that_match_the_run(
     args.extend(s(&[
         "--listen",
         &coord_addr,
+        "--insecure",
         "--workers",
         "2",
         "--data",
@@ -57,6 +58,7 @@ fn coordinator_worker_and_evaluator_expose_parseable_metrics_that_match_the_run(
         let mut a = s(&[
             "--coord",
             &coord_addr,
+            "--insecure",
             "--no-progress",
             "--data",
             "synth",

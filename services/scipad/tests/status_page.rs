@@ -39,6 +39,7 @@ fn the_status_page_shows_what_metrics_and_the_evaluation_say_in_a_real_browser()
     args.extend(s(&[
         "--listen",
         &coord_addr,
+        "--insecure",
         "--workers",
         "2",
         "--data",
@@ -68,6 +69,7 @@ fn the_status_page_shows_what_metrics_and_the_evaluation_say_in_a_real_browser()
             &s(&[
                 "--coord",
                 &coord_addr,
+                "--insecure",
                 "--no-progress",
                 "--data",
                 "synth",
