@@ -62,12 +62,24 @@ services:
     volumes:
       - dataset:/data
 
+  # The run's token (every RPC between the coordinator and the trainer carries it): 32
+  # random bytes written once into the `auth` volume, owned by the services' user, mode 0600.
+  token:
+    <<: *cpu-image
+    user: "0"
+    entrypoint: [sh, -c]
+    command:
+      - "[ -s /auth/token ] || (umask 077; od -An -N32 -tx1 /dev/urandom | tr -d ' \\n' > /auth/token); chown 10001 /auth/token; chmod 600 /auth/token"
+    volumes:
+      - auth:/auth
+
   coord:
     <<: *cpu-image
     entrypoint: [scipad-coord]
     command:
       - --workers=1
       - --listen=0.0.0.0:29400
+      - --auth-token-file=/auth/token
       - --data=${SCIPAD_DATA_PATH:-/data/synth}
       - --store=s3://scipad
       - --max-steps=${SCIPAD_MAX_STEPS:-2000}
@@ -81,10 +93,13 @@ services:
     environment: *s3-env
     volumes:
       - ${SCIPAD_DATA:-dataset}:/data:ro
+      - auth:/auth:ro
     depends_on:
       seaweedfs:
         condition: service_healthy
       data:
+        condition: service_completed_successfully
+      token:
         condition: service_completed_successfully
 
   worker:
@@ -96,6 +111,8 @@ services:
     entrypoint: [scipad-worker]
     command:
       - --coord=coord:29400
+      - --listen=0.0.0.0:29401
+      - --auth-token-file=/auth/token
       - --backend=${SCIPAD_BACKEND:-cuda}
       - --data=${SCIPAD_DATA_PATH:-/data/synth}
       - --store=s3://scipad
@@ -106,6 +123,7 @@ services:
     shm_size: 8gb
     volumes:
       - ${SCIPAD_DATA:-dataset}:/data:ro
+      - auth:/auth:ro
     deploy:
       resources:
         reservations:
@@ -141,3 +159,4 @@ services:
 volumes:
   s3-data:
   dataset:
+  auth:

@@ -46,6 +46,7 @@ spec:
                         - --set=run.resume="auto"
                         - --join-timeout=3600
                         - --log-format=json
+                        - --auth-token-file=/etc/scipad-auth/token
                       ports:
                         - name: grpc
                           containerPort: 29400
@@ -61,6 +62,9 @@ spec:
                         - name: config
                           mountPath: /etc/scipad
                           readOnly: true
+                        - name: auth
+                          mountPath: /etc/scipad-auth
+                          readOnly: true
                         - name: data
                           mountPath: /data
                           readOnly: true
@@ -68,6 +72,15 @@ spec:
                     - name: config
                       configMap:
                         name: scipad-config
+                    # The run's token (every RPC carries it): kubectl create secret generic
+                    # scipad-auth --from-literal=token="$(openssl rand -hex 32)"
+                    - name: auth
+                      secret:
+                        secretName: scipad-auth
+                        defaultMode: 0400
+                        items:
+                          - key: token
+                            path: token
                     - name: data
                       persistentVolumeClaim:
                         claimName: scipad-data
@@ -100,6 +113,7 @@ spec:
                         - --connect-timeout=600
                         - --log-format=json
                         - --no-progress
+                        - --auth-token-file=/etc/scipad-auth/token
                       env:
                         - name: SCIPAD_JOBSET
                           valueFrom:
@@ -122,6 +136,9 @@ spec:
                           mountPath: /dev/shm
                         - name: iceoryx2
                           mountPath: /tmp/iceoryx2
+                        - name: auth
+                          mountPath: /etc/scipad-auth
+                          readOnly: true
                         - name: data
                           mountPath: /data
                           readOnly: true
@@ -136,6 +153,15 @@ spec:
                         sizeLimit: 8Gi
                     - name: iceoryx2
                       emptyDir: {}
+                    # The run's token (every RPC carries it): kubectl create secret generic
+                    # scipad-auth --from-literal=token="$(openssl rand -hex 32)"
+                    - name: auth
+                      secret:
+                        secretName: scipad-auth
+                        defaultMode: 0400
+                        items:
+                          - key: token
+                            path: token
                     - name: data
                       persistentVolumeClaim:
                         claimName: scipad-data

@@ -24,10 +24,17 @@ store=${SCIPAD_STORE:?checkpoint store: s3://bucket/prefix (AWS_* variables) or 
 run=${SCIPAD_RUN:-kitti-r18}
 split=${SCIPAD_TRAIN_SPLIT:-$data/splits/eigen_zhou/train_files.txt}
 export MASTER_PORT=${MASTER_PORT:-29400}
+# The run's token (every RPC carries it), on storage every node sees; made once, mode 0600.
+export SCIPAD_AUTH_TOKEN_FILE=${SCIPAD_AUTH_TOKEN_FILE:-$HOME/.scipad/auth-token}
+if [[ ! -s $SCIPAD_AUTH_TOKEN_FILE ]]; then
+  mkdir -p "$(dirname "$SCIPAD_AUTH_TOKEN_FILE")"
+  (umask 077 && openssl rand -hex 32 >"$SCIPAD_AUTH_TOKEN_FILE")
+fi
 
-# The coordinator takes --workers from SLURM_NTASKS and listens on 0.0.0.0:MASTER_PORT.
+# The coordinator takes --workers from SLURM_NTASKS; it listens on all interfaces (the
+# trainers are on other nodes), and the token file comes from SCIPAD_AUTH_TOKEN_FILE.
 # run.resume=auto: resubmitting the script continues from the newest checkpoint.
-"$bin/scipad-coord" --data "$data" --store "$store" \
+"$bin/scipad-coord" --listen "0.0.0.0:$MASTER_PORT" --data "$data" --store "$store" \
   ${SCIPAD_CONFIG:+--config "$SCIPAD_CONFIG"} \
   --set "run.name=\"$run\"" --set 'run.resume="auto"' --set "data.split=\"$split\"" \
   --log-format json &
@@ -35,7 +42,7 @@ coord=$!
 trap 'kill "$coord" 2>/dev/null || true' EXIT
 
 # One task per GPU (CUDA_VISIBLE_DEVICES is set per task); one failure ends the step.
-srun --kill-on-bad-exit=1 "$bin/scipad-worker" --backend "${SCIPAD_BACKEND:-cuda}" \
+srun --kill-on-bad-exit=1 "$bin/scipad-worker" --listen 0.0.0.0:0 --backend "${SCIPAD_BACKEND:-cuda}" \
   --data "$data" --store "$store" --no-progress --log-format json
 wait "$coord"
 trap - EXIT

@@ -57,6 +57,14 @@ store:
     accessKeyId: ""
     secretAccessKey: ""
 
+# Who may call the coordinator and the trainers' all-reduce service: every RPC carries a
+# shared token, read from a Secret mounted as a file (/etc/scipad-auth/token, mode 0400; the
+# pods stay in ContainerCreating until the Secret exists). Create it before installing:
+#   kubectl create secret generic scipad-auth --from-literal=token="$(openssl rand -hex 32)"
+auth:
+  # The Secret holding the token under the key `token`.
+  tokenSecret: scipad-auth
+
 coordinator:
   # The gRPC port (scipad-coord --listen 0.0.0.0:PORT) behind the coordinator's Service.
   port: 29400

@@ -79,6 +79,26 @@ envFrom:
 {{- end }}
 {{- end -}}
 
+{{- /* The run's shared token (issue 11): a Secret mounted as a file, read-only for the pod;
+every RPC between the coordinator and the trainers carries it. */ -}}
+{{- define "scipad.authArg" -}}
+- --auth-token-file=/etc/scipad-auth/token
+{{- end }}
+{{- define "scipad.authMount" -}}
+- name: auth
+  mountPath: /etc/scipad-auth
+  readOnly: true
+{{- end }}
+{{- define "scipad.authVolume" -}}
+- name: auth
+  secret:
+    secretName: {{ .Values.auth.tokenSecret }}
+    defaultMode: 0400
+    items:
+      - key: token
+        path: token
+{{- end }}
+
 {{- define "scipad.containerSecurity" -}}
 securityContext:
   allowPrivilegeEscalation: false

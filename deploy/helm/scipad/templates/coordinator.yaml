@@ -66,6 +66,7 @@ spec:
             - --heartbeat-timeout={{ .Values.coordinator.heartbeatTimeout }}
             - --join-timeout={{ .Values.coordinator.joinTimeout }}
             - --log-format=json
+            {{- include "scipad.authArg" . | nindent 12 }}
           ports:
             - name: grpc
               containerPort: {{ .Values.coordinator.port }}
@@ -86,11 +87,13 @@ spec:
             - name: config
               mountPath: /etc/scipad
               readOnly: true
+            {{- include "scipad.authMount" . | nindent 12 }}
             {{- with (include "scipad.dataMount" .) }}{{ . | nindent 12 }}{{- end }}
       volumes:
         - name: config
           configMap:
             name: {{ include "scipad.fullname" . }}-config
+        {{- include "scipad.authVolume" . | nindent 8 }}
         {{- with (include "scipad.dataVolume" .) }}{{ . | nindent 8 }}{{- end }}
       {{- with .Values.coordinator.nodeSelector }}
       nodeSelector:

@@ -56,6 +56,7 @@ spec:
             {{- end }}
             - --log-format=json
             - --no-progress
+            {{- include "scipad.authArg" . | nindent 12 }}
           ports:
             - name: allreduce
               containerPort: {{ .Values.workers.port }}
@@ -87,6 +88,7 @@ spec:
               mountPath: /dev/shm
             - name: iceoryx2
               mountPath: /tmp/iceoryx2
+            {{- include "scipad.authMount" . | nindent 12 }}
             {{- with (include "scipad.dataMount" .) }}{{ . | nindent 12 }}{{- end }}
         {{- if $sidecar }}
         {{- range $slot := until $k }}
@@ -128,6 +130,7 @@ spec:
         # decoders and can clean up after a dead one.
         - name: iceoryx2
           emptyDir: {}
+        {{- include "scipad.authVolume" . | nindent 8 }}
         {{- if $sidecar }}
         - name: config
           configMap:
