@@ -131,8 +131,9 @@ impl std::fmt::Display for StoreUrl {
 /// Connection settings and upload tuning. For S3, every `None` falls back to the usual
 /// environment variables (`AWS_ENDPOINT_URL`, `AWS_REGION`, `AWS_ACCESS_KEY_ID`,
 /// `AWS_SECRET_ACCESS_KEY`, `AWS_SESSION_TOKEN`, `AWS_ALLOW_HTTP`, ... as read by
-/// `AmazonS3Builder::from_env`); explicit values win over the environment.
-#[derive(Debug, Clone)]
+/// `AmazonS3Builder::from_env`); explicit values win over the environment. `Debug` shows
+/// whether the secret key and session token are set, never their values.
+#[derive(Clone)]
 pub struct StoreOptions {
     /// S3 endpoint, e.g. `http://127.0.0.1:8333` for SeaweedFS or MinIO. When set,
     /// requests are path-style (`endpoint/bucket/key`), which S3-compatible servers expect.
@@ -152,6 +153,24 @@ pub struct StoreOptions {
     pub multipart_chunk: usize,
     /// Multipart chunks uploaded concurrently.
     pub upload_concurrency: usize,
+}
+
+impl std::fmt::Debug for StoreOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let hidden = |v: &Option<String>| v.as_ref().map(|_| "<redacted>");
+        f.debug_struct("StoreOptions")
+            .field("endpoint", &self.endpoint)
+            .field("region", &self.region)
+            .field("access_key_id", &self.access_key_id)
+            .field("secret_access_key", &hidden(&self.secret_access_key))
+            .field("session_token", &hidden(&self.session_token))
+            .field("allow_http", &self.allow_http)
+            .field("anonymous", &self.anonymous)
+            .field("multipart_threshold", &self.multipart_threshold)
+            .field("multipart_chunk", &self.multipart_chunk)
+            .field("upload_concurrency", &self.upload_concurrency)
+            .finish()
+    }
 }
 
 impl Default for StoreOptions {
@@ -391,5 +410,31 @@ impl Store {
             }
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn debug_redacts_the_secret_key_and_session_token() {
+        let o = StoreOptions {
+            access_key_id: Some("AKIDEXAMPLE".into()),
+            secret_access_key: Some("wJalrXUtnFEMI-secret".into()),
+            session_token: Some("FwoGZX-session".into()),
+            ..StoreOptions::default()
+        };
+        let shown = format!("{o:?} {o:#?}");
+        assert!(
+            !shown.contains("wJalrXUtnFEMI") && !shown.contains("FwoGZX"),
+            "{shown}"
+        );
+        assert!(
+            shown.contains("<redacted>") && shown.contains("AKIDEXAMPLE"),
+            "{shown}"
+        );
+        let none = format!("{:?}", StoreOptions::default());
+        assert!(none.contains("secret_access_key: None"), "{none}");
     }
 }
