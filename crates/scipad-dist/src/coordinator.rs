@@ -491,7 +491,10 @@ impl Service {
         let r = request.into_inner();
         sh.check_member(r.generation, r.rank)?;
         if r.step == 0 {
-            return Err(Status::invalid_argument("steps count from 1"));
+            return Err(Status::invalid_argument(format!(
+                "rank {}: lease for step 0, but steps count from 1",
+                r.rank
+            )));
         }
         if r.step > sh.total_steps {
             return Ok(Response::new(LeaseReply {
@@ -579,9 +582,10 @@ impl Service {
         let sh = &self.0;
         let r = request.into_inner();
         if r.generation != sh.generation || r.rank as usize >= sh.world {
-            return Err(Status::failed_precondition(
-                "heartbeat from another generation",
-            ));
+            return Err(Status::failed_precondition(format!(
+                "heartbeat from generation {} rank {}, expected generation {} and a rank below {}",
+                r.generation, r.rank, sh.generation, sh.world
+            )));
         }
         let mut s = sh.state.lock().unwrap();
         if let Some(m) = s.members[r.rank as usize].as_mut() {

@@ -21,7 +21,6 @@ use bytes::Bytes;
 use scipad_proto::v1::collective_client::CollectiveClient;
 use scipad_proto::v1::collective_server::{Collective, CollectiveServer};
 use scipad_proto::v1::{RingAck, RingChunk};
-use scipad_proto::MAX_MESSAGE_BYTES;
 use tokio::sync::{mpsc, Mutex};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::StreamExt;
@@ -49,10 +48,81 @@ pub fn server_builder() -> tonic::transport::Server {
         .max_frame_size(HTTP2_MAX_FRAME)
 }
 
+/// The largest gRPC message a Collective service decodes (and a ring client encodes): one
+/// chunk of [`CHUNK_ELEMENTS`] float32 plus 64 KiB for the other fields. A longer message is
+/// refused by tonic with RESOURCE_EXHAUSTED before it is buffered whole, so a hostile peer
+/// cannot make a worker allocate more than this per message.
+pub const RING_MAX_MESSAGE_BYTES: usize = CHUNK_ELEMENTS * 4 + (64 << 10);
+
+/// What the ring service checks every chunk against once the worker has joined
+/// ([`RingInbox::expect`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Expected {
+    generation: u64,
+    world: usize,
+    rank: usize,
+}
+
 /// The receiving half: the gRPC service that puts the previous rank's chunks in an inbox.
+///
+/// Each chunk is checked before it reaches the inbox, so hostile or confused traffic ends the
+/// sender's stream with a clear status and never reaches the reducer: `data` must be a
+/// non-empty whole number of float32 values (INVALID_ARGUMENT) of at most [`CHUNK_ELEMENTS`]
+/// (OUT_OF_RANGE); once [`RingInbox::expect`] has been called, `generation` must be this
+/// ring's (FAILED_PRECONDITION), `from_rank` the previous rank (INVALID_ARGUMENT) and `phase`
+/// below 2·(world − 1) (OUT_OF_RANGE). Step, offset and the exact length are checked by the
+/// receiving [`RingMember`] against the segment it expects, with an error naming the peer.
 #[derive(Clone)]
 pub struct RingInbox {
     tx: mpsc::UnboundedSender<RingChunk>,
+    expected: Arc<std::sync::OnceLock<Expected>>,
+}
+
+/// The stateless and (once known) membership checks of one incoming chunk.
+fn validate_chunk(c: &RingChunk, expected: Option<&Expected>) -> std::result::Result<(), Status> {
+    let bytes = c.data.len();
+    if bytes == 0 || bytes % 4 != 0 {
+        return Err(Status::invalid_argument(format!(
+            "ring chunk from rank {}: data is {bytes} bytes, expected a non-zero multiple of 4 (little-endian float32)",
+            c.from_rank
+        )));
+    }
+    if bytes > CHUNK_ELEMENTS * 4 {
+        return Err(Status::out_of_range(format!(
+            "ring chunk from rank {}: data is {bytes} bytes, at most {} expected ({CHUNK_ELEMENTS} float32)",
+            c.from_rank,
+            CHUNK_ELEMENTS * 4
+        )));
+    }
+    if let Some(e) = expected {
+        if c.generation != e.generation {
+            return Err(Status::failed_precondition(format!(
+                "ring chunk from rank {}: generation {} is not this ring's generation {}",
+                c.from_rank, c.generation, e.generation
+            )));
+        }
+        let prev = (e.rank + e.world - 1) % e.world;
+        if c.from_rank as usize != prev {
+            return Err(Status::invalid_argument(format!(
+                "ring chunk: from_rank {} is not rank {}'s previous rank {prev} (world {})",
+                c.from_rank, e.rank, e.world
+            )));
+        }
+        let phases = 2 * (e.world.max(1) - 1);
+        if c.phase as usize >= phases {
+            return Err(Status::out_of_range(format!(
+                "ring chunk from rank {}: phase {} is outside 0..{phases} (world {})",
+                c.from_rank, c.phase, e.world
+            )));
+        }
+        if c.offset > u64::MAX / 8 {
+            return Err(Status::out_of_range(format!(
+                "ring chunk from rank {}: offset {} is not an element offset",
+                c.from_rank, c.offset
+            )));
+        }
+    }
+    Ok(())
 }
 
 #[tonic::async_trait]
@@ -64,7 +134,22 @@ impl Collective for RingInbox {
         let mut stream = request.into_inner();
         let mut chunks = 0u64;
         while let Some(chunk) = stream.next().await {
-            let chunk = chunk?;
+            // tonic refuses a message above the decoding limit from its 5-byte length prefix,
+            // before buffering it, with OUT_OF_RANGE; the ring reports it as the exhaustion
+            // of its limit.
+            let chunk = chunk.map_err(|s| {
+                if s.code() == tonic::Code::OutOfRange && s.message().contains("too large") {
+                    Status::resource_exhausted(format!(
+                        "ring chunk refused: {} (RING_MAX_MESSAGE_BYTES)",
+                        s.message()
+                    ))
+                } else {
+                    s
+                }
+            })?;
+            validate_chunk(&chunk, self.expected.get()).inspect_err(|s| {
+                tracing::warn!(error = s.message(), "refused a ring chunk");
+            })?;
             chunks += 1;
             // The inbox is unbounded so the sender is never blocked by a slow reducer: a
             // step's traffic is at most twice the buffer.
@@ -80,14 +165,31 @@ impl RingInbox {
     /// A new inbox and the receiver the ring member reads from.
     pub fn new() -> (Self, mpsc::UnboundedReceiver<RingChunk>) {
         let (tx, rx) = mpsc::unbounded_channel();
-        (RingInbox { tx }, rx)
+        (
+            RingInbox {
+                tx,
+                expected: Arc::new(std::sync::OnceLock::new()),
+            },
+            rx,
+        )
     }
 
-    /// The tonic service, with scipad's message size limits.
+    /// From now on, refuse chunks of another generation, from another rank than the previous
+    /// one, or of a phase the ring of `world` does not have (set once, after joining; later
+    /// calls are ignored). Clones share the setting.
+    pub fn expect(&self, generation: u64, world: usize, rank: usize) {
+        let _ = self.expected.set(Expected {
+            generation,
+            world,
+            rank,
+        });
+    }
+
+    /// The tonic service, with the ring's message size limit ([`RING_MAX_MESSAGE_BYTES`]).
     pub fn into_service(self) -> CollectiveServer<Self> {
         CollectiveServer::new(self)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES)
+            .max_decoding_message_size(RING_MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(RING_MAX_MESSAGE_BYTES)
     }
 }
 
@@ -178,8 +280,8 @@ impl RingMember {
             let ch = connect_channel(&next_address, patience, security).await?;
             Some(
                 CollectiveClient::new(ch)
-                    .max_decoding_message_size(MAX_MESSAGE_BYTES)
-                    .max_encoding_message_size(MAX_MESSAGE_BYTES),
+                    .max_decoding_message_size(RING_MAX_MESSAGE_BYTES)
+                    .max_encoding_message_size(RING_MAX_MESSAGE_BYTES),
             )
         } else {
             None
@@ -303,25 +405,17 @@ impl RingMember {
         len: usize,
         prev: usize,
     ) -> Result<()> {
-        let expected = (
-            self.generation,
-            prev as u32,
-            step,
-            phase as u32,
-            offset as u64,
-            len * 4,
-        );
-        let got = (
-            c.generation,
-            c.from_rank,
-            c.step,
-            c.phase,
-            c.offset,
-            c.data.len(),
-        );
-        if expected != got {
+        let fields: [(&str, u64, u64); 6] = [
+            ("generation", c.generation, self.generation),
+            ("from_rank", c.from_rank as u64, prev as u64),
+            ("step", c.step, step),
+            ("phase", c.phase as u64, phase as u64),
+            ("offset", c.offset, offset as u64),
+            ("data bytes", c.data.len() as u64, (len * 4) as u64),
+        ];
+        if let Some((name, got, want)) = fields.iter().find(|(_, g, w)| g != w) {
             return Err(DistError::Ring(format!(
-                "rank {}: unexpected ring chunk (generation, from, step, phase, offset, bytes) = {got:?}, expected {expected:?}",
+                "rank {}: unexpected ring chunk from rank {prev}: {name} {got}, expected {want} (step {step}, phase {phase}, offset {offset}, {len} elements)",
                 self.rank
             )));
         }

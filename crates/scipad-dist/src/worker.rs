@@ -148,6 +148,7 @@ pub fn run_worker(
         }
     });
     let (inbox, inbox_rx) = RingInbox::new();
+    let ring_checks = inbox.clone();
     let server = rt.spawn(
         grpc.add_service(options.security.guard(inbox.into_service()))
             .serve_with_incoming(TcpListenerStream::new(listener)),
@@ -176,6 +177,7 @@ pub fn run_worker(
         .into_inner();
     let (rank, world, generation) = (joined.rank, joined.world_size, joined.generation);
     tracing::info!(rank, world, generation, collective = %advertise, "joined the run");
+    ring_checks.expect(generation, world as usize, rank as usize);
     let m = metrics::worker();
     m.rank.set(rank as f64);
     m.world_size.set(world as f64);
