@@ -49,6 +49,10 @@ pub struct CoordinatorOptions {
     pub heartbeat_timeout: Duration,
     /// The world must be complete this long after the coordinator starts.
     pub join_timeout: Duration,
+    /// When a worker is lost, the run goes on with the survivors while at least this many
+    /// are left (the lost workers' data ranks move to them); below it, the run fails.
+    /// `workers` makes every loss fatal.
+    pub min_workers: usize,
     /// Where the HTTP server for `/metrics` and the status page listens (`None`: no server).
     pub metrics: Option<SocketAddr>,
     /// How long the HTTP server keeps serving after the run ends (Ctrl-C ends it early).
@@ -72,11 +76,30 @@ pub struct StepRecord {
     pub allreduce_seconds: f64,
 }
 
+/// One re-forming of the world after a loss.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReformRecord {
+    /// The generation formed.
+    pub generation: u64,
+    /// The last committed step when it formed: the survivors go on from the next one.
+    pub committed_step: u64,
+    /// Why: the workers lost (or the failure a survivor reported).
+    pub lost: Vec<String>,
+    /// Workers in the new generation.
+    pub workers: usize,
+    /// The data ranks of each worker of the new generation, by its rank.
+    pub data_ranks: Vec<Vec<u32>>,
+}
+
 /// What the run did, written to `<run>/coordinator.json` at the end.
 #[derive(Debug, Clone, Serialize)]
 pub struct RunReport {
+    /// Data ranks: the workers the run started with (it keeps their data order when some
+    /// are lost).
     pub world_size: usize,
+    /// The last generation (1 when the world was never re-formed).
     pub generation: u64,
+    pub reforms: Vec<ReformRecord>,
     pub snippets: usize,
     pub batch_size: usize,
     pub steps_per_epoch: u64,
@@ -91,6 +114,7 @@ pub struct RunReport {
     pub seconds: f64,
 }
 
+#[derive(Clone)]
 struct Member {
     address: String,
     hostname: String,
@@ -101,16 +125,33 @@ struct Member {
     images_per_second: f64,
     data_wait_seconds: f64,
     allreduce_seconds: f64,
+    /// The data ranks it computes (its own rank until a re-form gives it more).
+    data_ranks: Vec<u32>,
+    /// During a re-form: it has asked for its place in the next generation.
+    rejoined: bool,
 }
 
 #[derive(Default)]
 struct State {
+    /// The current generation's workers by rank; while a re-form is under way, the previous
+    /// generation's, a lost one `None`.
     members: Vec<Option<Member>>,
-    /// Every rank joined (the rendezvous is over; ranks are fixed from here on).
+    /// Every rank joined (the rendezvous is over; ranks are fixed until a re-form).
     complete: bool,
+    generation: u64,
+    /// While the world is being re-formed: the generation it is formed from.
+    reforming: Option<u64>,
+    /// Why the current re-form started (the workers lost).
+    lost: Vec<String>,
+    /// Replies to the survivors of a re-form, by (old generation, old rank).
+    rejoined: HashMap<(u64, u32), JoinReply>,
+    reforms: Vec<ReformRecord>,
+    /// Re-forms since the last committed step (a loop of them ends the run).
+    reforms_since_commit: u32,
     committed: u64,
     /// Commits received for step `committed + 1`, by rank.
     pending: Vec<Option<CommitRequest>>,
+    /// Leases by (step, data rank).
     leases: HashMap<(u64, u32), Vec<u64>>,
     batches: HashMap<(u32, u32), Vec<Vec<usize>>>,
     ledger: Vec<Vec<u64>>,
@@ -120,8 +161,9 @@ struct State {
 }
 
 pub(crate) struct Shared {
+    /// Data ranks: the world the run started with.
     world: usize,
-    generation: u64,
+    min_workers: usize,
     config: TrainConfig,
     config_toml: String,
     digest: String,
@@ -158,28 +200,27 @@ impl Shared {
     }
 
     fn check_member(&self, generation: u64, rank: u32) -> std::result::Result<(), Status> {
-        if generation != self.generation {
-            return Err(Status::failed_precondition(format!(
-                "generation {generation} is not the run's generation {}",
-                self.generation
-            )));
-        }
-        if rank as usize >= self.world {
-            return Err(Status::invalid_argument(format!(
-                "rank {rank} is outside the world of {}",
-                self.world
-            )));
-        }
         let s = self.state.lock().unwrap();
         if let Some(f) = &s.failure {
             return Err(Status::aborted(f.clone()));
         }
+        if generation != s.generation || !s.complete {
+            return Err(superseded(&s, generation, rank));
+        }
+        if rank as usize >= s.members.len() {
+            return Err(Status::invalid_argument(format!(
+                "rank {rank} is outside the world of {}",
+                s.members.len()
+            )));
+        }
         Ok(())
     }
 
-    /// Waits until `done(state)` returns a value; a failure ends the wait with `ABORTED`.
+    /// Waits until `done(state)` returns a value; a failure ends the wait with `ABORTED`,
+    /// and so does a re-form of the world when `generation` is given (the caller's).
     async fn wait_for<T>(
         &self,
+        caller: Option<(u64, u32)>,
         mut done: impl FnMut(&mut State) -> Option<T>,
     ) -> std::result::Result<T, Status> {
         loop {
@@ -192,8 +233,134 @@ impl Shared {
                 if let Some(v) = done(&mut s) {
                     return Ok(v);
                 }
+                if let Some((generation, rank)) = caller {
+                    if s.generation != generation {
+                        return Err(superseded(&s, generation, rank));
+                    }
+                }
             }
             notified.await;
+        }
+    }
+
+    /// Starts re-forming the world after `why` (a lost worker, a failed all-reduce): a new
+    /// generation, the uncommitted step void, every survivor asked to rejoin.
+    fn start_reform(&self, s: &mut State, why: String) {
+        if s.reforming.is_some() {
+            s.lost.push(why);
+            return;
+        }
+        tracing::warn!(generation = s.generation, committed = s.committed, %why, "re-forming the world");
+        s.reforming = Some(s.generation);
+        s.generation += 1;
+        s.complete = false;
+        s.lost = vec![why];
+        let committed = s.committed;
+        s.leases.retain(|&(step, _), _| step <= committed);
+        s.pending.iter_mut().for_each(|p| *p = None);
+        for m in s.members.iter_mut().flatten() {
+            m.rejoined = false;
+        }
+        s.reforms_since_commit += 1;
+        metrics::coordinator().error("reform");
+    }
+
+    /// Forms the new generation once every survivor has rejoined: survivors keep their data
+    /// ranks in rank order, each lost worker's go to the survivor with the fewest.
+    fn try_complete_reform(&self, s: &mut State) -> std::result::Result<(), String> {
+        let Some(from) = s.reforming else {
+            return Ok(());
+        };
+        let alive: Vec<usize> = (0..s.members.len())
+            .filter(|&r| s.members[r].is_some())
+            .collect();
+        if alive.len() < self.min_workers.max(1) {
+            return Err(format!(
+                "{} of {} workers left after losing {}: fewer than --min-workers {}",
+                alive.len(),
+                self.world,
+                s.lost.join("; "),
+                self.min_workers.max(1)
+            ));
+        }
+        if s.reforms_since_commit > 3 {
+            return Err(format!(
+                "the world was re-formed {} times without a committed step (last: {}); the \
+                 workers cannot reach each other",
+                s.reforms_since_commit - 1,
+                s.lost.join("; ")
+            ));
+        }
+        if !alive.iter().all(|&r| s.members[r].as_ref().unwrap().rejoined) {
+            return Ok(());
+        }
+        let old: Vec<(u32, Member)> = alive
+            .iter()
+            .map(|&r| (r as u32, s.members[r].take().unwrap()))
+            .collect();
+        let mut members: Vec<Member> = old.iter().map(|(_, m)| m.clone()).collect();
+        let owned: std::collections::HashSet<u32> =
+            members.iter().flat_map(|m| m.data_ranks.clone()).collect();
+        for orphan in (0..self.world as u32).filter(|d| !owned.contains(d)) {
+            let least = (0..members.len())
+                .min_by_key(|&i| (members[i].data_ranks.len(), i))
+                .expect("a survivor");
+            members[least].data_ranks.push(orphan);
+        }
+        for m in &mut members {
+            m.data_ranks.sort_unstable();
+            m.last_heartbeat = Instant::now();
+        }
+        let peers: Vec<String> = members.iter().map(|m| m.address.clone()).collect();
+        for (new_rank, (old_rank, _)) in old.iter().enumerate() {
+            let mut reply = self.join_reply(new_rank, members.len(), s.generation, &peers);
+            reply.data_ranks = members[new_rank].data_ranks.clone();
+            reply.resume_step = s.committed;
+            reply.weights_bytes = 0;
+            reply.optimizer_bytes = 0;
+            s.rejoined.insert((from, *old_rank), reply);
+        }
+        let record = ReformRecord {
+            generation: s.generation,
+            committed_step: s.committed,
+            lost: std::mem::take(&mut s.lost),
+            workers: members.len(),
+            data_ranks: members.iter().map(|m| m.data_ranks.clone()).collect(),
+        };
+        tracing::warn!(
+            generation = record.generation,
+            committed = record.committed_step,
+            workers = record.workers,
+            data_ranks = ?record.data_ranks,
+            lost = %record.lost.join("; "),
+            "world re-formed; the run goes on from the next step"
+        );
+        s.reforms.push(record);
+        s.pending = (0..members.len()).map(|_| None).collect();
+        s.members = members.into_iter().map(Some).collect();
+        s.reforming = None;
+        s.complete = true;
+        metrics::coordinator().workers_joined.set(s.members.len() as f64);
+        Ok(())
+    }
+
+    /// What a worker of rank `rank` in a world of `size` receives from Join.
+    fn join_reply(&self, rank: usize, size: usize, generation: u64, peers: &[String]) -> JoinReply {
+        JoinReply {
+            rank: rank as u32,
+            world_size: size as u32,
+            generation,
+            config_toml: self.config_toml.clone(),
+            config_digest: self.digest.clone(),
+            peers: peers.to_vec(),
+            weights_bytes: (self.weights.len() - self.optimizer_len) as u64,
+            optimizer_bytes: self.optimizer_len as u64,
+            resume_step: self.resume_step,
+            dataset_snippets: self.snippets as u64,
+            total_steps: self.total_steps,
+            steps_per_epoch: self.per_epoch,
+            data_ranks: vec![rank as u32],
+            data_world: self.world as u32,
         }
     }
 
@@ -325,6 +492,28 @@ impl Shared {
     }
 }
 
+/// The answer to a call of another generation than the current: a survivor of a re-form
+/// under way is told to rejoin; anyone else was fenced out (declared lost) or is confused.
+fn superseded(s: &State, generation: u64, rank: u32) -> Status {
+    if s.reforming == Some(generation)
+        && s.members.get(rank as usize).is_some_and(Option::is_some)
+    {
+        return crate::error::reformed_status(s.generation);
+    }
+    if generation < s.generation {
+        return Status::failed_precondition(format!(
+            "generation {generation} was superseded by generation {}: rank {rank} of generation \
+             {generation} was declared lost and is fenced out of the run",
+            s.generation
+        ));
+    }
+    Status::failed_precondition(format!(
+        "generation {generation} is not the run's generation {}{}",
+        s.generation,
+        if s.complete { "" } else { " (the world is not formed yet)" }
+    ))
+}
+
 struct Service(Arc<Shared>);
 
 /// Frees a rank whose Join was cancelled before the world was complete.
@@ -373,9 +562,12 @@ impl Service {
                 r.hostname, r.config_digest, sh.digest
             )));
         }
+        if r.rejoin_generation > 0 {
+            return self.rejoin(r).await;
+        }
         let rank = {
             let mut s = sh.state.lock().unwrap();
-            if s.complete {
+            if s.complete || s.reforming.is_some() || s.generation > 1 {
                 return Err(Status::failed_precondition(format!(
                     "the world of {} workers is complete; this run takes no more",
                     sh.world
@@ -412,6 +604,8 @@ impl Service {
                 images_per_second: f64::NAN,
                 data_wait_seconds: f64::NAN,
                 allreduce_seconds: f64::NAN,
+                data_ranks: vec![rank as u32],
+                rejoined: false,
             });
             metrics::coordinator()
                 .workers_joined
@@ -432,7 +626,7 @@ impl Service {
             rank,
         };
         let peers = sh
-            .wait_for(|s| {
+            .wait_for(None, |s| {
                 s.complete.then(|| {
                     s.members
                         .iter()
@@ -443,26 +637,55 @@ impl Service {
             .await?;
         std::mem::forget(guard);
         if rank == 0 {
-            tracing::info!(
-                world = sh.world,
-                generation = sh.generation,
-                "rendezvous complete"
-            );
+            tracing::info!(world = sh.world, generation = 1, "rendezvous complete");
         }
-        Ok(Response::new(JoinReply {
-            rank: rank as u32,
-            world_size: sh.world as u32,
-            generation: sh.generation,
-            config_toml: sh.config_toml.clone(),
-            config_digest: sh.digest.clone(),
-            peers,
-            weights_bytes: (sh.weights.len() - sh.optimizer_len) as u64,
-            optimizer_bytes: sh.optimizer_len as u64,
-            resume_step: sh.resume_step,
-            dataset_snippets: sh.snippets as u64,
-            total_steps: sh.total_steps,
-            steps_per_epoch: sh.per_epoch,
-        }))
+        Ok(Response::new(sh.join_reply(rank, sh.world, 1, &peers)))
+    }
+
+    /// A survivor of generation `rejoin_generation` asks for its place in the next one. The
+    /// first such call (a failed all-reduce seen before the coordinator noticed the loss)
+    /// starts the re-form; the reply comes once every survivor has rejoined.
+    async fn rejoin(&self, r: JoinRequest) -> std::result::Result<Response<JoinReply>, Status> {
+        let sh = &self.0;
+        let (from, rank) = (r.rejoin_generation, r.rejoin_rank);
+        {
+            let mut s = sh.state.lock().unwrap();
+            if let Some(f) = &s.failure {
+                return Err(Status::aborted(f.clone()));
+            }
+            if s.finished {
+                return Err(Status::failed_precondition("the run has finished"));
+            }
+            let member = s.members.get(rank as usize).is_some_and(Option::is_some);
+            if from == s.generation && s.complete && member {
+                sh.start_reform(
+                    &mut s,
+                    format!("rank {rank} of generation {from} reported a failed all-reduce"),
+                );
+            }
+            if s.reforming != Some(from)
+                || !s.members.get(rank as usize).is_some_and(Option::is_some)
+            {
+                return Err(superseded(&s, from, rank));
+            }
+            let m = s.members[rank as usize].as_mut().unwrap();
+            m.rejoined = true;
+            m.last_heartbeat = Instant::now();
+            if !r.collective_address.is_empty() {
+                m.address = r.collective_address.clone();
+            }
+            tracing::info!(rank, generation = from, host = %r.hostname, "survivor rejoined");
+            if let Err(message) = sh.try_complete_reform(&mut s) {
+                drop(s);
+                sh.fail("worker_lost", message.clone());
+                return Err(Status::aborted(message));
+            }
+        }
+        sh.changed.notify_waiters();
+        let reply = sh
+            .wait_for(None, |s| s.rejoined.remove(&(from, rank)))
+            .await?;
+        Ok(Response::new(reply))
     }
 
     async fn initial_weights_inner(
@@ -506,9 +729,34 @@ impl Service {
         let epoch = sh.epoch_of(r.step);
         let index = ((r.step - 1) % sh.per_epoch) as usize;
         let mut s = sh.state.lock().unwrap();
-        let batches = sh.batches_of(&mut s, epoch, r.rank);
+        // The world may have been re-formed since the check above.
+        if s.generation != r.generation || !s.complete {
+            return Err(superseded(&s, r.generation, r.rank));
+        }
+        let data_rank = r.data_rank.unwrap_or(r.rank);
+        let owns = s.members[r.rank as usize]
+            .as_ref()
+            .is_some_and(|m| m.data_ranks.contains(&data_rank));
+        if !owns {
+            return Err(Status::invalid_argument(format!(
+                "rank {} asks for the lease of data rank {data_rank}, which is not one of its \
+                 data ranks {:?}",
+                r.rank,
+                s.members[r.rank as usize]
+                    .as_ref()
+                    .map(|m| m.data_ranks.clone())
+                    .unwrap_or_default()
+            )));
+        }
+        if r.step <= s.committed {
+            return Err(Status::failed_precondition(format!(
+                "rank {}: lease for step {}, which is already committed (last committed {})",
+                r.rank, r.step, s.committed
+            )));
+        }
+        let batches = sh.batches_of(&mut s, epoch, data_rank);
         let snippets: Vec<u64> = batches[index].iter().map(|&i| i as u64).collect();
-        s.leases.insert((r.step, r.rank), snippets.clone());
+        s.leases.insert((r.step, data_rank), snippets.clone());
         let c = &sh.config;
         let every = c.run.checkpoint_every;
         let checkpoint = (every > 0 && r.step % every == 0)
@@ -536,9 +784,12 @@ impl Service {
         let sh = self.0.clone();
         let r = request.into_inner();
         sh.check_member(r.generation, r.rank)?;
-        let step = r.step;
+        let (step, generation, rank) = (r.step, r.generation, r.rank);
         {
             let mut s = sh.state.lock().unwrap();
+            if s.generation != generation || !s.complete {
+                return Err(superseded(&s, generation, rank));
+            }
             if step != s.committed + 1 {
                 return Err(Status::failed_precondition(format!(
                     "rank {} commits step {step}, but the next step is {}",
@@ -546,9 +797,16 @@ impl Service {
                     s.committed + 1
                 )));
             }
-            if !s.leases.contains_key(&(step, r.rank)) {
+            let data_ranks = s.members[r.rank as usize]
+                .as_ref()
+                .map(|m| m.data_ranks.clone())
+                .unwrap_or_default();
+            if let Some(d) = data_ranks
+                .iter()
+                .find(|&&d| !s.leases.contains_key(&(step, d)))
+            {
                 return Err(Status::failed_precondition(format!(
-                    "rank {} commits step {step} without its lease",
+                    "rank {} commits step {step} without the lease of its data rank {d}",
                     r.rank
                 )));
             }
@@ -568,7 +826,10 @@ impl Service {
         }
         sh.changed.notify_waiters();
         let total = sh.total_steps;
-        sh.wait_for(|s| (s.committed >= step).then_some(())).await?;
+        sh.wait_for(Some((generation, rank)), |s| {
+            (s.committed >= step).then_some(())
+        })
+        .await?;
         Ok(Response::new(CommitReply {
             committed_step: step,
             stop: step >= total,
@@ -581,19 +842,28 @@ impl Service {
     ) -> std::result::Result<Response<HeartbeatReply>, Status> {
         let sh = &self.0;
         let r = request.into_inner();
-        if r.generation != sh.generation || r.rank as usize >= sh.world {
-            return Err(Status::failed_precondition(format!(
-                "heartbeat from generation {} rank {}, expected generation {} and a rank below {}",
-                r.generation, r.rank, sh.generation, sh.world
-            )));
-        }
         let mut s = sh.state.lock().unwrap();
-        if let Some(m) = s.members[r.rank as usize].as_mut() {
-            m.last_heartbeat = Instant::now();
-        }
+        // The current generation's workers, and the survivors of a re-form under way (still
+        // by their old ranks) keep their places with heartbeats.
+        let current = r.generation == s.generation && s.complete;
+        let reforming = s.reforming == Some(r.generation);
+        let member = s
+            .members
+            .get_mut(r.rank as usize)
+            .and_then(Option::as_mut)
+            .filter(|_| current || reforming);
+        let Some(m) = member else {
+            return Err(Status::failed_precondition(format!(
+                "heartbeat from generation {} rank {}: not a worker of the run's generation {} \
+                 (a worker declared lost is fenced out)",
+                r.generation, r.rank, s.generation
+            )));
+        };
+        m.last_heartbeat = Instant::now();
         Ok(Response::new(HeartbeatReply {
             running: !s.finished && s.failure.is_none(),
             error: s.failure.clone().unwrap_or_default(),
+            generation: s.generation,
         }))
     }
 
@@ -729,15 +999,28 @@ fn complete_step(
     if s.ledger.len() <= epoch as usize {
         s.ledger.resize(epoch as usize + 1, Vec::new());
     }
-    for rank in 0..sh.world as u32 {
-        let lease = s.leases.remove(&(step, rank)).unwrap_or_default();
+    for data_rank in 0..sh.world as u32 {
+        let lease = s.leases.remove(&(step, data_rank)).unwrap_or_default();
         s.ledger[epoch as usize].extend(lease);
     }
-    let n = commits.len() as f64;
+    s.reforms_since_commit = 0;
+    // Each worker reports the mean over its data ranks: weigh it by their number, so the
+    // means are over data ranks whether or not the world was re-formed.
+    let weight: Vec<f64> = commits
+        .iter()
+        .map(|c| {
+            s.members
+                .get(c.rank as usize)
+                .and_then(Option::as_ref)
+                .map_or(1, |m| m.data_ranks.len()) as f64
+        })
+        .collect();
+    let n: f64 = weight.iter().sum();
     let mean = |f: &dyn Fn(&StepMetrics) -> f64| {
         commits
             .iter()
-            .map(|c| c.metrics.as_ref().map(f).unwrap_or(f64::NAN))
+            .zip(&weight)
+            .map(|(c, w)| w * c.metrics.as_ref().map(f).unwrap_or(f64::NAN))
             .sum::<f64>()
             / n
     };
@@ -917,7 +1200,6 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         }
     };
     let config_toml = config.to_toml();
-    let generation = 1;
     m.total_steps.set(total_steps as f64);
     m.committed_step.set(resume_step as f64);
     // The status page reads the evaluations through a store of its own (its calls block).
@@ -928,7 +1210,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     };
     let shared = Arc::new(Shared {
         world,
-        generation,
+        min_workers: options.min_workers,
         digest: config_digest(&config),
         config_toml,
         config: config.clone(),
@@ -942,6 +1224,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             members: (0..world).map(|_| None).collect(),
             pending: (0..world).map(|_| None).collect(),
             committed: resume_step,
+            generation: 1,
             ..Default::default()
         }),
         changed: Notify::new(),
@@ -979,7 +1262,8 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         None => None,
     };
 
-    // The watchdog: a joined worker that stops sending heartbeats is lost.
+    // The watchdog: a joined worker that stops sending heartbeats is lost. The run then
+    // goes on with the survivors (a re-form) while at least --min-workers are left.
     let watchdog = {
         let sh = shared.clone();
         let timeout = options.heartbeat_timeout;
@@ -987,36 +1271,52 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(Duration::from_millis(250)).await;
-                let lost = {
-                    let s = sh.state.lock().unwrap();
+                let fatal = {
+                    let mut s = sh.state.lock().unwrap();
                     if s.finished || s.failure.is_some() {
                         return;
                     }
-                    if !s.complete {
-                        if sh.started.elapsed() > join_timeout {
-                            let joined = s.members.iter().filter(|m| m.is_some()).count();
-                            Some(format!(
+                    if !s.complete && s.reforming.is_none() {
+                        let joined = s.members.iter().filter(|m| m.is_some()).count();
+                        (sh.started.elapsed() > join_timeout).then(|| {
+                            format!(
                                 "only {joined} of {} workers joined within {:.0} s (--join-timeout)",
                                 sh.world,
                                 join_timeout.as_secs_f64()
-                            ))
-                        } else {
-                            None
-                        }
-                    } else {
-                        s.members.iter().enumerate().find_map(|(rank, m)| {
-                            m.as_ref()
-                                .filter(|m| m.last_heartbeat.elapsed() > timeout)
-                                .map(|m| {
-                                    format!(
-                                "worker rank {rank} ({} at {}, {}) sent no heartbeat for {:.0} s",
-                                m.hostname, m.address, m.backend, timeout.as_secs_f64()
                             )
-                                })
                         })
+                    } else {
+                        let lost: Vec<usize> = (0..s.members.len())
+                            .filter(|&r| {
+                                s.members[r]
+                                    .as_ref()
+                                    .is_some_and(|m| m.last_heartbeat.elapsed() > timeout)
+                            })
+                            .collect();
+                        let mut fatal = None;
+                        for rank in lost {
+                            let m = s.members[rank].take().unwrap();
+                            let why = format!(
+                                "worker rank {rank} of generation {} ({} at {}, {}) sent no heartbeat for {:.0} s",
+                                s.reforming.unwrap_or(s.generation),
+                                m.hostname,
+                                m.address,
+                                m.backend,
+                                timeout.as_secs_f64()
+                            );
+                            tracing::warn!(%why, "worker lost");
+                            metrics::coordinator().error("worker_lost");
+                            if sh.min_workers >= sh.world {
+                                fatal = Some(why);
+                                break;
+                            }
+                            sh.start_reform(&mut s, why);
+                        }
+                        fatal.or_else(|| sh.try_complete_reform(&mut s).err())
                     }
                 };
-                if let Some(message) = lost {
+                sh.changed.notify_waiters();
+                if let Some(message) = fatal {
                     sh.fail("worker_lost", message);
                     return;
                 }
@@ -1030,7 +1330,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     let ended = {
         let sh = shared.clone();
         async move {
-            let _ = sh.wait_for(|s| s.finished.then_some(())).await;
+            let _ = sh.wait_for(None, |s| s.finished.then_some(())).await;
             // Let the last replies reach the workers before the server goes away.
             tokio::time::sleep(Duration::from_millis(500)).await;
         }
@@ -1044,7 +1344,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     let failure = shared.state.lock().unwrap().failure.clone();
     let result = match failure {
         Some(f) => Err(DistError::RunFailed(f)),
-        None => write_report(&shared, &sink, generation, batch, resume_step),
+        None => write_report(&shared, &sink, batch, resume_step),
     };
     if let Some(task) = http_task {
         if !options.linger.is_zero() {
@@ -1071,7 +1371,6 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
 fn write_report(
     shared: &Shared,
     sink: &CheckpointSink,
-    generation: u64,
     batch: usize,
     resume_step: u64,
 ) -> Result<RunReport> {
@@ -1081,7 +1380,8 @@ fn write_report(
     let s = shared.state.lock().unwrap();
     let report = RunReport {
         world_size: world,
-        generation,
+        generation: s.generation,
+        reforms: s.reforms.clone(),
         snippets,
         batch_size: batch,
         steps_per_epoch: per_epoch,

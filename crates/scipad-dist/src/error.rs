@@ -12,6 +12,10 @@ pub enum DistError {
     Ring(String),
     #[error("the run failed: {0}")]
     RunFailed(String),
+    /// The coordinator is re-forming the world (a peer was lost) as generation `.0`: the
+    /// step in flight is void, and the worker rejoins rather than fails.
+    #[error("the world is being re-formed as generation {0}")]
+    Reformed(u64),
     #[error("launcher environment: {0}")]
     Environment(String),
     #[error("cannot listen on {address}: {message}")]
@@ -29,8 +33,32 @@ pub enum DistError {
 
 pub type Result<T> = std::result::Result<T, DistError>;
 
+/// The metadata key of an ABORTED status that means "the world is being re-formed as this
+/// generation; rejoin" rather than "the run failed".
+pub const REFORMED_METADATA: &str = "scipad-reformed-generation";
+
+/// The status the coordinator answers a survivor's call of a superseded generation with.
+pub fn reformed_status(generation: u64) -> tonic::Status {
+    let mut s = tonic::Status::aborted(format!(
+        "the world is being re-formed as generation {generation} (a worker was lost): rejoin"
+    ));
+    s.metadata_mut().insert(
+        REFORMED_METADATA,
+        generation.to_string().parse().expect("digits are valid metadata"),
+    );
+    s
+}
+
 impl From<tonic::Status> for DistError {
     fn from(s: tonic::Status) -> Self {
+        if let Some(g) = s
+            .metadata()
+            .get(REFORMED_METADATA)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.parse().ok())
+        {
+            return DistError::Reformed(g);
+        }
         match s.code() {
             tonic::Code::InvalidArgument
             | tonic::Code::AlreadyExists

@@ -106,6 +106,39 @@ pub fn flatten<M: Module>(model: &M, grads: &GradientsParams, with_buffers: bool
     }
 }
 
+/// `model`'s BatchNorm running statistics alone (an empty gradient section), e.g. to put
+/// back with [`set_running_statistics`] after a rollback: burn's running statistics are
+/// shared between clones of a module, so a clone alone does not keep their values.
+pub fn running_statistics<M: Module>(model: &M) -> FlatGradients {
+    struct Buffers {
+        path: Vec<String>,
+        values: Vec<f32>,
+    }
+    impl ModuleVisitor for Buffers {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if is_buffer(&self.path) {
+                self.values.extend(tensor_values(param.val()));
+            }
+        }
+    }
+    let mut b = Buffers {
+        path: Vec::new(),
+        values: Vec::new(),
+    };
+    model.visit(&mut b);
+    FlatGradients {
+        values: b.values,
+        gradient_len: 0,
+        missing: 0,
+    }
+}
+
 /// burn keeps a step's BatchNorm updates pending until something synchronises them; a
 /// `valid()` copy does, for every running statistic of the model.
 pub fn sync_running_statistics<M: Module>(model: &M) {

@@ -11,6 +11,7 @@
 pub mod coordinator;
 pub mod env;
 pub mod error;
+pub mod fault;
 pub mod flat;
 pub mod ring;
 pub mod security;

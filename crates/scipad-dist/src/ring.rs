@@ -13,7 +13,7 @@
 //! Segments travel in chunks of [`CHUNK_ELEMENTS`] (1 MiB), interleaved send / receive, so a
 //! chunk is on the wire while the previous one is being added.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -75,7 +75,7 @@ struct Expected {
 #[derive(Clone)]
 pub struct RingInbox {
     tx: mpsc::UnboundedSender<RingChunk>,
-    expected: Arc<std::sync::OnceLock<Expected>>,
+    expected: Arc<std::sync::RwLock<Option<Expected>>>,
 }
 
 /// The stateless and (once known) membership checks of one incoming chunk.
@@ -147,7 +147,8 @@ impl Collective for RingInbox {
                     s
                 }
             })?;
-            validate_chunk(&chunk, self.expected.get()).inspect_err(|s| {
+            let expected = *self.expected.read().unwrap();
+            validate_chunk(&chunk, expected.as_ref()).inspect_err(|s| {
                 tracing::warn!(error = s.message(), "refused a ring chunk");
             })?;
             chunks += 1;
@@ -168,17 +169,17 @@ impl RingInbox {
         (
             RingInbox {
                 tx,
-                expected: Arc::new(std::sync::OnceLock::new()),
+                expected: Arc::new(std::sync::RwLock::new(None)),
             },
             rx,
         )
     }
 
     /// From now on, refuse chunks of another generation, from another rank than the previous
-    /// one, or of a phase the ring of `world` does not have (set once, after joining; later
-    /// calls are ignored). Clones share the setting.
+    /// one, or of a phase the ring of `world` does not have (set after joining, and again
+    /// each time the world is re-formed). Clones share the setting.
     pub fn expect(&self, generation: u64, world: usize, rank: usize) {
-        let _ = self.expected.set(Expected {
+        *self.expected.write().unwrap() = Some(Expected {
             generation,
             world,
             rank,
@@ -214,6 +215,10 @@ pub struct RingMember {
     /// Set when the run is over elsewhere (the coordinator said so): a waiting receive
     /// gives up within a second instead of waiting out `receive_timeout`.
     pub abort: Arc<AtomicBool>,
+    /// The run's newest generation as the heartbeats report it: above this ring's, the world
+    /// is being re-formed and a waiting receive gives up within a second
+    /// ([`DistError::Reformed`]).
+    pub newest_generation: Arc<AtomicU64>,
 }
 
 /// Connects to `address` (a `host:port`), retrying with back-off for up to `patience`; with
@@ -274,6 +279,29 @@ impl RingMember {
         patience: Duration,
         security: &Security,
     ) -> Result<Self> {
+        Self::connect_with_inbox(
+            rank,
+            world,
+            generation,
+            peers,
+            Arc::new(Mutex::new(inbox)),
+            patience,
+            security,
+        )
+        .await
+    }
+
+    /// Joins the ring with an inbox shared with the rings of earlier generations (a
+    /// re-formed world): chunks of older generations still in it are dropped.
+    pub async fn connect_with_inbox(
+        rank: usize,
+        world: usize,
+        generation: u64,
+        peers: &[String],
+        inbox: Arc<Mutex<mpsc::UnboundedReceiver<RingChunk>>>,
+        patience: Duration,
+        security: &Security,
+    ) -> Result<Self> {
         assert_eq!(peers.len(), world, "one collective address per rank");
         let next_address = peers[(rank + 1) % world].clone();
         let next = if world > 1 {
@@ -292,9 +320,10 @@ impl RingMember {
             generation,
             next,
             next_address,
-            inbox: Arc::new(Mutex::new(inbox)),
+            inbox,
             receive_timeout: Duration::from_secs(120),
             abort: Arc::new(AtomicBool::new(false)),
+            newest_generation: Arc::new(AtomicU64::new(generation)),
         })
     }
 
@@ -346,6 +375,9 @@ impl RingMember {
                     if tx.send(chunk).await.is_err() {
                         return Err(self.send_failed(call.await));
                     }
+                    if phase == 0 && c == 0 {
+                        crate::fault::point("allreduce", step);
+                    }
                 }
                 if c < recv_chunks {
                     let lo = recv.start + c * CHUNK_ELEMENTS;
@@ -353,9 +385,14 @@ impl RingMember {
                     let waiting = Instant::now();
                     let chunk = loop {
                         match tokio::time::timeout(Duration::from_secs(1), inbox.recv()).await {
+                            // Left over from a world that was re-formed since.
+                            Ok(Some(chunk)) if chunk.generation < self.generation => {}
                             Ok(Some(chunk)) => break chunk,
                             Ok(None) => {
                                 return Err(DistError::Ring(format!("rank {r}: the inbox closed")))
+                            }
+                            Err(_) if self.newest_generation.load(Ordering::SeqCst) > self.generation => {
+                                return Err(DistError::Reformed(self.newest_generation.load(Ordering::SeqCst)))
                             }
                             Err(_) if self.abort.load(Ordering::SeqCst) => {
                                 return Err(DistError::RunFailed(format!(

@@ -6,7 +6,7 @@
 //! every replica, rank 0's BatchNorm statistics set everywhere, rank 0's checkpoint when the
 //! lease asks for one, then the commit, which returns when every replica has applied the step.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -21,14 +21,15 @@ use scipad_train::checkpoint::CheckpointSink;
 use scipad_train::config::{BackendKind, TrainConfig};
 use scipad_train::trainer::{
     open_training_data, CheckpointState, RunInfo, StepReport, TrainObserver, Trainer,
+    TrainerSnapshot,
 };
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_stream::StreamExt;
 
 use crate::error::{DistError, Result};
 use crate::flat::{
-    flatten, gradient_device, parameter_checksum, set_running_statistics, sync_running_statistics,
-    unflatten,
+    flatten, gradient_device, parameter_checksum, running_statistics, set_running_statistics,
+    sync_running_statistics, unflatten, FlatGradients,
 };
 use crate::ring::{connect_channel, RingInbox, RingMember};
 use crate::security::{AuthChannel, Security};
@@ -164,26 +165,32 @@ pub fn run_worker(
         .backend
         .map(|b| b.name().to_string())
         .unwrap_or_default();
-    let joined = rt
-        .block_on(coord.join(JoinRequest {
-            protocol_version: PROTOCOL_VERSION,
-            code_version: CODE_VERSION.to_string(),
-            requested_rank: options.rank.map(|r| r as i32).unwrap_or(-1),
-            collective_address: advertise.clone(),
-            config_digest: options.config_digest.clone().unwrap_or_default(),
-            hostname: hostname(),
-            backend: backend.clone(),
-        }))?
-        .into_inner();
-    let (rank, world, generation) = (joined.rank, joined.world_size, joined.generation);
-    tracing::info!(rank, world, generation, collective = %advertise, "joined the run");
-    ring_checks.expect(generation, world as usize, rank as usize);
-    let m = metrics::worker();
-    m.rank.set(rank as f64);
-    m.world_size.set(world as f64);
-    m.total_steps.set(joined.total_steps as f64);
+    let request = JoinRequest {
+        protocol_version: PROTOCOL_VERSION,
+        code_version: CODE_VERSION.to_string(),
+        requested_rank: options.rank.map(|r| r as i32).unwrap_or(-1),
+        collective_address: advertise.clone(),
+        config_digest: options.config_digest.clone().unwrap_or_default(),
+        hostname: hostname(),
+        backend: backend.clone(),
+        rejoin_generation: 0,
+        rejoin_rank: 0,
+    };
+    let joined = rt.block_on(coord.join(request.clone()))?.into_inner();
+    tracing::info!(rank = joined.rank, world = joined.world_size, generation = joined.generation, collective = %advertise, "joined the run");
 
-    let result = train_under_coordinator(&rt, &mut coord, &options, &joined, inbox_rx, observer);
+    let mut current = (joined.generation, joined.rank);
+    let result = train_under_coordinator(
+        &rt,
+        &mut coord,
+        &options,
+        joined,
+        &request,
+        &ring_checks,
+        inbox_rx,
+        &mut current,
+        observer,
+    );
     if let Err(e) = &result {
         metrics::worker().error(match e {
             DistError::Train(_) => "train",
@@ -194,6 +201,7 @@ pub fn run_worker(
             _ => "run",
         });
         // Best effort: tell the coordinator, so the others stop at once.
+        let (generation, rank) = current;
         let _ = rt.block_on(coord.abort(AbortRequest {
             generation,
             rank,
@@ -205,15 +213,86 @@ pub fn run_worker(
     result
 }
 
+/// Whether `e` voids the step in flight and calls for a re-formed world (a peer is gone or
+/// the coordinator is re-forming), rather than ending the run.
+fn calls_for_reform(e: &DistError) -> bool {
+    matches!(e, DistError::Reformed(_) | DistError::Ring(_))
+}
+
+/// The heartbeats of one generation: a coordinator that says the run is over sets `stopped`;
+/// a newer generation in its reply (a re-form) goes to `newest`.
+fn start_heartbeats(
+    rt: &tokio::runtime::Runtime,
+    coord: &CoordinatorClient<AuthChannel>,
+    generation: u64,
+    rank: u32,
+    stopped: &Arc<AtomicBool>,
+    newest: &Arc<AtomicU64>,
+) -> tokio::task::JoinHandle<()> {
+    let mut c = coord.clone();
+    let (stopped, newest) = (stopped.clone(), newest.clone());
+    rt.spawn(async move {
+        loop {
+            let reply = c
+                .heartbeat(HeartbeatRequest {
+                    generation,
+                    rank,
+                    step: 0,
+                })
+                .await;
+            if let Ok(r) = reply {
+                let r = r.into_inner();
+                if !r.running {
+                    stopped.store(true, Ordering::SeqCst);
+                }
+                newest.fetch_max(r.generation, Ordering::SeqCst);
+            }
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
+    })
+}
+
+/// The replica's state at the last committed step: what a void step rolls back to.
+struct Committed {
+    trainer: TrainerSnapshot,
+    statistics: FlatGradients,
+}
+
+impl Committed {
+    fn take(trainer: &Trainer) -> Self {
+        Committed {
+            trainer: trainer.snapshot(),
+            statistics: running_statistics(trainer.model()),
+        }
+    }
+
+    fn restore(&self, trainer: &mut Trainer) {
+        trainer.rollback(&self.trainer);
+        trainer.map_model(|m| set_running_statistics(m, &self.statistics));
+    }
+}
+
+/// What the step loop keeps across generations.
+struct Progress {
+    steps: u64,
+    last_checksum: String,
+    data_wait: WaitStats,
+    started: bool,
+}
+
+#[allow(clippy::too_many_arguments)]
 fn train_under_coordinator(
     rt: &tokio::runtime::Runtime,
     coord: &mut CoordinatorClient<AuthChannel>,
     options: &WorkerOptions,
-    joined: &JoinReply,
+    mut joined: JoinReply,
+    request: &JoinRequest,
+    ring_checks: &RingInbox,
     inbox_rx: tokio::sync::mpsc::UnboundedReceiver<RingChunk>,
+    current: &mut (u64, u32),
     observer: &mut dyn TrainObserver,
 ) -> Result<WorkerSummary> {
-    let (rank, world, generation) = (joined.rank, joined.world_size, joined.generation);
+    let (rank, generation) = (joined.rank, joined.generation);
     let mut config =
         TrainConfig::from_toml_str(&joined.config_toml, "the coordinator's configuration")?;
     if let Some(b) = options.backend {
@@ -234,29 +313,9 @@ fn train_under_coordinator(
 
     // Heartbeats start at once: loading the weights, the model and the dataset can take a
     // while, and the coordinator counts silence from the moment the world is complete.
-    // A coordinator that says the run is over stops the loop.
     let stopped = Arc::new(AtomicBool::new(false));
-    let heartbeat = {
-        let mut c = coord.clone();
-        let stopped = stopped.clone();
-        rt.spawn(async move {
-            loop {
-                let reply = c
-                    .heartbeat(HeartbeatRequest {
-                        generation,
-                        rank,
-                        step: 0,
-                    })
-                    .await;
-                if let Ok(r) = reply {
-                    if !r.get_ref().running {
-                        stopped.store(true, Ordering::SeqCst);
-                    }
-                }
-                tokio::time::sleep(Duration::from_millis(500)).await;
-            }
-        })
-    };
+    let newest = Arc::new(AtomicU64::new(generation));
+    let mut heartbeat = start_heartbeats(rt, coord, generation, rank, &stopped, &newest);
 
     // The initial weights, so every replica starts identical (on resume: the checkpoint's
     // weights, then its optimiser state).
@@ -320,36 +379,164 @@ fn train_under_coordinator(
             joined.dataset_snippets
         )));
     }
-    let mut ring = rt.block_on(RingMember::connect(
-        rank as usize,
-        world as usize,
-        generation,
-        &joined.peers,
-        inbox_rx,
-        options.connect_patience,
-        &options.security,
-    ))?;
+    let inbox = Arc::new(tokio::sync::Mutex::new(inbox_rx));
+    let mut committed = Committed::take(&trainer);
+    let mut progress = Progress {
+        steps: 0,
+        last_checksum: String::new(),
+        data_wait: WaitStats::default(),
+        started: false,
+    };
+    // One generation after the other: a lost peer voids the step in flight, the replica
+    // rolls back to the last committed step and rejoins, and the re-formed world goes on.
+    loop {
+        *current = (joined.generation, joined.rank);
+        ring_checks.expect(
+            joined.generation,
+            joined.world_size as usize,
+            joined.rank as usize,
+        );
+        let m = metrics::worker();
+        m.rank.set(joined.rank as f64);
+        m.world_size.set(joined.world_size as f64);
+        m.total_steps.set(joined.total_steps as f64);
+        let outcome = train_generation(
+            rt,
+            coord,
+            options,
+            &config,
+            &joined,
+            &inbox,
+            &stopped,
+            &newest,
+            &loader,
+            &mut trainer,
+            &mut committed,
+            &mut progress,
+            observer,
+        );
+        match outcome {
+            Ok(()) => break,
+            Err(e) if calls_for_reform(&e) => {
+                tracing::warn!(
+                    error = %e,
+                    generation = joined.generation,
+                    rank = joined.rank,
+                    void_step = committed.trainer.step + 1,
+                    "step void: rolling back to the last committed step and rejoining"
+                );
+                committed.restore(&mut trainer);
+                let mut again = request.clone();
+                again.rejoin_generation = joined.generation;
+                again.rejoin_rank = joined.rank;
+                let next = rt.block_on(coord.join(again))?.into_inner();
+                tracing::warn!(
+                    generation = next.generation,
+                    rank = next.rank,
+                    world = next.world_size,
+                    data_ranks = ?next.data_ranks,
+                    from_step = next.resume_step + 1,
+                    "rejoined the re-formed world"
+                );
+                if next.resume_step != committed.trainer.step {
+                    return Err(DistError::RunFailed(format!(
+                        "the re-formed world goes on from step {}, but this replica's last \
+                         committed step is {}",
+                        next.resume_step + 1,
+                        committed.trainer.step
+                    )));
+                }
+                heartbeat.abort();
+                heartbeat =
+                    start_heartbeats(rt, coord, next.generation, next.rank, &stopped, &newest);
+                joined = next;
+            }
+            Err(e) => {
+                heartbeat.abort();
+                return Err(e);
+            }
+        }
+    }
+    heartbeat.abort();
+    Ok(WorkerSummary {
+        rank: joined.rank,
+        world_size: joined.world_size,
+        steps: progress.steps,
+        last_checksum: progress.last_checksum,
+        data_wait: progress.data_wait,
+    })
+}
+
+/// The steps of one generation, until the run ends (`Ok`) or the generation does (an error
+/// for which [`calls_for_reform`] holds) or the run fails.
+#[allow(clippy::too_many_arguments)]
+fn train_generation(
+    rt: &tokio::runtime::Runtime,
+    coord: &mut CoordinatorClient<AuthChannel>,
+    options: &WorkerOptions,
+    config: &TrainConfig,
+    joined: &JoinReply,
+    inbox: &Arc<tokio::sync::Mutex<tokio::sync::mpsc::UnboundedReceiver<RingChunk>>>,
+    stopped: &Arc<AtomicBool>,
+    newest: &Arc<AtomicU64>,
+    loader: &Arc<scipad_data::snippet::SnippetLoader>,
+    trainer: &mut Trainer,
+    committed: &mut Committed,
+    progress: &mut Progress,
+    observer: &mut dyn TrainObserver,
+) -> Result<()> {
+    let (rank, world, generation) = (joined.rank, joined.world_size, joined.generation);
+    let data_ranks: Vec<u32> = if joined.data_ranks.is_empty() {
+        vec![rank]
+    } else {
+        joined.data_ranks.clone()
+    };
+    let data_world = if joined.data_world == 0 {
+        world
+    } else {
+        joined.data_world
+    };
+    let mut ring = rt
+        .block_on(RingMember::connect_with_inbox(
+            rank as usize,
+            world as usize,
+            generation,
+            &joined.peers,
+            inbox.clone(),
+            options.connect_patience,
+            &options.security,
+        ))
+        .map_err(|e| DistError::Ring(e.to_string()))?;
     ring.abort = stopped.clone();
+    ring.newest_generation = newest.clone();
 
     // Rank 0 writes the checkpoints (its --store), with retention after each.
     let sink = if rank == 0 {
-        Some(CheckpointSink::open(&config, world)?)
+        Some(CheckpointSink::open(config, data_world)?)
     } else {
         None
     };
     // Leases and their batches, fetched ahead on the batch source's thread: the leases are
     // deterministic, so the decoders (or loader threads) work on the next steps' snippets
-    // while this one computes and all-reduces.
+    // while this one computes and all-reduces. One lease per data rank and step.
     let leases = {
         let mut c = coord.clone();
         let handle = rt.handle().clone();
+        let ranks = data_ranks.clone();
         let mut step = joined.resume_step;
+        let mut next = ranks.len();
         std::iter::from_fn(move || {
-            step += 1;
+            if next == ranks.len() {
+                step += 1;
+                next = 0;
+            }
+            let data_rank = ranks[next];
+            next += 1;
             match handle.block_on(c.lease(LeaseRequest {
                 generation,
                 rank,
                 step,
+                data_rank: Some(data_rank),
             })) {
                 Ok(r) => {
                     let lease = r.into_inner();
@@ -361,57 +548,87 @@ fn train_under_coordinator(
         })
         .fuse()
     };
-    let plan = SourcePlan::from_config(&config, loader.clone())?;
+    let plan = SourcePlan::from_config(config, loader.clone())?;
     let mut source = BatchSource::start(plan, leases, config.data.prefetch_batches)?;
-    tracing::info!(rank, source = source.description(), "batches");
-    observer.on_start(&RunInfo {
-        dataset: loader.dataset().describe(),
-        snippets: loader.len(),
-        steps_per_epoch: joined.steps_per_epoch,
-        total_steps: joined.total_steps,
-        run_location: sink.as_ref().map(|s| s.run_location()).unwrap_or_default(),
-        pretrained: Vec::new(),
-        resumed_from: (joined.resume_step > 0).then_some(joined.resume_step),
-        data_source: source.description().to_string(),
-    });
+    tracing::info!(rank, generation, data_ranks = ?data_ranks, source = source.description(), "batches");
+    if !progress.started {
+        progress.started = true;
+        observer.on_start(&RunInfo {
+            dataset: loader.dataset().describe(),
+            snippets: loader.len(),
+            steps_per_epoch: joined.steps_per_epoch,
+            total_steps: joined.total_steps,
+            run_location: sink.as_ref().map(|s| s.run_location()).unwrap_or_default(),
+            pretrained: Vec::new(),
+            resumed_from: (joined.resume_step > 0).then_some(joined.resume_step),
+            data_source: source.description().to_string(),
+        });
+    }
 
     let checksum_every = config.run.checksum_every;
-    let mut last_checksum = String::new();
-    let mut steps = 0u64;
     let result = (|| -> Result<()> {
         loop {
             let t0 = Instant::now();
-            // The source ends where the leases say the run is done.
-            let Some((item, waited)) = source.next_batch() else {
+            // This step's gradient: the sum over this worker's data ranks, each computed as
+            // that rank's replica would (same batch, same seed), BatchNorm statistics from
+            // data rank 0 (the smallest, so computed first).
+            let mut summed: Option<FlatGradients> = None;
+            let mut step_lease = None;
+            let mut waited = 0.0;
+            let mut snippets = 0;
+            let mut losses = Vec::with_capacity(data_ranks.len());
+            let mut device = None;
+            for &data_rank in &data_ranks {
+                // The source ends where the leases say the run is done.
+                let Some((item, wait)) = source.next_batch() else {
+                    return Ok(());
+                };
+                let (lease, batch) = item?;
+                if stopped.load(Ordering::SeqCst) {
+                    return Err(DistError::RunFailed("the coordinator ended the run".into()));
+                }
+                waited += wait.as_secs_f64();
+                snippets += batch.indices.len();
+                let (grads, metrics) = trainer.gradients(batch)?;
+                let model = trainer.model();
+                sync_running_statistics(model);
+                device = Some(gradient_device(model, &grads).ok_or_else(|| {
+                    DistError::RunFailed("the backward pass produced no gradient".into())
+                })?);
+                let flat = flatten(model, &grads, data_rank == 0);
+                drop(grads);
+                summed = Some(match summed {
+                    None => flat,
+                    Some(mut acc) => {
+                        acc.values
+                            .iter_mut()
+                            .zip(&flat.values)
+                            .for_each(|(a, b)| *a += b);
+                        acc.missing = acc.missing.max(flat.missing);
+                        acc
+                    }
+                });
+                losses.push(metrics);
+                step_lease = Some(lease);
+            }
+            let (Some(mut flat), Some(lease), Some(device)) = (summed, step_lease, device) else {
                 return Ok(());
             };
-            let (lease, batch) = item?;
-            if stopped.load(Ordering::SeqCst) {
-                return Err(DistError::RunFailed("the coordinator ended the run".into()));
-            }
-            let waited = waited.as_secs_f64();
             let step = lease.step;
             let _step_span = tracing::info_span!("step", step, rank).entered();
-            let snippets = batch.indices.len();
-            let (grads, metrics) = trainer.gradients(batch)?;
-            let model = trainer.model();
-            sync_running_statistics(model);
-            let device = gradient_device(model, &grads).ok_or_else(|| {
-                DistError::RunFailed("the backward pass produced no gradient".into())
-            })?;
-            let mut flat = flatten(model, &grads, rank == 0);
-            drop(grads);
+            crate::fault::point("step", step);
             let stats = rt.block_on(ring.all_reduce_sum(step, &mut flat.values))?;
             metrics::worker().allreduce_seconds.observe(stats.seconds);
             metrics::worker().allreduce_bytes.inc_by(stats.bytes_sent);
-            let scale = 1.0 / world as f32;
+            let scale = 1.0 / data_world as f32;
             flat.values[..flat.gradient_len]
                 .iter_mut()
                 .for_each(|g| *g *= scale);
             let grads = unflatten(trainer.model(), &flat, &device);
             trainer.apply(grads, lease.learning_rate);
             trainer.map_model(|m| set_running_statistics(m, &flat));
-            steps += 1;
+            crate::fault::point("applied", step);
+            let metrics = mean_metrics(&losses);
             if let Some(sink) = sink.as_ref().filter(|_| lease.checkpoint) {
                 // The single-process loop's convention: at an epoch's end, the next epoch
                 // with nothing done; otherwise this epoch and the batches applied so far.
@@ -423,7 +640,7 @@ fn train_under_coordinator(
                 };
                 let upload = Instant::now();
                 let saved = sink.save(
-                    &trainer,
+                    trainer,
                     &CheckpointState {
                         step,
                         epoch,
@@ -442,9 +659,6 @@ fn train_under_coordinator(
             let checksum = (checksum_every > 0 && step % checksum_every == 0
                 || step == joined.total_steps)
                 .then(|| parameter_checksum(trainer.model()));
-            if let Some(c) = &checksum {
-                last_checksum = c.clone();
-            }
             let secs = t0.elapsed().as_secs_f64();
             let images_per_second = snippets as f64 / secs.max(1e-9);
             let reply = rt
@@ -461,12 +675,18 @@ fn train_under_coordinator(
                     allreduce_seconds: stats.seconds,
                     data_wait_seconds: waited,
                     images_per_second,
-                    parameter_checksum: checksum,
+                    parameter_checksum: checksum.clone(),
                 }))?
                 .into_inner();
+            // Committed on every replica: this is the state a later void step rolls back to.
+            *committed = Committed::take(trainer);
+            progress.steps += 1;
+            if let Some(c) = checksum {
+                progress.last_checksum = c;
+            }
             record_step(
                 step,
-                lease.snippets.len(),
+                snippets,
                 &metrics,
                 lease.learning_rate,
                 secs,
@@ -488,15 +708,22 @@ fn train_under_coordinator(
             }
         }
     })();
-    let data_wait = source.wait();
+    let wait = source.wait();
     drop(source);
-    heartbeat.abort();
-    result?;
-    Ok(WorkerSummary {
-        rank,
-        world_size: world,
-        steps,
-        last_checksum,
-        data_wait,
-    })
+    progress.data_wait.batches += wait.batches;
+    progress.data_wait.total_seconds += wait.total_seconds;
+    progress.data_wait.max_seconds = progress.data_wait.max_seconds.max(wait.max_seconds);
+    result
+}
+
+/// The mean of the data ranks' step metrics (one data rank: its own).
+fn mean_metrics(all: &[scipad_train::step::StepMetrics]) -> scipad_train::step::StepMetrics {
+    let mut m = all[0];
+    if all.len() > 1 {
+        let n = all.len() as f32;
+        m.loss = all.iter().map(|x| x.loss).sum::<f32>() / n;
+        m.photometric = all.iter().map(|x| x.photometric).sum::<f32>() / n;
+        m.smoothness = all.iter().map(|x| x.smoothness).sum::<f32>() / n;
+    }
+    m
 }

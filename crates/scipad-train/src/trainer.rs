@@ -31,6 +31,15 @@ use crate::schedule::learning_rate;
 use crate::step::{StepMetrics, TrainStep};
 
 /// The model, the optimiser and the step counter of one replica.
+/// What [`Trainer::snapshot`] keeps.
+#[derive(Clone)]
+pub struct TrainerSnapshot {
+    model: ScipadModel,
+    optim: ModuleOptimizer,
+    /// The step counter (optimiser steps applied) at the snapshot.
+    pub step: u64,
+}
+
 pub struct Trainer {
     config: TrainConfig,
     device: Device,
@@ -100,6 +109,24 @@ impl Trainer {
         self.model
             .as_ref()
             .expect("the model is only taken during a step")
+    }
+
+    /// The model, the optimiser state and the step counter as they are now, to come back
+    /// to with [`Trainer::rollback`]. Cheap: burn's tensors are shared, not copied (but
+    /// BatchNorm running statistics are shared state: keep their values separately).
+    pub fn snapshot(&self) -> TrainerSnapshot {
+        TrainerSnapshot {
+            model: self.model().clone(),
+            optim: self.optim.clone(),
+            step: self.step,
+        }
+    }
+
+    /// Back to `snapshot`: a step applied since is undone.
+    pub fn rollback(&mut self, snapshot: &TrainerSnapshot) {
+        self.model = Some(snapshot.model.clone());
+        self.optim = snapshot.optim.clone();
+        self.step = snapshot.step;
     }
 
     /// Replaces the model by `f(model)` (e.g. weights received from a peer).

@@ -571,3 +571,183 @@ fn a_resumed_distributed_run_continues_the_leases_and_ends_on_the_same_weights()
          (decode workers)"
     );
 }
+
+/// The seed that picks a fault: `SCIPAD_FAULT_SEED`, else the clock (logged, so a failure
+/// can be replayed).
+fn fault_seed() -> u64 {
+    std::env::var("SCIPAD_FAULT_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .unwrap()
+                .as_nanos() as u64
+        })
+}
+
+/// Three workers with fixed ranks; `fault`: (rank, `SCIPAD_FAULT_KILL` value) for one.
+/// Returns each worker's output and the coordinator's.
+fn run_three(dir: &Path, name: &str, fault: Option<(usize, &str)>) -> (Vec<Output>, Output) {
+    let port = free_port();
+    let name_set = format!("run.name=\"{name}\"");
+    let c = coord(
+        &args(&[
+            "--workers",
+            "3",
+            "--heartbeat-timeout",
+            "2",
+            "--data",
+            "synth",
+            "--store",
+            "store",
+            "--set",
+            "optim.batch_size=1",
+            "--set",
+            "optim.epochs=2",
+            "--set",
+            "optim.optimizer=\"sgd\"",
+            "--set",
+            "optim.learning_rate=0.05",
+            "--set",
+            "model.batch_norm=\"running\"",
+            "--set",
+            "data.augment=false",
+            "--set",
+            "loss.automask=false",
+            "--set",
+            "loss.avg_reprojection=true",
+            "--set",
+            "run.checksum_every=1",
+            "--set",
+            "run.keep_last=10",
+            "--set",
+            name_set.as_str(),
+        ]),
+        port,
+        dir,
+    );
+    let ws: Vec<Child> = (0..3)
+        .map(|rank| {
+            let r = rank.to_string();
+            let mut cmd = Command::new(env!("CARGO_BIN_EXE_scipad-worker"));
+            cmd.args([
+                "--coord",
+                &format!("127.0.0.1:{port}"),
+                "--no-progress",
+                "--insecure",
+                "--rank",
+                &r,
+                "--data",
+                "synth",
+                "--store",
+                "store",
+            ])
+            .current_dir(dir)
+            .env("RUST_LOG", "info")
+            .env_remove("RANK")
+            .env_remove("WORLD_SIZE")
+            .env_remove(scipad_dist::fault::FAULT_KILL_ENV)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+            if let Some((_, kill)) = fault.filter(|(k, _)| *k == rank) {
+                cmd.env(scipad_dist::fault::FAULT_KILL_ENV, kill);
+            }
+            cmd.spawn().expect("worker starts")
+        })
+        .collect();
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    (outs, finish(c, "coordinator", LIMIT))
+}
+
+#[test]
+fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() {
+    use std::os::unix::process::ExitStatusExt;
+    let seed = fault_seed();
+    let rank = (seed % 3) as usize;
+    let point = ["step", "allreduce", "applied"][(seed / 3 % 3) as usize];
+    // 12 snippets, 3 workers × batch 1: 4 steps per epoch, 8 in all; the kill is in 2..=7.
+    let step = 2 + seed / 9 % 6;
+    eprintln!(
+        "fault seed {seed}: SIGKILL rank {rank} at {point} of step {step} \
+         (replay: SCIPAD_FAULT_SEED={seed})"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    let kill = format!("{point}:{step}");
+    let (outs, oc) = run_three(dir.path(), "elastic", Some((rank, &kill)));
+    for (r, o) in outs.iter().enumerate() {
+        if r == rank {
+            assert_eq!(o.status.signal(), Some(9), "rank {r} was to be killed:\n{}", text(o));
+            assert!(text(o).contains("fault injection: SIGKILL"), "{}", text(o));
+        } else {
+            assert!(o.status.success(), "survivor rank {r}:\n{}", text(o));
+            assert!(text(o).contains("rejoined the re-formed world"), "{}", text(o));
+        }
+    }
+    assert!(oc.status.success(), "coordinator:\n{}", text(&oc));
+    let (refs, rc) = run_three(dir.path(), "ref", None);
+    for o in refs.iter().chain([&rc]) {
+        assert!(o.status.success(), "reference run:\n{}", text(o));
+    }
+
+    let read = |name: &str| -> serde_json::Value {
+        let p = dir.path().join(format!("store/runs/{name}/coordinator.json"));
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let (report, reference) = (read("elastic"), read("ref"));
+    assert_eq!(report["committed_steps"], 8, "{report}");
+    assert_eq!(report["generation"], 2, "{report}");
+    let reform = &report["reforms"][0];
+    assert_eq!(reform["committed_step"], step - 1, "{reform}");
+    assert_eq!(reform["workers"], 2, "{reform}");
+    let mut data_ranks: Vec<u64> = reform["data_ranks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|d| d.as_array().unwrap().iter().map(|v| v.as_u64().unwrap()))
+        .collect();
+    data_ranks.sort();
+    assert_eq!(data_ranks, [0, 1, 2], "every data rank still computed: {reform}");
+    // Every snippet exactly once per epoch, in the reference run's order.
+    assert_eq!(report["ledger"], reference["ledger"]);
+    for (epoch, used) in report["ledger"].as_array().unwrap().iter().enumerate() {
+        let mut used: Vec<u64> = used
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
+        used.sort();
+        assert_eq!(used, (0..12).collect::<Vec<_>>(), "epoch {epoch}");
+    }
+    // Before the loss, the same bits as the reference; after, the same steps summed in
+    // another order: a float32 rounding apart, far less than one step moves the weights.
+    let (steps, ref_steps) = (
+        report["steps"].as_array().unwrap(),
+        reference["steps"].as_array().unwrap(),
+    );
+    for (a, b) in steps.iter().zip(ref_steps).take(step as usize - 1) {
+        assert_eq!(a["loss"], b["loss"], "step {} before the fault", a["step"]);
+    }
+    let store = dir.path().join("store");
+    let (after, want) = (
+        parameters(&store, "elastic", 8),
+        parameters(&store, "ref", 8),
+    );
+    let norm_diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let moved = norm_diff(&want, &parameters(&store, "ref", 4)) / 4.0;
+    let differ = norm_diff(&after, &want);
+    eprintln!("|one step| ~ {moved:e}; |elastic - reference| after 8 steps = {differ:e}");
+    assert!(moved > 1e-4, "SGD barely moved the weights ({moved:e})");
+    assert!(
+        differ < 1e-2 * moved,
+        "the elastic run differs by {differ:e}, one step moves {moved:e}"
+    );
+}

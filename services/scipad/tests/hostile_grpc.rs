@@ -167,7 +167,7 @@ fn the_coordinator_refuses_hostile_requests_clearly_and_keeps_serving() {
         assert_status(
             c.commit(commit(1, g)).await,
             Code::FailedPrecondition,
-            &["commits step 1 without its lease"],
+            &["commits step 1 without the lease of its data rank 0"],
             "commit never leased",
         );
         assert_status(
@@ -175,6 +175,7 @@ fn the_coordinator_refuses_hostile_requests_clearly_and_keeps_serving() {
                 generation: g,
                 rank: 0,
                 step: 0,
+                data_rank: None,
             })
             .await,
             Code::InvalidArgument,
@@ -193,11 +194,25 @@ fn the_coordinator_refuses_hostile_requests_clearly_and_keeps_serving() {
                 generation: g,
                 rank: 3,
                 step: 1,
+                data_rank: None,
             })
             .await,
             Code::InvalidArgument,
             &["rank 3", "world of 1"],
             "lease for rank 3",
+        );
+        // Someone else's data: a data rank this worker does not compute.
+        assert_status(
+            c.lease(LeaseRequest {
+                generation: g,
+                rank: 0,
+                step: 1,
+                data_rank: Some(2),
+            })
+            .await,
+            Code::InvalidArgument,
+            &["rank 0", "data rank 2", "not one of its data ranks [0]"],
+            "lease of another data rank",
         );
         assert_status(
             c.heartbeat(HeartbeatRequest {
@@ -209,7 +224,7 @@ fn the_coordinator_refuses_hostile_requests_clearly_and_keeps_serving() {
             Code::FailedPrecondition,
             &[
                 &format!("generation {}", g + 9),
-                &format!("expected generation {g}"),
+                &format!("the run's generation {g}"),
             ],
             "heartbeat of another generation",
         );
@@ -243,6 +258,7 @@ fn the_coordinator_refuses_hostile_requests_clearly_and_keeps_serving() {
                 generation: g,
                 rank: 0,
                 step: 1,
+                data_rank: None,
             })
             .await
             .unwrap()

@@ -50,6 +50,12 @@ struct Args {
     /// Seconds without a heartbeat after which a worker counts as lost.
     #[arg(long, default_value_t = 30)]
     heartbeat_timeout: u64,
+    /// When workers are lost, go on with the survivors while at least this many are left:
+    /// the lost workers' shares of each step move to them, so the data order, the global
+    /// batch and the learning rate stay as they were. Default 1; `--min-workers` equal to
+    /// `--workers` makes any loss end the run.
+    #[arg(long, default_value_t = 1)]
+    min_workers: usize,
     /// Seconds to wait for all workers to join before giving up.
     #[arg(long, default_value_t = 600)]
     join_timeout: u64,
@@ -115,6 +121,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         listen,
         heartbeat_timeout: Duration::from_secs(args.heartbeat_timeout),
         join_timeout: Duration::from_secs(args.join_timeout),
+        min_workers: args.min_workers,
         metrics: args.metrics,
         linger: Duration::from_secs_f64(args.linger),
         security,
