@@ -1,10 +1,16 @@
 //! A worker under the coordinator: join, receive the run, train with averaged gradients.
 //!
-//! Per step: the lease (fetched ahead on a loader thread together with its batch, so data
-//! preparation overlaps the compute and the all-reduce), forward and backward, the flat
-//! gradient through the ring all-reduce (divided by the world size), the optimiser step on
-//! every replica, rank 0's BatchNorm statistics set everywhere, rank 0's checkpoint when the
-//! lease asks for one, then the commit, which returns when every replica has applied the step.
+//! Per step: the leases of the worker's data ranks (fetched ahead on a loader thread together
+//! with their batches, so data preparation overlaps the compute and the all-reduce), forward
+//! and backward for each, their summed flat gradient through the ring all-reduce (divided by
+//! the data ranks in all), the optimiser step on every replica, data rank 0's BatchNorm
+//! statistics set everywhere, then the commit, which returns when every replica has applied
+//! the step, and rank 0's checkpoint when the lease asks for one (after the commit, so a
+//! checkpoint only ever holds a committed step).
+//!
+//! A lost peer (a failed all-reduce, or the coordinator re-forming the world) voids the step
+//! in flight: the replica rolls back to its snapshot of the last committed step, rejoins, and
+//! goes on in the re-formed world, possibly with more data ranks (docs/FAULT_TOLERANCE.md).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -629,6 +635,32 @@ fn train_generation(
             trainer.map_model(|m| set_running_statistics(m, &flat));
             crate::fault::point("applied", step);
             let metrics = mean_metrics(&losses);
+            let checksum = (checksum_every > 0 && step % checksum_every == 0
+                || step == joined.total_steps)
+                .then(|| parameter_checksum(trainer.model()));
+            let secs = t0.elapsed().as_secs_f64();
+            let images_per_second = snippets as f64 / secs.max(1e-9);
+            let reply = rt
+                .block_on(coord.commit(CommitRequest {
+                    generation,
+                    rank,
+                    step,
+                    metrics: Some(scipad_proto::v1::StepMetrics {
+                        loss: metrics.loss as f64,
+                        photometric: metrics.photometric as f64,
+                        smoothness: metrics.smoothness as f64,
+                    }),
+                    step_seconds: secs,
+                    allreduce_seconds: stats.seconds,
+                    data_wait_seconds: waited,
+                    images_per_second,
+                    parameter_checksum: checksum.clone(),
+                }))?
+                .into_inner();
+            // Committed on every replica: this is the state a later void step rolls back to.
+            *committed = Committed::take(trainer);
+            // Checkpoints hold committed steps only (a void step's would be in the store
+            // beside the redone one's), so rank 0 writes them after the commit.
             if let Some(sink) = sink.as_ref().filter(|_| lease.checkpoint) {
                 // The single-process loop's convention: at an epoch's end, the next epoch
                 // with nothing done; otherwise this epoch and the batches applied so far.
@@ -656,30 +688,6 @@ fn train_generation(
                 w.checkpoints.inc();
                 observer.on_checkpoint(&location, step);
             }
-            let checksum = (checksum_every > 0 && step % checksum_every == 0
-                || step == joined.total_steps)
-                .then(|| parameter_checksum(trainer.model()));
-            let secs = t0.elapsed().as_secs_f64();
-            let images_per_second = snippets as f64 / secs.max(1e-9);
-            let reply = rt
-                .block_on(coord.commit(CommitRequest {
-                    generation,
-                    rank,
-                    step,
-                    metrics: Some(scipad_proto::v1::StepMetrics {
-                        loss: metrics.loss as f64,
-                        photometric: metrics.photometric as f64,
-                        smoothness: metrics.smoothness as f64,
-                    }),
-                    step_seconds: secs,
-                    allreduce_seconds: stats.seconds,
-                    data_wait_seconds: waited,
-                    images_per_second,
-                    parameter_checksum: checksum.clone(),
-                }))?
-                .into_inner();
-            // Committed on every replica: this is the state a later void step rolls back to.
-            *committed = Committed::take(trainer);
             progress.steps += 1;
             if let Some(c) = checksum {
                 progress.last_checksum = c;

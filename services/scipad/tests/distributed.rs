@@ -620,6 +620,8 @@ fn run_three(dir: &Path, name: &str, fault: Option<(usize, &str)>) -> (Vec<Outpu
             "--set",
             "run.checksum_every=1",
             "--set",
+            "run.checkpoint_every=1",
+            "--set",
             "run.keep_last=10",
             "--set",
             name_set.as_str(),
@@ -730,11 +732,29 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
     for (a, b) in steps.iter().zip(ref_steps).take(step as usize - 1) {
         assert_eq!(a["loss"], b["loss"], "step {} before the fault", a["step"]);
     }
-    let store = dir.path().join("store");
-    let (after, want) = (
-        parameters(&store, "elastic", 8),
-        parameters(&store, "ref", 8),
+    // The void step, done again from the rolled-back state, sees the same weights and
+    // batches: its loss is the reference's but for the order of the mean's terms. A replica
+    // that kept a half-applied update would be a whole step off.
+    let loss = |s: &serde_json::Value| s["loss"].as_f64().unwrap();
+    for (a, b) in steps.iter().zip(ref_steps).skip(step as usize - 1) {
+        eprintln!(
+            "step {}: loss {} vs reference {} (relative difference {:e})",
+            a["step"],
+            loss(a),
+            loss(b),
+            (loss(a) - loss(b)).abs() / loss(b)
+        );
+    }
+    let (redone, was) = (&steps[step as usize - 1], &ref_steps[step as usize - 1]);
+    assert!(
+        (loss(redone) - loss(was)).abs() <= 1e-6 * loss(was),
+        "step {step} redone after the rollback: loss {} vs {}",
+        loss(redone),
+        loss(was)
     );
+    // The first update after the fault: the same gradients summed in another order, a
+    // float32 rounding apart. A lost or doubled data rank would be a third of a step off.
+    let store = dir.path().join("store");
     let norm_diff = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
@@ -742,12 +762,21 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
             .sum::<f64>()
             .sqrt()
     };
-    let moved = norm_diff(&want, &parameters(&store, "ref", 4)) / 4.0;
-    let differ = norm_diff(&after, &want);
-    eprintln!("|one step| ~ {moved:e}; |elastic - reference| after 8 steps = {differ:e}");
+    let after = step + 1;
+    let want = parameters(&store, "ref", after);
+    let moved = norm_diff(&want, &parameters(&store, "ref", after - 1));
+    let differ = norm_diff(&parameters(&store, "elastic", after), &want);
+    let last = norm_diff(&parameters(&store, "elastic", 8), &parameters(&store, "ref", 8));
+    // Later steps amplify the rounding (this tiny network at lr 0.05 is chaotic around
+    // step 7: up to a fifth of a step at the end, measured in session 7), so only the
+    // first update after the fault is held to a tight bound.
+    eprintln!(
+        "step {after}: |one step| = {moved:e}, |elastic - reference| = {differ:e}; \
+         after step 8: {last:e}"
+    );
     assert!(moved > 1e-4, "SGD barely moved the weights ({moved:e})");
     assert!(
         differ < 1e-2 * moved,
-        "the elastic run differs by {differ:e}, one step moves {moved:e}"
+        "step {after}: the elastic run differs by {differ:e}, one step moves {moved:e}"
     );
 }
