@@ -145,6 +145,9 @@ struct State {
     lost: Vec<String>,
     /// Replies to the survivors of a re-form, by (old generation, old rank).
     rejoined: HashMap<(u64, u32), JoinReply>,
+    /// Each survivor's rank in the generation after (old generation, old rank): its
+    /// heartbeats of the old generation still count until it has the reply.
+    successors: HashMap<(u64, u32), u32>,
     reforms: Vec<ReformRecord>,
     /// Re-forms since the last committed step (a loop of them ends the run).
     reforms_since_commit: u32,
@@ -319,6 +322,7 @@ impl Shared {
             reply.weights_bytes = 0;
             reply.optimizer_bytes = 0;
             s.rejoined.insert((from, *old_rank), reply);
+            s.successors.insert((from, *old_rank), new_rank as u32);
         }
         let record = ReformRecord {
             generation: s.generation,
@@ -847,11 +851,16 @@ impl Service {
         // by their old ranks) keep their places with heartbeats.
         let current = r.generation == s.generation && s.complete;
         let reforming = s.reforming == Some(r.generation);
+        let rank = match s.successors.get(&(r.generation, r.rank)) {
+            Some(&new) if !current && !reforming => new,
+            _ => r.rank,
+        };
+        let successor = rank != r.rank || s.successors.contains_key(&(r.generation, r.rank));
         let member = s
             .members
-            .get_mut(r.rank as usize)
+            .get_mut(rank as usize)
             .and_then(Option::as_mut)
-            .filter(|_| current || reforming);
+            .filter(|_| current || reforming || successor);
         let Some(m) = member else {
             return Err(Status::failed_precondition(format!(
                 "heartbeat from generation {} rank {}: not a worker of the run's generation {} \
@@ -874,6 +883,10 @@ impl Service {
         let r = request.into_inner();
         let host = {
             let s = self.0.state.lock().unwrap();
+            // A fenced-out worker (declared lost, then back) must not end the run it left.
+            if r.generation != s.generation {
+                return Err(superseded(&s, r.generation, r.rank));
+            }
             s.members
                 .get(r.rank as usize)
                 .and_then(|m| m.as_ref())

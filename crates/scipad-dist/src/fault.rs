@@ -1,8 +1,9 @@
-//! Fault injection for the reliability tests: a worker kills itself at a named point.
+//! Fault injection for the reliability tests: a worker kills or stops itself at a named point.
 //!
 //! `SCIPAD_FAULT_KILL=POINT:STEP` makes the process SIGKILL itself when it reaches `POINT`
 //! of step `STEP`: no destructor runs and no message is sent, exactly as if the machine had
-//! died. The points:
+//! died. `SCIPAD_FAULT_STOP=POINT:STEP` makes it SIGSTOP itself instead (a hang: the test
+//! sends SIGCONT when it wants it back). The points:
 //! - `step`: the gradient of the step is computed, its all-reduce not started;
 //! - `allreduce`: in the middle of the all-reduce (after the first reduce-scatter chunk
 //!   was sent);
@@ -12,33 +13,31 @@
 
 use std::sync::OnceLock;
 
-/// The environment variable read once per process.
+/// The environment variables, read once per process.
 pub const FAULT_KILL_ENV: &str = "SCIPAD_FAULT_KILL";
+pub const FAULT_STOP_ENV: &str = "SCIPAD_FAULT_STOP";
 
-fn planned() -> Option<&'static (String, u64)> {
-    static PLAN: OnceLock<Option<(String, u64)>> = OnceLock::new();
-    PLAN.get_or_init(|| {
-        let v = std::env::var(FAULT_KILL_ENV).ok()?;
-        let (point, step) = v.split_once(':')?;
-        match step.parse() {
-            Ok(step) => Some((point.to_string(), step)),
-            Err(_) => {
-                eprintln!("{FAULT_KILL_ENV}={v}: expected POINT:STEP (ignored)");
-                None
-            }
-        }
-    })
-    .as_ref()
+fn plan(var: &str) -> Option<(String, u64)> {
+    let v = std::env::var(var).ok()?;
+    let parsed = v
+        .split_once(':')
+        .and_then(|(point, step)| Some((point.to_string(), step.parse().ok()?)));
+    if parsed.is_none() {
+        eprintln!("{var}={v}: expected POINT:STEP (ignored)");
+    }
+    parsed
 }
 
-/// SIGKILLs this process if the plan names `point` of `step`.
+/// SIGKILLs or SIGSTOPs this process if a plan names `point` of `step`.
 pub fn point(point: &str, step: u64) {
-    if let Some((p, s)) = planned() {
-        if p == point && *s == step {
-            eprintln!("fault injection: SIGKILL at {point} of step {step}");
+    static PLANS: OnceLock<[Option<(String, u64)>; 2]> = OnceLock::new();
+    let [kill, stop] = PLANS.get_or_init(|| [plan(FAULT_KILL_ENV), plan(FAULT_STOP_ENV)]);
+    for (planned, signal, name) in [(kill, libc::SIGKILL, "SIGKILL"), (stop, libc::SIGSTOP, "SIGSTOP")] {
+        if planned.as_ref().is_some_and(|(p, s)| p == point && *s == step) {
+            eprintln!("fault injection: {name} at {point} of step {step}");
             // SAFETY: raise only sends a signal to this process.
             unsafe {
-                libc::raise(libc::SIGKILL);
+                libc::raise(signal);
             }
         }
     }

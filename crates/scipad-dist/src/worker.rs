@@ -225,8 +225,13 @@ fn calls_for_reform(e: &DistError) -> bool {
     matches!(e, DistError::Reformed(_) | DistError::Ring(_))
 }
 
-/// The heartbeats of one generation: a coordinator that says the run is over sets `stopped`;
-/// a newer generation in its reply (a re-form) goes to `newest`.
+/// Why the coordinator stopped this worker, when it did (the run ended, or the worker was
+/// declared lost and is fenced out).
+type Verdict = Arc<std::sync::Mutex<Option<String>>>;
+
+/// The heartbeats of one generation: a coordinator that says the run is over, or refuses
+/// the heartbeat (this worker was declared lost), sets `stopped` and the `verdict`; a newer
+/// generation in its reply (a re-form) goes to `newest`.
 fn start_heartbeats(
     rt: &tokio::runtime::Runtime,
     coord: &CoordinatorClient<AuthChannel>,
@@ -234,9 +239,10 @@ fn start_heartbeats(
     rank: u32,
     stopped: &Arc<AtomicBool>,
     newest: &Arc<AtomicU64>,
+    verdict: &Verdict,
 ) -> tokio::task::JoinHandle<()> {
     let mut c = coord.clone();
-    let (stopped, newest) = (stopped.clone(), newest.clone());
+    let (stopped, newest, verdict) = (stopped.clone(), newest.clone(), verdict.clone());
     rt.spawn(async move {
         loop {
             let reply = c
@@ -246,12 +252,25 @@ fn start_heartbeats(
                     step: 0,
                 })
                 .await;
-            if let Ok(r) = reply {
-                let r = r.into_inner();
-                if !r.running {
+            match reply {
+                Ok(r) => {
+                    let r = r.into_inner();
+                    if !r.running {
+                        if !r.error.is_empty() {
+                            verdict.lock().unwrap().get_or_insert(r.error);
+                        }
+                        stopped.store(true, Ordering::SeqCst);
+                    }
+                    newest.fetch_max(r.generation, Ordering::SeqCst);
+                }
+                Err(s) if s.code() == tonic::Code::FailedPrecondition => {
+                    verdict
+                        .lock()
+                        .unwrap()
+                        .get_or_insert(s.message().to_string());
                     stopped.store(true, Ordering::SeqCst);
                 }
-                newest.fetch_max(r.generation, Ordering::SeqCst);
+                Err(_) => {}
             }
             tokio::time::sleep(Duration::from_millis(500)).await;
         }
@@ -321,7 +340,9 @@ fn train_under_coordinator(
     // while, and the coordinator counts silence from the moment the world is complete.
     let stopped = Arc::new(AtomicBool::new(false));
     let newest = Arc::new(AtomicU64::new(generation));
-    let mut heartbeat = start_heartbeats(rt, coord, generation, rank, &stopped, &newest);
+    let verdict: Verdict = Default::default();
+    let mut heartbeat =
+        start_heartbeats(rt, coord, generation, rank, &stopped, &newest, &verdict);
 
     // The initial weights, so every replica starts identical (on resume: the checkpoint's
     // weights, then its optimiser state).
@@ -453,13 +474,25 @@ fn train_under_coordinator(
                     )));
                 }
                 heartbeat.abort();
-                heartbeat =
-                    start_heartbeats(rt, coord, next.generation, next.rank, &stopped, &newest);
+                heartbeat = start_heartbeats(
+                    rt,
+                    coord,
+                    next.generation,
+                    next.rank,
+                    &stopped,
+                    &newest,
+                    &verdict,
+                );
                 joined = next;
             }
             Err(e) => {
                 heartbeat.abort();
-                return Err(e);
+                // The coordinator's word (fenced out, the run failed elsewhere) says more
+                // than what it left behind here (an interrupted all-reduce).
+                return Err(match verdict.lock().unwrap().take() {
+                    Some(v) if stopped.load(Ordering::SeqCst) => DistError::RunFailed(v),
+                    _ => e,
+                });
             }
         }
     }

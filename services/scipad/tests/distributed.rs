@@ -326,6 +326,10 @@ fn bad_joins_are_refused_with_clear_errors() {
             "optim.batch_size=1",
             "--heartbeat-timeout",
             "3",
+            // Every loss is fatal (the default goes on with the survivors: see
+            // a_worker_killed_mid_step_...).
+            "--min-workers",
+            "2",
         ]),
         port,
         dir.path(),
@@ -367,8 +371,9 @@ fn bad_joins_are_refused_with_clear_errors() {
     std::thread::sleep(Duration::from_millis(500));
     let mut w1 = worker(&["--data", "synth", "--rank", "1"], port, dir.path());
     let mut w0 = worker(&["--data", "synth", "--rank", "0"], port, dir.path());
-    // Kill rank 0 once training is under way (step 2 ends the first epoch and is checkpointed): the coordinator notices the silence and fails
-    // the run, naming the worker; the survivor is told and exits with an error too.
+    // Kill rank 0 once training is under way (step 2 ends the first epoch and is
+    // checkpointed): the coordinator notices the silence and, with --min-workers 2, fails
+    // the run naming the worker; the survivor is told and exits with an error too.
     let started = Instant::now();
     let mut c = c;
     while !dir
@@ -589,6 +594,21 @@ fn fault_seed() -> u64 {
 /// Three workers with fixed ranks; `fault`: (rank, `SCIPAD_FAULT_KILL` value) for one.
 /// Returns each worker's output and the coordinator's.
 fn run_three(dir: &Path, name: &str, fault: Option<(usize, &str)>) -> (Vec<Output>, Output) {
+    let (ws, c) = start_three(
+        dir,
+        name,
+        fault.map(|(r, v)| (r, scipad_dist::fault::FAULT_KILL_ENV, v)),
+    );
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    (outs, finish(c, "coordinator", LIMIT))
+}
+
+/// The processes of [`run_three`], started; `fault`: (rank, variable, value) for one worker.
+fn start_three(
+    dir: &Path,
+    name: &str,
+    fault: Option<(usize, &str, &str)>,
+) -> (Vec<Child>, Child) {
     let port = free_port();
     let name_set = format!("run.name=\"{name}\"");
     let c = coord(
@@ -650,16 +670,98 @@ fn run_three(dir: &Path, name: &str, fault: Option<(usize, &str)>) -> (Vec<Outpu
             .env_remove("RANK")
             .env_remove("WORLD_SIZE")
             .env_remove(scipad_dist::fault::FAULT_KILL_ENV)
+            .env_remove(scipad_dist::fault::FAULT_STOP_ENV)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
-            if let Some((_, kill)) = fault.filter(|(k, _)| *k == rank) {
-                cmd.env(scipad_dist::fault::FAULT_KILL_ENV, kill);
+            if let Some((_, var, value)) = fault.filter(|(k, _, _)| *k == rank) {
+                cmd.env(var, value);
             }
             cmd.spawn().expect("worker starts")
         })
         .collect();
+    (ws, c)
+}
+
+/// Every snippet exactly once in each epoch of a run's ledger (12 snippets).
+fn assert_exactly_once(report: &serde_json::Value) {
+    for (epoch, used) in report["ledger"].as_array().unwrap().iter().enumerate() {
+        let mut used: Vec<u64> = used
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
+        used.sort();
+        assert_eq!(used, (0..12).collect::<Vec<_>>(), "epoch {epoch}");
+    }
+}
+
+/// A hang, not a crash: a worker SIGSTOPs itself in step 3. The coordinator declares it lost
+/// within the heartbeat timeout, the survivors go on; woken (SIGCONT) after the re-form, the
+/// worker finds itself fenced out, exits with an error saying so, and cannot end the run.
+#[test]
+fn a_stopped_worker_is_declared_lost_and_fenced_out_when_it_wakes() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    let (mut ws, mut c) = start_three(
+        dir.path(),
+        "hang",
+        Some((1, scipad_dist::fault::FAULT_STOP_ENV, "step:3")),
+    );
+    // The coordinator's log, read as it comes, until the world is re-formed.
+    let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+    let stderr = c.stderr.take().unwrap();
+    let reader = {
+        let log = log.clone();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines() {
+                let line = line.unwrap_or_default();
+                let mut l = log.lock().unwrap();
+                l.push_str(&line);
+                l.push('\n');
+            }
+        })
+    };
+    let started = Instant::now();
+    while !log.lock().unwrap().contains("world re-formed") {
+        assert!(
+            started.elapsed() < LIMIT,
+            "no re-form:\n{}",
+            log.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let stopped = ws.remove(1);
+    // SAFETY: a signal to our own child.
+    assert_eq!(unsafe { libc::kill(stopped.id() as i32, libc::SIGCONT) }, 0);
+    let woken = finish(stopped, "the woken worker", LIMIT);
     let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
-    (outs, finish(c, "coordinator", LIMIT))
+    let oc = finish(c, "coordinator", LIMIT);
+    reader.join().unwrap();
+    let log = log.lock().unwrap().clone();
+    assert!(!woken.status.success(), "the woken worker:\n{}", text(&woken));
+    assert!(
+        text(&woken).contains("fault injection: SIGSTOP") && text(&woken).contains("fenced out"),
+        "the woken worker:\n{}",
+        text(&woken)
+    );
+    for o in &outs {
+        assert!(o.status.success(), "survivor:\n{}", text(o));
+    }
+    assert!(oc.status.success(), "coordinator:\n{}{log}", text(&oc));
+    assert!(
+        log.contains("worker rank 1 of generation 1") && log.contains("sent no heartbeat for 2 s"),
+        "{log}"
+    );
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("store/runs/hang/coordinator.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(report["committed_steps"], 8, "{report}");
+    assert_eq!(report["generation"], 2, "{report}");
+    assert_eq!(report["reforms"][0]["committed_step"], 2, "{report}");
+    assert_exactly_once(&report);
 }
 
 #[test]
@@ -713,16 +815,7 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
     assert_eq!(data_ranks, [0, 1, 2], "every data rank still computed: {reform}");
     // Every snippet exactly once per epoch, in the reference run's order.
     assert_eq!(report["ledger"], reference["ledger"]);
-    for (epoch, used) in report["ledger"].as_array().unwrap().iter().enumerate() {
-        let mut used: Vec<u64> = used
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_u64().unwrap())
-            .collect();
-        used.sort();
-        assert_eq!(used, (0..12).collect::<Vec<_>>(), "epoch {epoch}");
-    }
+    assert_exactly_once(&report);
     // Before the loss, the same bits as the reference; after, the same steps summed in
     // another order: a float32 rounding apart, far less than one step moves the weights.
     let (steps, ref_steps) = (
