@@ -48,7 +48,10 @@ const OUT_W: u32 = 640;
 const OUT_H: u32 = 192;
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
     if let Err(e) = real_main(&args) {
         eprintln!("frame_pipeline: {e}");
         std::process::exit(1);
@@ -70,7 +73,9 @@ fn real_main(args: &[String]) -> Result<(), String> {
         .transpose()?
         .unwrap_or(3);
     let json = flag("--json").map(PathBuf::from);
-    let photo = flag("--photo").map(PathBuf::from).unwrap_or_else(default_photo);
+    let photo = flag("--photo")
+        .map(PathBuf::from)
+        .unwrap_or_else(default_photo);
     match args.first().map(String::as_str) {
         Some("write") => {
             let dir = args
@@ -85,7 +90,8 @@ fn real_main(args: &[String]) -> Result<(), String> {
             run(Path::new(dir), passes, json.as_deref())
         }
         None => {
-            let dir = std::env::temp_dir().join(format!("scipad_frame_pipeline_{}", std::process::id()));
+            let dir =
+                std::env::temp_dir().join(format!("scipad_frame_pipeline_{}", std::process::id()));
             write_frames(&dir, frames, &photo)?;
             let r = run(&dir, passes, json.as_deref());
             let _ = std::fs::remove_dir_all(&dir);
@@ -96,7 +102,8 @@ fn real_main(args: &[String]) -> Result<(), String> {
 }
 
 fn default_photo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/images/monodepth2_test_image.jpg")
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/images/monodepth2_test_image.jpg")
 }
 
 // ---------------------------------------------------------------------------------------
@@ -149,8 +156,8 @@ fn procedural_street() -> Rgb8Image {
                 }
             } else {
                 let road = 80 + n * 2;
-                let lane =
-                    (x as i32 - SRC_W as i32 / 2).abs() < 6 + (y as i32 - 250) / 12 && (y / 20) % 2 == 0;
+                let lane = (x as i32 - SRC_W as i32 / 2).abs() < 6 + (y as i32 - 250) / 12
+                    && (y / 20) % 2 == 0;
                 if lane {
                     [230, 230, 220]
                 } else {
@@ -202,7 +209,12 @@ fn write_frames(dir: &Path, n: usize, photo: &Path) -> Result<(), String> {
         }
         let mut jpg_bytes = Vec::new();
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg_bytes, 95)
-            .encode(&img.data, img.width, img.height, image::ExtendedColorType::Rgb8)
+            .encode(
+                &img.data,
+                img.width,
+                img.height,
+                image::ExtendedColorType::Rgb8,
+            )
             .map_err(|e| e.to_string())?;
         let p = png_dir.join(format!("{i:010}.png"));
         let j = jpg_dir.join(format!("{i:010}.jpg"));
@@ -286,7 +298,9 @@ fn pass(
         let t1 = Instant::now();
         let img = decode_rgb8(&bytes, path).map_err(|e| e.to_string())?;
         let t2 = Instant::now();
-        let resized = resizer.resize(&img, OUT_W, OUT_H).map_err(|e| e.to_string())?;
+        let resized = resizer
+            .resize(&img, OUT_W, OUT_H)
+            .map_err(|e| e.to_string())?;
         let t3 = Instant::now();
         let draw = AugmentDraw {
             flip: true,
@@ -349,7 +363,10 @@ fn ms_per_frame(d: Duration, frames: usize) -> f64 {
 
 fn run(dir: &Path, passes: usize, json: Option<&Path>) -> Result<(), String> {
     let passes = passes.max(1);
-    let results = [time_format(dir, "png", passes)?, time_format(dir, "jpg", passes)?];
+    let results = [
+        time_format(dir, "png", passes)?,
+        time_format(dir, "jpg", passes)?,
+    ];
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset".into());
     println!("scipad frame pipeline (Rust), 1 thread (RAYON_NUM_THREADS={threads}), {SRC_W}x{SRC_H} -> {OUT_W}x{OUT_H}, {passes} timed passes");
     println!(

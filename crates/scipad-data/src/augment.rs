@@ -183,7 +183,11 @@ pub fn draw_jitter(config: &AugmentConfig, rng: &mut ChaCha8Rng) -> JitterParams
     let contrast = factor(config.contrast);
     let saturation = factor(config.saturation);
     let h = config.hue.clamp(0.0, 0.5);
-    let hue = if h > 0.0 { rng.random_range(-h..h) } else { 0.0 };
+    let hue = if h > 0.0 {
+        rng.random_range(-h..h)
+    } else {
+        0.0
+    };
     JitterParams {
         brightness,
         contrast,

@@ -62,7 +62,11 @@ impl Rgb8Image {
                 data.len()
             )));
         }
-        Ok(Rgb8Image { width, height, data })
+        Ok(Rgb8Image {
+            width,
+            height,
+            data,
+        })
     }
 
     /// An image filled with one colour.
@@ -72,7 +76,11 @@ impl Rgb8Image {
         for _ in 0..n {
             data.extend_from_slice(&rgb);
         }
-        Rgb8Image { width, height, data }
+        Rgb8Image {
+            width,
+            height,
+            data,
+        }
     }
 
     /// The pixel in column `x`, row `y` (row 0 = top). Panics when out of range, like
@@ -87,7 +95,11 @@ impl Rgb8Image {
     pub fn flipped_horizontally(&self) -> Rgb8Image {
         let w = self.width as usize;
         let mut data = vec![0u8; self.data.len()];
-        for (src_row, dst_row) in self.data.chunks_exact(w * 3).zip(data.chunks_exact_mut(w * 3)) {
+        for (src_row, dst_row) in self
+            .data
+            .chunks_exact(w * 3)
+            .zip(data.chunks_exact_mut(w * 3))
+        {
             for (x, px) in src_row.chunks_exact(3).enumerate() {
                 let d = (w - 1 - x) * 3;
                 dst_row[d..d + 3].copy_from_slice(px);
@@ -165,7 +177,10 @@ fn decode_png(bytes: &[u8], name: &Path) -> Result<Rgb8Image> {
         png::ColorType::GrayscaleAlpha => grey_to_rgb(&buf, n, 2),
         png::ColorType::Indexed => {
             // normalize_to_color8 expands palettes; reaching here means it did not.
-            return Err(DataError::image(name, "PNG: palette image was not expanded"));
+            return Err(DataError::image(
+                name,
+                "PNG: palette image was not expanded",
+            ));
         }
     };
     if data.len() != n * 3 || info.bit_depth != png::BitDepth::Eight {
@@ -189,7 +204,11 @@ fn decode_png(bytes: &[u8], name: &Path) -> Result<Rgb8Image> {
 /// `FF 00`), and an EXIF thumbnail's own EOI comes before the main scan, so a file cut
 /// anywhere after its header fails this check.
 fn jpeg_has_final_eoi(bytes: &[u8]) -> bool {
-    let last = |marker: u8| bytes.windows(2).rposition(|w| w[0] == 0xFF && w[1] == marker);
+    let last = |marker: u8| {
+        bytes
+            .windows(2)
+            .rposition(|w| w[0] == 0xFF && w[1] == marker)
+    };
     match (last(0xDA), last(0xD9)) {
         (Some(sos), Some(eoi)) => eoi > sos,
         _ => false,

@@ -49,15 +49,28 @@ pub enum DataError {
 
 impl DataError {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        DataError::Io { path: path.into(), source }
+        DataError::Io {
+            path: path.into(),
+            source,
+        }
     }
     pub fn parse(path: impl Into<PathBuf>, line: usize, message: impl Into<String>) -> Self {
-        DataError::Parse { path: path.into(), line, message: message.into() }
+        DataError::Parse {
+            path: path.into(),
+            line,
+            message: message.into(),
+        }
     }
     pub fn image(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
-        DataError::Image { path: path.into(), message: message.into() }
+        DataError::Image {
+            path: path.into(),
+            message: message.into(),
+        }
     }
     pub fn format(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
-        DataError::Format { path: path.into(), message: message.into() }
+        DataError::Format {
+            path: path.into(),
+            message: message.into(),
+        }
     }
 }

@@ -10,17 +10,17 @@ pub use error::{DataError, Result};
 
 // Readers (files -> typed values).
 pub mod calib;
-pub mod velodyne;
-pub mod depth_png;
-pub mod split;
 pub mod dataset;
-pub mod raw;
+pub mod depth_png;
 pub mod odometry;
 pub mod own_frames;
+pub mod raw;
 pub mod source;
+pub mod split;
+pub mod velodyne;
 
 // Frame pipeline (dataset item -> training sample).
+pub mod augment;
 pub mod decode;
 pub mod resize;
-pub mod augment;
 pub mod snippet;

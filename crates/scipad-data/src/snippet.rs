@@ -111,7 +111,10 @@ impl Sample {
 
     /// The training height and width of the frames.
     pub fn size(&self) -> (u32, u32) {
-        self.frames.first().map(|f| (f.height, f.width)).unwrap_or((0, 0))
+        self.frames
+            .first()
+            .map(|f| (f.height, f.width))
+            .unwrap_or((0, 0))
     }
 }
 
@@ -123,7 +126,11 @@ impl Rgb8Image {
     /// `self.data`: `[H, W, 3]` -> `out`: `[3, H, W]`.
     pub fn write_chw_f32(&self, out: &mut [f32]) {
         let plane = self.width as usize * self.height as usize;
-        assert_eq!(out.len(), 3 * plane, "write_chw_f32: output length must be 3*H*W");
+        assert_eq!(
+            out.len(),
+            3 * plane,
+            "write_chw_f32: output length must be 3*H*W"
+        );
         let (r, rest) = out.split_at_mut(plane);
         let (g, b) = rest.split_at_mut(plane);
         for (i, px) in self.data.chunks_exact(3).enumerate() {
@@ -153,7 +160,12 @@ fn stack_chw_f32(frames: &[Rgb8Image]) -> Vec<f32> {
 
 /// Monodepth2's 4x4 K at `width x height` from normalised intrinsics, with the principal
 /// point mirrored (`cx' = W - 1 - cx`, pixel centres at integers) when `flipped`.
-pub fn scaled_k(intr: &NormalisedIntrinsics, width: u32, height: u32, flipped: bool) -> [[f32; 4]; 4] {
+pub fn scaled_k(
+    intr: &NormalisedIntrinsics,
+    width: u32,
+    height: u32,
+    flipped: bool,
+) -> [[f32; 4]; 4] {
     let (w, h) = (width as f64, height as f64);
     let fx = intr.fx * w;
     let fy = intr.fy * h;
@@ -182,10 +194,12 @@ pub fn prepare_frame(
     draw: &AugmentDraw,
 ) -> Result<(Rgb8Image, Rgb8Image)> {
     let decoded = decode_rgb8(bytes, name)?;
-    let mut plain = resizer.resize(&decoded, width, height).map_err(|e| match e {
-        DataError::Invalid(m) => DataError::image(name, m),
-        other => other,
-    })?;
+    let mut plain = resizer
+        .resize(&decoded, width, height)
+        .map_err(|e| match e {
+            DataError::Invalid(m) => DataError::image(name, m),
+            other => other,
+        })?;
     if draw.flip {
         plain = plain.flipped_horizontally();
     }
@@ -273,7 +287,8 @@ impl SnippetLoader {
         let mut frames_aug = Vec::with_capacity(snippet.frames.len());
         for frame in &snippet.frames {
             let bytes = self.dataset.read(&frame.key)?;
-            let (plain, aug) = prepare_frame(&bytes, Path::new(&frame.key), &mut resizer, w, h, &draw)?;
+            let (plain, aug) =
+                prepare_frame(&bytes, Path::new(&frame.key), &mut resizer, w, h, &draw)?;
             offsets.push(frame.offset);
             frames.push(plain);
             frames_aug.push(aug);

@@ -269,7 +269,9 @@ impl ObjectSource {
         let result = self.block(async move {
             // `get_opts` (async_trait, boxed + Send) rather than `ObjectStoreExt::get`, whose
             // future is not declared Send.
-            let got = store.get_opts(&path, object_store::GetOptions::default()).await?;
+            let got = store
+                .get_opts(&path, object_store::GetOptions::default())
+                .await?;
             let size = got.meta.size;
             let bytes = got.bytes().await?;
             Ok::<_, object_store::Error>((size, bytes))

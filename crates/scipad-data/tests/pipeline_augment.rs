@@ -7,9 +7,9 @@
 //! `adjust_hue` print for the same 1x6 image; the derivation of some is spelled out.
 
 use scipad_data::augment::{
-    adjust_brightness, adjust_contrast, adjust_hue, adjust_saturation, apply_jitter, blend_u8, contrast_mean,
-    draw_augmentation, draw_jitter, hsv_to_rgb, hue_shift_u8, rgb_to_hsv, rgb_to_l, sample_rng,
-    AugmentConfig, JitterOp, JitterParams,
+    adjust_brightness, adjust_contrast, adjust_hue, adjust_saturation, apply_jitter, blend_u8,
+    contrast_mean, draw_augmentation, draw_jitter, hsv_to_rgb, hue_shift_u8, rgb_to_hsv, rgb_to_l,
+    sample_rng, AugmentConfig, JitterOp, JitterParams,
 };
 use scipad_data::decode::Rgb8Image;
 
@@ -27,7 +27,10 @@ fn row() -> Rgb8Image {
 }
 
 fn pixels(img: &Rgb8Image) -> Vec<[u8; 3]> {
-    img.data.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()
+    img.data
+        .chunks_exact(3)
+        .map(|p| [p[0], p[1], p[2]])
+        .collect()
 }
 
 #[test]
@@ -149,7 +152,10 @@ fn saturation_matches_pil() {
 
 #[test]
 fn hsv_matches_pil_convert() {
-    let hsv: Vec<[u8; 3]> = PIXELS.iter().map(|p| rgb_to_hsv(p[0], p[1], p[2])).collect();
+    let hsv: Vec<[u8; 3]> = PIXELS
+        .iter()
+        .map(|p| rgb_to_hsv(p[0], p[1], p[2]))
+        .collect();
     assert_eq!(
         hsv,
         vec![
@@ -231,7 +237,8 @@ fn identity_factors_leave_pixels_unchanged() {
     adjust_saturation(&mut x, 1.0);
     assert_eq!(x, img);
 
-    let greys = Rgb8Image::from_raw(4, 1, vec![0, 0, 0, 1, 1, 1, 128, 128, 128, 255, 255, 255]).unwrap();
+    let greys =
+        Rgb8Image::from_raw(4, 1, vec![0, 0, 0, 1, 1, 1, 128, 128, 128, 255, 255, 255]).unwrap();
     for order in [
         JitterParams::identity().order,
         [
@@ -299,7 +306,10 @@ fn draws_are_deterministic_per_seed_and_index() {
     let flips = draws.iter().filter(|d| d.flip).count();
     let jitters = draws.iter().filter(|d| d.jitter.is_some()).count();
     assert!((140..260).contains(&flips), "flip p = 0.5, got {flips}/400");
-    assert!((140..260).contains(&jitters), "jitter p = 0.5, got {jitters}/400");
+    assert!(
+        (140..260).contains(&jitters),
+        "jitter p = 0.5, got {jitters}/400"
+    );
     let mut orders = std::collections::HashSet::new();
     for d in &draws {
         if let Some(j) = d.jitter {
@@ -397,7 +407,12 @@ for i, arg in enumerate(sys.argv[4:]):
             "saturation" => adjust_saturation(&mut ours, *f),
             _ => adjust_hue(&mut ours, *f),
         }
-        let n_diff = ours.data.iter().zip(&expected).filter(|(a, b)| a != b).count();
+        let n_diff = ours
+            .data
+            .iter()
+            .zip(&expected)
+            .filter(|(a, b)| a != b)
+            .count();
         assert_eq!(n_diff, 0, "{op}({f}): {n_diff} bytes differ from Pillow");
     }
 }

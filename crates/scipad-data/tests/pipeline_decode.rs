@@ -74,7 +74,10 @@ fn png_rgb_grey_rgba_and_16_bit_become_rgb8() {
     }
 
     // RGBA: alpha dropped, colour kept (Pillow's RGBA -> RGB).
-    let rgba: Vec<u8> = rgb.chunks_exact(3).flat_map(|p| [p[0], p[1], p[2], 7]).collect();
+    let rgba: Vec<u8> = rgb
+        .chunks_exact(3)
+        .flat_map(|p| [p[0], p[1], p[2], 7])
+        .collect();
     let a = decode_rgb8(
         &encode_png(w, h, png::ColorType::Rgba, png::BitDepth::Eight, &rgba),
         Path::new("a.png"),
@@ -85,7 +88,13 @@ fn png_rgb_grey_rgba_and_16_bit_become_rgb8() {
     // Grey + alpha.
     let la: Vec<u8> = grey.iter().flat_map(|&v| [v, 200]).collect();
     let l = decode_rgb8(
-        &encode_png(w, h, png::ColorType::GrayscaleAlpha, png::BitDepth::Eight, &la),
+        &encode_png(
+            w,
+            h,
+            png::ColorType::GrayscaleAlpha,
+            png::BitDepth::Eight,
+            &la,
+        ),
         Path::new("la.png"),
     )
     .unwrap();
@@ -137,7 +146,13 @@ fn jpeg_rgb_and_grey_become_rgb8() {
 #[test]
 fn format_is_sniffed_not_taken_from_the_extension() {
     let (w, h) = (4u32, 4u32);
-    let png_bytes = encode_png(w, h, png::ColorType::Rgb, png::BitDepth::Eight, &gradient(w, h));
+    let png_bytes = encode_png(
+        w,
+        h,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &gradient(w, h),
+    );
     assert_eq!(sniff_format(&png_bytes), Some(ImageFormat::Png));
     // A PNG named .jpg decodes as a PNG.
     assert!(decode_rgb8(&png_bytes, Path::new("really_a_png.jpg")).is_ok());
@@ -146,7 +161,13 @@ fn format_is_sniffed_not_taken_from_the_extension() {
 #[test]
 fn truncated_png_is_an_error_naming_the_file() {
     let (w, h) = (64u32, 32u32);
-    let bytes = encode_png(w, h, png::ColorType::Rgb, png::BitDepth::Eight, &gradient(w, h));
+    let bytes = encode_png(
+        w,
+        h,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &gradient(w, h),
+    );
     for cut in [bytes.len() / 2, bytes.len() - 13, 20] {
         let err = decode_rgb8(&bytes[..cut], Path::new("seq/0000000005.png")).unwrap_err();
         assert_image_error(err, "seq/0000000005.png");
@@ -172,7 +193,13 @@ fn garbage_and_corrupt_data_are_errors_naming_the_file() {
 
     // A PNG with a damaged IDAT payload (CRC and zlib both fail).
     let (w, h) = (16u32, 16u32);
-    let mut bytes = encode_png(w, h, png::ColorType::Rgb, png::BitDepth::Eight, &gradient(w, h));
+    let mut bytes = encode_png(
+        w,
+        h,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &gradient(w, h),
+    );
     let n = bytes.len();
     for b in &mut bytes[60..n - 20] {
         *b ^= 0xA5;
@@ -199,8 +226,8 @@ fn missing_file_is_an_io_error_naming_it() {
 
 #[test]
 fn real_photo_decodes() {
-    let path =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/images/monodepth2_test_image.jpg");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/images/monodepth2_test_image.jpg");
     if !path.exists() {
         eprintln!(
             "skipping: {} not found (shared reference data absent)",

@@ -89,7 +89,8 @@ fn texture(w: u32, h: u32) -> Rgb8Image {
     let mut data = Vec::with_capacity((w * h * 3) as usize);
     for y in 0..h {
         for x in 0..w {
-            let hash = (x.wrapping_mul(73_856_093) ^ y.wrapping_mul(19_349_663)).wrapping_mul(2_654_435_761);
+            let hash = (x.wrapping_mul(73_856_093) ^ y.wrapping_mul(19_349_663))
+                .wrapping_mul(2_654_435_761);
             let noise = (hash >> 24) as u8;
             let checker = if ((x / 3) + (y / 3)) % 2 == 0 { 255 } else { 0 };
             let stripe = ((x * 255) / w.max(1)) as u8;
@@ -205,7 +206,12 @@ open(src + '.out', 'wb').write(img.resize((640, 192), Image.LANCZOS).tobytes())
         status.success(),
         "the Pillow script failed (is Pillow installed?)"
     );
-    let pil = Rgb8Image::from_raw(640, 192, std::fs::read(raw.with_extension("rgb.out")).unwrap()).unwrap();
+    let pil = Rgb8Image::from_raw(
+        640,
+        192,
+        std::fs::read(raw.with_extension("rgb.out")).unwrap(),
+    )
+    .unwrap();
     let ours = resize_lanczos3(&src, 640, 192).unwrap();
     let (max, n_diff) = max_abs_diff(&ours, &pil);
     eprintln!(

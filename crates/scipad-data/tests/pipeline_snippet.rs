@@ -5,7 +5,9 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use scipad_data::dataset::{Dataset, DatasetKind, FrameRef, NormalisedIntrinsics, Side, SnippetRef};
+use scipad_data::dataset::{
+    Dataset, DatasetKind, FrameRef, NormalisedIntrinsics, Side, SnippetRef,
+};
 use scipad_data::decode::Rgb8Image;
 use scipad_data::resize::resize_lanczos3;
 use scipad_data::snippet::{scaled_k, SnippetLoader, SnippetOptions};
@@ -39,7 +41,10 @@ fn encode_png(img: &Rgb8Image) -> Vec<u8> {
         let mut enc = png::Encoder::new(&mut out, img.width, img.height);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
-        enc.write_header().unwrap().write_image_data(&img.data).unwrap();
+        enc.write_header()
+            .unwrap()
+            .write_image_data(&img.data)
+            .unwrap();
     }
     out
 }

@@ -29,7 +29,7 @@ pub use decoder::{run_decoder, DecoderArgs, Exit};
 pub use error::{DecodeError, Result};
 pub use layout::{Element, Layout};
 pub use pool::{
-    resolve_program, set_default_program, DecodePool, Plane, PoolOptions, PoolStats,
-    SharedSample, SkippedSnippet,
+    resolve_program, set_default_program, DecodePool, Plane, PoolOptions, PoolStats, SharedSample,
+    SkippedSnippet,
 };
 pub use wire::SampleHeader;

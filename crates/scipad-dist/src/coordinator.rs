@@ -294,7 +294,10 @@ impl Shared {
                 s.lost.join("; ")
             ));
         }
-        if !alive.iter().all(|&r| s.members[r].as_ref().unwrap().rejoined) {
+        if !alive
+            .iter()
+            .all(|&r| s.members[r].as_ref().unwrap().rejoined)
+        {
             return Ok(());
         }
         let old: Vec<(u32, Member)> = alive
@@ -344,7 +347,9 @@ impl Shared {
         s.members = members.into_iter().map(Some).collect();
         s.reforming = None;
         s.complete = true;
-        metrics::coordinator().workers_joined.set(s.members.len() as f64);
+        metrics::coordinator()
+            .workers_joined
+            .set(s.members.len() as f64);
         Ok(())
     }
 
@@ -499,8 +504,7 @@ impl Shared {
 /// The answer to a call of another generation than the current: a survivor of a re-form
 /// under way is told to rejoin; anyone else was fenced out (declared lost) or is confused.
 fn superseded(s: &State, generation: u64, rank: u32) -> Status {
-    if s.reforming == Some(generation)
-        && s.members.get(rank as usize).is_some_and(Option::is_some)
+    if s.reforming == Some(generation) && s.members.get(rank as usize).is_some_and(Option::is_some)
     {
         return crate::error::reformed_status(s.generation);
     }
@@ -514,7 +518,11 @@ fn superseded(s: &State, generation: u64, rank: u32) -> Status {
     Status::failed_precondition(format!(
         "generation {generation} is not the run's generation {}{}",
         s.generation,
-        if s.complete { "" } else { " (the world is not formed yet)" }
+        if s.complete {
+            ""
+        } else {
+            " (the world is not formed yet)"
+        }
     ))
 }
 

@@ -44,7 +44,10 @@ pub fn reformed_status(generation: u64) -> tonic::Status {
     ));
     s.metadata_mut().insert(
         REFORMED_METADATA,
-        generation.to_string().parse().expect("digits are valid metadata"),
+        generation
+            .to_string()
+            .parse()
+            .expect("digits are valid metadata"),
     );
     s
 }

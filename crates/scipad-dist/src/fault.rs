@@ -32,8 +32,14 @@ fn plan(var: &str) -> Option<(String, u64)> {
 pub fn point(point: &str, step: u64) {
     static PLANS: OnceLock<[Option<(String, u64)>; 2]> = OnceLock::new();
     let [kill, stop] = PLANS.get_or_init(|| [plan(FAULT_KILL_ENV), plan(FAULT_STOP_ENV)]);
-    for (planned, signal, name) in [(kill, libc::SIGKILL, "SIGKILL"), (stop, libc::SIGSTOP, "SIGSTOP")] {
-        if planned.as_ref().is_some_and(|(p, s)| p == point && *s == step) {
+    for (planned, signal, name) in [
+        (kill, libc::SIGKILL, "SIGKILL"),
+        (stop, libc::SIGSTOP, "SIGSTOP"),
+    ] {
+        if planned
+            .as_ref()
+            .is_some_and(|(p, s)| p == point && *s == step)
+        {
             eprintln!("fault injection: {name} at {point} of step {step}");
             // SAFETY: raise only sends a signal to this process.
             unsafe {

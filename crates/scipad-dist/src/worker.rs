@@ -341,8 +341,7 @@ fn train_under_coordinator(
     let stopped = Arc::new(AtomicBool::new(false));
     let newest = Arc::new(AtomicU64::new(generation));
     let verdict: Verdict = Default::default();
-    let mut heartbeat =
-        start_heartbeats(rt, coord, generation, rank, &stopped, &newest, &verdict);
+    let mut heartbeat = start_heartbeats(rt, coord, generation, rank, &stopped, &newest, &verdict);
 
     // The initial weights, so every replica starts identical (on resume: the checkpoint's
     // weights, then its optimiser state).

@@ -21,21 +21,63 @@ pub struct Target {
 
 /// Every target, in corpus order.
 pub const TARGETS: &[Target] = &[
-    Target { name: "calib", run: calib },
-    Target { name: "split", run: split },
-    Target { name: "poses", run: poses },
-    Target { name: "odometry_eval", run: odometry_eval },
-    Target { name: "velodyne", run: velodyne },
-    Target { name: "image", run: image },
-    Target { name: "depth_png", run: depth_png },
-    Target { name: "intrinsics", run: intrinsics },
-    Target { name: "npy", run: npy },
-    Target { name: "npz", run: npz },
-    Target { name: "mat", run: mat },
-    Target { name: "manifest", run: manifest },
-    Target { name: "store_url", run: store_url },
+    Target {
+        name: "calib",
+        run: calib,
+    },
+    Target {
+        name: "split",
+        run: split,
+    },
+    Target {
+        name: "poses",
+        run: poses,
+    },
+    Target {
+        name: "odometry_eval",
+        run: odometry_eval,
+    },
+    Target {
+        name: "velodyne",
+        run: velodyne,
+    },
+    Target {
+        name: "image",
+        run: image,
+    },
+    Target {
+        name: "depth_png",
+        run: depth_png,
+    },
+    Target {
+        name: "intrinsics",
+        run: intrinsics,
+    },
+    Target {
+        name: "npy",
+        run: npy,
+    },
+    Target {
+        name: "npz",
+        run: npz,
+    },
+    Target {
+        name: "mat",
+        run: mat,
+    },
+    Target {
+        name: "manifest",
+        run: manifest,
+    },
+    Target {
+        name: "store_url",
+        run: store_url,
+    },
     #[cfg(feature = "train")]
-    Target { name: "config", run: config },
+    Target {
+        name: "config",
+        run: config,
+    },
 ];
 
 /// The target called `name`.
@@ -55,7 +97,11 @@ pub fn calib(data: &[u8]) {
     let velo = VeloToCam::parse("calib_velo_to_cam.txt", &t);
     let _ = OdometryCalib::parse("calib.txt", &t);
     if let (Ok(cam), Ok(velo)) = (cam, velo) {
-        let points = [[5.0, 0.5, -0.2, 1.0], [f32::NAN, 1.0, 0.0, 0.5], [1e30, -1e30, 0.0, 0.0]];
+        let points = [
+            [5.0, 0.5, -0.2, 1.0],
+            [f32::NAN, 1.0, 0.0, 0.5],
+            [1e30, -1e30, 0.0, 0.0],
+        ];
         for c in 0..4 {
             let _ = scipad_data::velodyne::project_to_depth_map_with(&cam, &velo, &points, c, true);
         }
@@ -90,10 +136,19 @@ pub fn odometry_eval(data: &[u8]) {
     if gt.len() > 2000 {
         return;
     }
-    for align in [Alignment::None, Alignment::Scale, Alignment::SixDof, Alignment::SevenDof] {
+    for align in [
+        Alignment::None,
+        Alignment::Scale,
+        Alignment::SixDof,
+        Alignment::SevenDof,
+    ] {
         let _ = evaluate_odometry(&gt, &pred, align);
     }
-    let _ = scipad_eval::odometry::snippet_ate(&gt, &pred, scipad_eval::odometry::MONODEPTH2_TRACK_LENGTH);
+    let _ = scipad_eval::odometry::snippet_ate(
+        &gt,
+        &pred,
+        scipad_eval::odometry::MONODEPTH2_TRACK_LENGTH,
+    );
 }
 
 /// Velodyne `.bin` scans, parsed and projected with a fixed, valid calibration.
@@ -102,9 +157,11 @@ pub fn velodyne(data: &[u8]) {
         return;
     };
     let cam = CamToCam::parse("calib_cam_to_cam.txt", SEED_CAM_TO_CAM).expect("seed calibration");
-    let velo = VeloToCam::parse("calib_velo_to_cam.txt", SEED_VELO_TO_CAM).expect("seed calibration");
+    let velo =
+        VeloToCam::parse("calib_velo_to_cam.txt", SEED_VELO_TO_CAM).expect("seed calibration");
     for vel_depth in [false, true] {
-        let _ = scipad_data::velodyne::project_to_depth_map_with(&cam, &velo, &points, 2, vel_depth);
+        let _ =
+            scipad_data::velodyne::project_to_depth_map_with(&cam, &velo, &points, 2, vel_depth);
     }
 }
 

@@ -126,6 +126,7 @@ fn the_cap_is_enforced() {
     let v: Vec<u8> = Vec::with_capacity(1 << 20);
     drop(v);
     assert!(LARGEST.load(Ordering::Relaxed) >= (1 << 20).max(before));
-    let refused = unsafe { ALLOCATOR.alloc(Layout::from_size_align(ALLOCATION_CAP + 1, 8).unwrap()) };
+    let refused =
+        unsafe { ALLOCATOR.alloc(Layout::from_size_align(ALLOCATION_CAP + 1, 8).unwrap()) };
     assert!(refused.is_null());
 }

@@ -200,7 +200,8 @@ impl DepthDecoder {
                 levels[i] = Some(x.clone());
             }
         }
-        let expect = |d: Option<Tensor<4>>| d.expect("every scale 0..3 is produced by the loop above");
+        let expect =
+            |d: Option<Tensor<4>>| d.expect("every scale 0..3 is produced by the loop above");
         DecoderOutput {
             disp: disps.map(expect),
             features: levels.map(expect),

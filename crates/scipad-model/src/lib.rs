@@ -5,13 +5,13 @@
 //! `scipad-objective`. Every network is a `#[derive(Module)]` struct built from a
 //! `#[derive(Config)]`, generic over the backend through burn's run-time device.
 
-pub mod resnet;
 pub mod depth_decoder;
 pub mod depth_net;
-pub mod pose_decoder;
-pub mod pose_baseline;
-pub mod pose_scipad;
 pub mod manydepth;
-pub mod pretrained;
 pub mod params;
+pub mod pose_baseline;
+pub mod pose_decoder;
+pub mod pose_scipad;
 pub mod precision;
+pub mod pretrained;
+pub mod resnet;

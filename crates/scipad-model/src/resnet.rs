@@ -505,7 +505,11 @@ impl ResnetEncoder {
     pub fn forward_layer(&self, layer: usize, mut x: Tensor<4>) -> Tensor<4> {
         let blocks = self
             .layers()
-            .nth(layer.checked_sub(1).expect("ResNet layers are numbered from 1"))
+            .nth(
+                layer
+                    .checked_sub(1)
+                    .expect("ResNet layers are numbered from 1"),
+            )
             .unwrap_or_else(|| panic!("this ResNet has no layer{layer}"));
         let last = blocks.len() - 1;
         for (b, block) in blocks.iter().enumerate() {

@@ -7,7 +7,7 @@ mod pose_scipad_common;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use pose_scipad_common::{randn4, values, Rng};
 use scipad_model::manydepth::{
-    build_cost_volume, LookupFrame, ManyDepthError, ManyDepthInput, ManyDepthNetConfig, Lookup,
+    build_cost_volume, Lookup, LookupFrame, ManyDepthError, ManyDepthInput, ManyDepthNetConfig,
 };
 use scipad_model::params::gradient_coverage;
 use scipad_model::resnet::ModelSize;
@@ -21,7 +21,11 @@ fn k_matrix(fx: f64, fy: f64, cx: f64, cy: f64) -> Mat3 {
 
 fn inv_k_matrix(k: &Mat3) -> Mat3 {
     let (fx, fy, cx, cy) = (k[0][0], k[1][1], k[0][2], k[1][2]);
-    [[1.0 / fx, 0.0, -cx / fx], [0.0, 1.0 / fy, -cy / fy], [0.0, 0.0, 1.0]]
+    [
+        [1.0 / fx, 0.0, -cx / fx],
+        [0.0, 1.0 / fy, -cy / fy],
+        [0.0, 0.0, 1.0],
+    ]
 }
 
 /// Rotation about the y axis by `ry`, then about x by `rx`, and a translation.
@@ -41,7 +45,10 @@ fn pose(rx: f64, ry: f64, t: [f64; 3]) -> Mat4 {
 }
 
 fn mat4_tensor(ms: &[Mat4], device: &Device) -> Tensor<3> {
-    let v: Vec<f32> = ms.iter().flat_map(|m| m.iter().flatten().map(|&x| x as f32)).collect();
+    let v: Vec<f32> = ms
+        .iter()
+        .flat_map(|m| m.iter().flatten().map(|&x| x as f32))
+        .collect();
     Tensor::from_data(TensorData::new(v, [ms.len(), 4, 4]), device)
 }
 
@@ -73,7 +80,9 @@ fn direct_cost_volume(
     bins: &[f32],
 ) -> Direct {
     let d = bins.len();
-    let at = |v: &[f32], bi: usize, ci: usize, y: usize, x: usize| v[((bi * c + ci) * h + y) * w + x] as f64;
+    let at = |v: &[f32], bi: usize, ci: usize, y: usize, x: usize| {
+        v[((bi * c + ci) * h + y) * w + x] as f64
+    };
     let mut volume = vec![0.0; b * d * h * w];
     let mut confidence = vec![0.0; b * h * w];
     let mut matching = vec![0.0; b * h * w];
@@ -86,17 +95,33 @@ fn direct_cost_volume(
             for x in 0..w {
                 let mut costs = vec![0.0f64; d];
                 for (di, &depth) in bins.iter().enumerate() {
-                    let ray = [0, 1, 2].map(|i| ik[i][0] * x as f64 + ik[i][1] * y as f64 + ik[i][2]);
-                    let p = [ray[0] * depth as f64, ray[1] * depth as f64, ray[2] * depth as f64, 1.0];
-                    let moved: Vec<f64> = (0..3).map(|i| (0..4).map(|j| t[i][j] * p[j]).sum()).collect();
-                    let q: Vec<f64> = (0..3).map(|i| (0..3).map(|j| k[i][j] * moved[j]).sum()).collect();
+                    let ray =
+                        [0, 1, 2].map(|i| ik[i][0] * x as f64 + ik[i][1] * y as f64 + ik[i][2]);
+                    let p = [
+                        ray[0] * depth as f64,
+                        ray[1] * depth as f64,
+                        ray[2] * depth as f64,
+                        1.0,
+                    ];
+                    let moved: Vec<f64> = (0..3)
+                        .map(|i| (0..4).map(|j| t[i][j] * p[j]).sum())
+                        .collect();
+                    let q: Vec<f64> = (0..3)
+                        .map(|i| (0..3).map(|j| k[i][j] * moved[j]).sum())
+                        .collect();
                     let px = q[0] / (q[2] + 1e-7);
                     let py = q[1] / (q[2] + 1e-7);
-                    for (v, lim) in [(px, 2.0), (px, (w - 2) as f64), (py, 2.0), (py, (h - 2) as f64)] {
+                    for (v, lim) in [
+                        (px, 2.0),
+                        (px, (w - 2) as f64),
+                        (py, 2.0),
+                        (py, (h - 2) as f64),
+                    ] {
                         assert!((v - lim).abs() > 1e-3, "test geometry lands on a mask edge");
                     }
                     let interior = (2..h - 2).contains(&y) && (2..w - 2).contains(&x);
-                    let inside = px >= 2.0 && px <= (w - 2) as f64 && py >= 2.0 && py <= (h - 2) as f64;
+                    let inside =
+                        px >= 2.0 && px <= (w - 2) as f64 && py >= 2.0 && py <= (h - 2) as f64;
                     if !(interior && inside) {
                         continue;
                     }
@@ -125,7 +150,10 @@ fn direct_cost_volume(
                     .iter()
                     .map(|&v| if v == 0.0 { 100.0 } else { v })
                     .enumerate()
-                    .fold((0, f64::INFINITY), |acc, (i, v)| if v < acc.1 { (i, v) } else { acc })
+                    .fold(
+                        (0, f64::INFINITY),
+                        |acc, (i, v)| if v < acc.1 { (i, v) } else { acc },
+                    )
                     .0;
                 for di in 0..d {
                     volume[((bi * d + di) * h + y) * w + x] = full[di] * conf;
@@ -151,7 +179,10 @@ fn cost_volume_matches_a_direct_per_pixel_computation() {
     let current = randn4(&mut rng, [b, c, h, w], &device);
     let lookup = randn4(&mut rng, [b, c, h, w], &device);
     let ks = [k_matrix(6.0, 5.0, 4.5, 3.5), k_matrix(5.5, 6.5, 4.7, 3.3)];
-    let poses = [pose(0.0, 0.05, [0.31, -0.12, 0.2]), pose(0.03, -0.02, [-0.23, 0.17, -0.11])];
+    let poses = [
+        pose(0.0, 0.05, [0.31, -0.12, 0.2]),
+        pose(0.03, -0.02, [-0.23, 0.17, -0.11]),
+    ];
     let bins = [0.6f32, 1.0, 2.0, 5.0];
     let k4: Vec<Mat4> = ks.iter().map(mat3_as_4).collect();
     let ik4: Vec<Mat4> = ks.iter().map(|k| mat3_as_4(&inv_k_matrix(k))).collect();
@@ -169,10 +200,20 @@ fn cost_volume_matches_a_direct_per_pixel_computation() {
     assert_eq!(out.volume.dims(), [b, 4, h, w]);
     assert_eq!(out.confidence.dims(), [b, 1, h, w]);
     assert_eq!(out.matching_depth.dims(), [b, 1, h, w]);
-    let direct = direct_cost_volume(&values(current), &values(lookup), [b, c, h, w], &ks, &poses, &bins);
+    let direct = direct_cost_volume(
+        &values(current),
+        &values(lookup),
+        [b, c, h, w],
+        &ks,
+        &poses,
+        &bins,
+    );
     // The case exercises every branch: confident and unconfident pixels, filled entries.
     let confident = direct.confidence.iter().filter(|&&v| v == 1.0).count();
-    assert!(confident >= 5 && confident < 40, "{confident} confident pixels");
+    assert!(
+        confident >= 5 && confident < 40,
+        "{confident} confident pixels"
+    );
     assert!(direct.filled > 5, "{} filled entries", direct.filled);
 
     let volume = values(out.volume);
@@ -181,7 +222,10 @@ fn cost_volume_matches_a_direct_per_pixel_computation() {
     }
     let conf: Vec<f64> = values(out.confidence).iter().map(|&v| v as f64).collect();
     assert_eq!(conf, direct.confidence);
-    let matching: Vec<f64> = values(out.matching_depth).iter().map(|&v| v as f64).collect();
+    let matching: Vec<f64> = values(out.matching_depth)
+        .iter()
+        .map(|&v| v as f64)
+        .collect();
     assert_eq!(matching, direct.matching);
 }
 
@@ -191,7 +235,10 @@ fn zero_pose_gives_an_empty_volume_as_a_missing_frame() {
     let mut rng = Rng::new(5);
     let current = randn4(&mut rng, [1, 4, 8, 12], &device);
     let k = mat4_tensor(&[mat3_as_4(&k_matrix(8.0, 8.0, 6.0, 4.0))], &device);
-    let ik = mat4_tensor(&[mat3_as_4(&inv_k_matrix(&k_matrix(8.0, 8.0, 6.0, 4.0)))], &device);
+    let ik = mat4_tensor(
+        &[mat3_as_4(&inv_k_matrix(&k_matrix(8.0, 8.0, 6.0, 4.0)))],
+        &device,
+    );
     let out = build_cost_volume(
         current.clone(),
         &[Lookup {
@@ -269,7 +316,12 @@ fn a_translated_copy_is_matched_at_its_true_depth() {
 }
 
 fn intrinsics(b: usize, h: usize, w: usize, device: &Device) -> (Tensor<3>, Tensor<3>) {
-    let k = k_matrix(0.58 * w as f64, 1.92 * h as f64, 0.5 * w as f64, 0.5 * h as f64);
+    let k = k_matrix(
+        0.58 * w as f64,
+        1.92 * h as f64,
+        0.5 * w as f64,
+        0.5 * h as f64,
+    );
     (
         mat4_tensor(&vec![mat3_as_4(&k); b], device),
         mat4_tensor(&vec![mat3_as_4(&inv_k_matrix(&k)); b], device),
@@ -309,9 +361,15 @@ fn full_size_shapes_and_input_errors() {
     assert_eq!(out.cost.confidence.dims(), [b, 1, h / 4, w / 4]);
     let conf = values(out.cost.confidence);
     assert!(conf.iter().all(|&v| v == 0.0 || v == 1.0));
-    assert!(conf.iter().any(|&v| v == 1.0), "a forward motion leaves confident pixels");
+    assert!(
+        conf.iter().any(|&v| v == 1.0),
+        "a forward motion leaves confident pixels"
+    );
     let depth = values(out.cost.matching_depth);
-    assert!(depth.iter().all(|&d| (0.1..=10.0).contains(&d)), "{depth:?}");
+    assert!(
+        depth.iter().all(|&d| (0.1..=10.0).contains(&d)),
+        "{depth:?}"
+    );
 
     let mut bad = input.clone();
     bad.lookups[0].image = image(&device, [b, 3, h, w + 32]);
@@ -319,10 +377,16 @@ fn full_size_shapes_and_input_errors() {
     assert!(err.to_string().contains("lookups[0].image"), "{err}");
     let mut bad = input.clone();
     bad.max_depth_bin = 0.05;
-    assert!(matches!(net.forward(bad).unwrap_err(), ManyDepthError::Invalid(_)));
+    assert!(matches!(
+        net.forward(bad).unwrap_err(),
+        ManyDepthError::Invalid(_)
+    ));
     let mut bad = input;
     bad.image = image(&device, [b, 3, 70, w]);
-    assert!(matches!(net.forward(bad).unwrap_err(), ManyDepthError::Input(_)));
+    assert!(matches!(
+        net.forward(bad).unwrap_err(),
+        ManyDepthError::Input(_)
+    ));
 }
 
 /// Every trainable parameter gets a gradient; the lookup frame and its pose get none.
@@ -338,7 +402,10 @@ fn gradients_reach_every_parameter(device: Device, bins: usize) {
     let (k, inv_k) = intrinsics(b, h, w, &device);
     let lookup = image(&device, [b, 3, h, w]).require_grad();
     let poses = mat4_tensor(
-        &[pose(0.0, 0.02, [0.05, 0.0, 0.6]), pose(0.01, 0.0, [-0.1, 0.0, 0.4])],
+        &[
+            pose(0.0, 0.02, [0.05, 0.0, 0.6]),
+            pose(0.01, 0.0, [-0.1, 0.0, 0.4]),
+        ],
         &device,
     )
     .require_grad();
@@ -365,9 +432,16 @@ fn gradients_reach_every_parameter(device: Device, bins: usize) {
         .unwrap();
     let grads = loss.backward();
     let coverage = gradient_coverage(&net, &grads);
-    assert!(coverage.trainable > 80, "only {} parameters checked", coverage.trainable);
+    assert!(
+        coverage.trainable > 80,
+        "only {} parameters checked",
+        coverage.trainable
+    );
     assert!(coverage.is_complete(), "{coverage:#?}");
-    for (name, g) in [("lookup image", lookup.grad(&grads).map(values)), ("pose", poses.grad(&grads).map(values))] {
+    for (name, g) in [
+        ("lookup image", lookup.grad(&grads).map(values)),
+        ("pose", poses.grad(&grads).map(values)),
+    ] {
         if let Some(g) = g {
             assert!(g.iter().all(|&v| v == 0.0), "the {name} got a gradient");
         }
@@ -396,7 +470,10 @@ fn depth_bin_range_follows_the_teacher_and_is_not_a_parameter() {
         .unwrap();
     let t = net.depth_bin_tracker();
     // Stored as f32 on the device.
-    assert!((t.min_depth - 0.1).abs() < 1e-8 && t.max_depth == 10.0, "{t:?}");
+    assert!(
+        (t.min_depth - 0.1).abs() < 1e-8 && t.max_depth == 10.0,
+        "{t:?}"
+    );
     net.record_teacher_depth(Tensor::full([2, 1, 4, 4], 5.0, &device));
     let t = net.depth_bin_tracker();
     // min: 0.99 · 0.1 + 0.01 · 4.5; max: 0.99 · 10 + 0.01 · 5.5

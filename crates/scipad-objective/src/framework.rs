@@ -159,10 +159,14 @@ impl FrameworkLossConfig {
                 return invalid(key, format!("must be finite and >= 0, got {v}"));
             }
         }
-        if !(self.min_depth.is_finite() && self.min_depth > 0.0 && self.max_depth > self.min_depth) {
+        if !(self.min_depth.is_finite() && self.min_depth > 0.0 && self.max_depth > self.min_depth)
+        {
             return invalid(
                 "max_depth",
-                format!("need 0 < min_depth < max_depth, got {} and {}", self.min_depth, self.max_depth),
+                format!(
+                    "need 0 < min_depth < max_depth, got {} and {}",
+                    self.min_depth, self.max_depth
+                ),
             );
         }
         if self.use_triplet {
@@ -248,7 +252,11 @@ struct BranchLoss {
 }
 
 impl FrameworkLossConfig {
-    fn full_depths(&self, disparities: &[Tensor<4>], [h, w]: [usize; 2]) -> Result<Vec<Tensor<4>>, ObjectiveError> {
+    fn full_depths(
+        &self,
+        disparities: &[Tensor<4>],
+        [h, w]: [usize; 2],
+    ) -> Result<Vec<Tensor<4>>, ObjectiveError> {
         disparities[..self.num_scales]
             .iter()
             .map(|d| {
@@ -294,7 +302,10 @@ impl FrameworkLossConfig {
     ///
     /// # Errors
     /// [`ObjectiveError`] naming the configuration key or input that does not fit.
-    pub fn compute(&self, inputs: FrameworkLossInputs) -> Result<FrameworkLossOutput, ObjectiveError> {
+    pub fn compute(
+        &self,
+        inputs: FrameworkLossInputs,
+    ) -> Result<FrameworkLossOutput, ObjectiveError> {
         self.validate()?;
         let FrameworkLossInputs {
             target,
@@ -322,13 +333,21 @@ impl FrameworkLossConfig {
             });
         }
         for (i, s) in sources.iter().enumerate() {
-            expect_shape(format!("FrameworkLossInputs.sources[{i}]"), &[b, c, h, w], &s.dims())?;
+            expect_shape(
+                format!("FrameworkLossInputs.sources[{i}]"),
+                &[b, c, h, w],
+                &s.dims(),
+            )?;
         }
         for (name, branch) in [("teacher", &teacher), ("student", &student)] {
             if branch.disparities.len() < self.num_scales {
                 return Err(ObjectiveError::Invalid {
                     field: format!("FrameworkLossInputs.{name}.disparities"),
-                    message: format!("{} scales given, num_scales = {}", branch.disparities.len(), self.num_scales),
+                    message: format!(
+                        "{} scales given, num_scales = {}",
+                        branch.disparities.len(),
+                        self.num_scales
+                    ),
                 });
             }
         }
@@ -362,24 +381,25 @@ impl FrameworkLossConfig {
         let device = target.device();
         let zero = || Tensor::<1>::zeros([1], &device);
 
-        let warped_min = |depth: &Tensor<4>, transforms: &[Tensor<3>]| -> Result<Tensor<4>, ObjectiveError> {
-            let errors = sources
-                .iter()
-                .zip(transforms)
-                .map(|(source, t)| -> Result<Tensor<4>, ObjectiveError> {
-                    let warped = reproject(
-                        source.clone(),
-                        depth.clone(),
-                        inv_k.clone(),
-                        k.clone(),
-                        t.clone(),
-                        self.warp_align_corners,
-                    )?;
-                    reprojection_error(warped, target.clone(), weights)
-                })
-                .collect::<Result<Vec<_>, _>>()?;
-            Ok(self.reduce_sources(errors))
-        };
+        let warped_min =
+            |depth: &Tensor<4>, transforms: &[Tensor<3>]| -> Result<Tensor<4>, ObjectiveError> {
+                let errors = sources
+                    .iter()
+                    .zip(transforms)
+                    .map(|(source, t)| -> Result<Tensor<4>, ObjectiveError> {
+                        let warped = reproject(
+                            source.clone(),
+                            depth.clone(),
+                            inv_k.clone(),
+                            k.clone(),
+                            t.clone(),
+                            self.warp_align_corners,
+                        )?;
+                        reprojection_error(warped, target.clone(), weights)
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                Ok(self.reduce_sources(errors))
+            };
         let smoothness = |disp: &Tensor<4>, s: usize| -> Result<Tensor<1>, ObjectiveError> {
             if self.smoothness_weight == 0.0 {
                 return Ok(zero());
@@ -415,8 +435,12 @@ impl FrameworkLossConfig {
             let error = warped_min(depth, &transforms)?;
             let mask = match &identity {
                 Some(identity) => {
-                    let noise = Tensor::<4>::random(identity.shape(), Distribution::Normal(0.0, 1.0), &device)
-                        .mul_scalar(self.automask_noise);
+                    let noise = Tensor::<4>::random(
+                        identity.shape(),
+                        Distribution::Normal(0.0, 1.0),
+                        &device,
+                    )
+                    .mul_scalar(self.automask_noise);
                     automask(error.clone(), identity.clone() + noise)
                 }
                 None => error.ones_like(),
@@ -446,8 +470,12 @@ impl FrameworkLossConfig {
             let error = warped_min(depth, &detached)?;
             let f = self.scale_factor(s);
             let reprojection = masked_mean(error, masks.reprojection.clone()).mul_scalar(f);
-            let cons = consistency_loss(depth.clone(), teacher_depths[s].clone(), masks.consistency.clone())?
-                .mul_scalar(f);
+            let cons = consistency_loss(
+                depth.clone(),
+                teacher_depths[s].clone(),
+                masks.consistency.clone(),
+            )?
+            .mul_scalar(f);
             let smooth = smoothness(&student.disparities[s], s)?;
             per_scale.push(reprojection.clone() + cons.clone() + smooth.clone());
             photometric.push(reprojection);

@@ -116,9 +116,21 @@ pub fn multi_frame_masks(
 ) -> Result<MultiFrameMasks, ObjectiveError> {
     let [b, _, h, w] = confidence.dims();
     let [_, _, full_h, full_w] = mono_depth.dims();
-    expect_shape("multi_frame_masks mono_depth", &[b, 1, full_h, full_w], &mono_depth.dims())?;
-    expect_shape("multi_frame_masks confidence", &[b, 1, h, w], &confidence.dims())?;
-    expect_shape("multi_frame_masks matching_depth", &[b, 1, h, w], &matching_depth.dims())?;
+    expect_shape(
+        "multi_frame_masks mono_depth",
+        &[b, 1, full_h, full_w],
+        &mono_depth.dims(),
+    )?;
+    expect_shape(
+        "multi_frame_masks confidence",
+        &[b, 1, h, w],
+        &confidence.dims(),
+    )?;
+    expect_shape(
+        "multi_frame_masks matching_depth",
+        &[b, 1, h, w],
+        &matching_depth.dims(),
+    )?;
     if h == 0 || full_h % h != 0 || full_w % w != 0 || full_h / h != full_w / w {
         return Err(ObjectiveError::Invalid {
             field: "multi_frame_masks confidence".into(),
@@ -142,7 +154,10 @@ pub fn multi_frame_masks(
         reprojection = reprojection * trusted.clone();
     }
     if options.matching_augmentation {
-        let keep: Vec<f32> = augmented.iter().map(|&a| if a { 0.0 } else { 1.0 }).collect();
+        let keep: Vec<f32> = augmented
+            .iter()
+            .map(|&a| if a { 0.0 } else { 1.0 })
+            .collect();
         let keep = Tensor::<4>::from_data(TensorData::new(keep, [b, 1, 1, 1]), &device);
         reprojection = reprojection * keep;
     }
@@ -167,7 +182,11 @@ pub fn consistency_loss(
     mono_depth: Tensor<4>,
     mask: Tensor<4>,
 ) -> Result<Tensor<1>, ObjectiveError> {
-    expect_shape("consistency_loss mono_depth", &multi_depth.dims(), &mono_depth.dims())?;
+    expect_shape(
+        "consistency_loss mono_depth",
+        &multi_depth.dims(),
+        &mono_depth.dims(),
+    )?;
     expect_shape("consistency_loss mask", &multi_depth.dims(), &mask.dims())?;
     Ok(((multi_depth - mono_depth.detach()).abs() * mask.detach()).mean())
 }

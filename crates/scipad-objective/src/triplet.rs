@@ -89,7 +89,10 @@ impl TripletLossConfig {
             })
         };
         if self.kernel_size == 0 || self.kernel_size % 2 == 0 {
-            return invalid("kernel_size", format!("must be odd, got {}", self.kernel_size));
+            return invalid(
+                "kernel_size",
+                format!("must be odd, got {}", self.kernel_size),
+            );
         }
         if self.scales.is_empty() {
             return invalid("scales", "must name at least one scale".into());
@@ -110,11 +113,18 @@ impl TripletLossConfig {
         let [_, _, h, w] = features.dims();
         let k = self.kernel_size;
         let p = k / 2;
-        let norm = features.clone().powf_scalar(2.0).sum_dim(1).sqrt().clamp_min(NORMALIZE_EPS);
+        let norm = features
+            .clone()
+            .powf_scalar(2.0)
+            .sum_dim(1)
+            .sqrt()
+            .clamp_min(NORMALIZE_EPS);
         let f = features / norm; // [B, C, h, w]
         let f_pad = f.clone().pad([(p, p), (p, p)], PadMode::Constant(0.0));
         let labels = labels.detach();
-        let l_pad = labels.clone().pad([(p, p), (p, p)], PadMode::Constant(-1.0));
+        let l_pad = labels
+            .clone()
+            .pad([(p, p), (p, p)], PadMode::Constant(-1.0));
         let [b, c, _, _] = f.dims();
         let mut distances = Vec::with_capacity(k * k);
         let mut positives = Vec::with_capacity(k * k);
@@ -122,7 +132,12 @@ impl TripletLossConfig {
             for dx in 0..k {
                 let shifted = f_pad.clone().slice([0..b, 0..c, dy..dy + h, dx..dx + w]);
                 let cos = (f.clone() * shifted).sum_dim(1); // [B, 1, h, w]
-                distances.push(cos.mul_scalar(-2.0).add_scalar(2.0).clamp_min(AFFINITY_FLOOR).sqrt());
+                distances.push(
+                    cos.mul_scalar(-2.0)
+                        .add_scalar(2.0)
+                        .clamp_min(AFFINITY_FLOOR)
+                        .sqrt(),
+                );
                 let neighbour = l_pad.clone().slice([0..b, 0..1, dy..dy + h, dx..dx + w]);
                 positives.push((neighbour - labels.clone()).equal_elem(0.0).float());
             }
@@ -139,7 +154,7 @@ impl TripletLossConfig {
             .float()
             .mul(neg_num.clone().greater_equal_elem(threshold).float())
             .detach(); // [B, 1, h, w]
-        // The centre is always a positive, so pos_num >= 1.
+                       // The centre is always a positive, so pos_num >= 1.
         let pos_dist = (positive * distance.clone()).sum_dim(1) / pos_num;
         let neg_weighted = negative * distance;
         let neg_dist = if self.hardest_negative {
@@ -171,7 +186,11 @@ impl TripletLossConfig {
     /// # Errors
     /// [`ObjectiveError`] for a bad configuration, a missing scale or a shape that does not
     /// fit.
-    pub fn compute(&self, features: &[Tensor<4>], labels: Tensor<4>) -> Result<Tensor<1>, ObjectiveError> {
+    pub fn compute(
+        &self,
+        features: &[Tensor<4>],
+        labels: Tensor<4>,
+    ) -> Result<Tensor<1>, ObjectiveError> {
         self.validate()?;
         let [b, c, h, w] = labels.dims();
         if c != 1 {

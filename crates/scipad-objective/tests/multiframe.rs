@@ -38,7 +38,10 @@ fn matching_mask_keeps_depths_within_a_factor_of_two() {
     // (cost volume, teacher): factor 2 exactly is rejected on both sides.
     let m = t4(vec![2.0, 1.0, 1.5, 1.0, 3.0, 1.9], [1, 1, 1, 6], &device);
     let d = t4(vec![1.0, 2.0, 1.0, 1.5, 1.6, 0.9], [1, 1, 1, 6], &device);
-    assert_eq!(values(matching_mask(m, d)), vec![0.0, 0.0, 1.0, 1.0, 1.0, 0.0]);
+    assert_eq!(
+        values(matching_mask(m, d)),
+        vec![0.0, 0.0, 1.0, 1.0, 1.0, 0.0]
+    );
 }
 
 #[test]
@@ -90,8 +93,14 @@ fn multi_frame_masks_combine_confidence_motion_and_augmentation() {
     reprojection.extend([0.0; 8]);
     assert_eq!(values(masks.reprojection), reprojection);
 
-    let err = multi_frame_masks(confidence, matching, mono, &[false], MultiFrameMaskOptions::default())
-        .unwrap_err();
+    let err = multi_frame_masks(
+        confidence,
+        matching,
+        mono,
+        &[false],
+        MultiFrameMaskOptions::default(),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("augmented"), "{err}");
 }
 
@@ -105,9 +114,14 @@ fn consistency_loss_is_the_masked_l1_averaged_over_all_pixels() {
     // (0.5 + 0.5 + 0 + 1) / 4
     assert!(close(loss.clone().into_scalar(), 0.5, 1e-7));
     let grads = loss.backward();
-    assert_eq!(values(multi.grad(&grads).unwrap()), vec![-0.25, -0.25, 0.0, -0.25]);
+    assert_eq!(
+        values(multi.grad(&grads).unwrap()),
+        vec![-0.25, -0.25, 0.0, -0.25]
+    );
     // No gradient into the teacher.
-    assert!(mono.grad(&grads).is_none_or(|g| values(g).iter().all(|&v| v == 0.0)));
+    assert!(mono
+        .grad(&grads)
+        .is_none_or(|g| values(g).iter().all(|&v| v == 0.0)));
 }
 
 #[test]
@@ -115,7 +129,11 @@ fn masked_mean_and_the_released_automask() {
     let device = Device::flex();
     let v = t4(vec![1.0, 2.0, 3.0, 4.0], [1, 1, 1, 4], &device);
     let m = t4(vec![1.0, 0.0, 1.0, 0.0], [1, 1, 1, 4], &device);
-    assert!(close(masked_mean(v, m).into_scalar(), 4.0 / (2.0 + 1e-7), 1e-6));
+    assert!(close(
+        masked_mean(v, m).into_scalar(),
+        4.0 / (2.0 + 1e-7),
+        1e-6
+    ));
     // argmin([warped, identity]) == 0: ties keep the pixel.
     let warped = t4(vec![0.1, 0.2, 0.3], [1, 1, 1, 3], &device);
     let identity = t4(vec![0.2, 0.2, 0.1], [1, 1, 1, 3], &device);
@@ -149,15 +167,21 @@ fn triplet_loss_on_a_hand_computed_case() {
     };
     // Isolated + hardest (released): pixel 0: ε + max(0, 0.35 − √2) = ε;
     // pixel 1: ε + (0.35 − 0.2828).
-    let loss = config(true, true).compute(&[features.clone()], labels.clone()).unwrap();
+    let loss = config(true, true)
+        .compute(&[features.clone()], labels.clone())
+        .unwrap();
     let expected = EPS_DIST + (0.35 - near) / 2.0;
     assert!(close(loss.into_scalar(), expected, 1e-6), "{expected}");
     // Plain triplet + hardest: pixel 0: max(0, 0.35 + ε − √2) = 0; pixel 1: 0.35 + ε − 0.2828.
-    let loss = config(false, true).compute(&[features.clone()], labels.clone()).unwrap();
+    let loss = config(false, true)
+        .compute(&[features.clone()], labels.clone())
+        .unwrap();
     let expected = (0.35 + EPS_DIST - near) / 2.0;
     assert!(close(loss.into_scalar(), expected, 1e-6), "{expected}");
     // Mean negative: pixel 1's is (6√2 + 0.2828) / 7 ≈ 1.25 > margin: only ε remains.
-    let loss = config(true, false).compute(&[features.clone()], labels.clone()).unwrap();
+    let loss = config(true, false)
+        .compute(&[features.clone()], labels.clone())
+        .unwrap();
     assert!(close(loss.into_scalar(), EPS_DIST, 1e-6));
 
     // The same at scale 1: labels at twice the size are read at every 2nd pixel, /2.
@@ -186,9 +210,14 @@ fn direct_triplet(
     hardest: bool,
 ) -> f64 {
     let p = (k / 2) as isize;
-    let f = |bi: usize, ci: usize, y: usize, x: usize| features[((bi * c + ci) * h + y) * w + x] as f64;
+    let f =
+        |bi: usize, ci: usize, y: usize, x: usize| features[((bi * c + ci) * h + y) * w + x] as f64;
     let norm = |bi: usize, y: usize, x: usize| {
-        (0..c).map(|ci| f(bi, ci, y, x).powi(2)).sum::<f64>().sqrt().max(1e-12)
+        (0..c)
+            .map(|ci| f(bi, ci, y, x).powi(2))
+            .sum::<f64>()
+            .sqrt()
+            .max(1e-12)
     };
     let (mut sum, mut count) = (0.0, 0usize);
     for bi in 0..b {
@@ -261,7 +290,12 @@ fn triplet_loss_matches_a_direct_window_computation() {
         .collect();
     let ft = t4(features.clone(), [b, c, h, w], &device);
     let lt = t4(labels.clone(), [b, 1, h, w], &device);
-    for (isolated, hardest, margin) in [(true, true, 0.35), (false, true, 0.35), (true, false, 0.65), (false, false, 1.2)] {
+    for (isolated, hardest, margin) in [
+        (true, true, 0.35),
+        (false, true, 0.35),
+        (true, false, 0.65),
+        (false, false, 1.2),
+    ] {
         let loss = TripletLossConfig::new()
             .with_scales(vec![0])
             .with_margin(margin)
@@ -269,7 +303,15 @@ fn triplet_loss_matches_a_direct_window_computation() {
             .with_hardest_negative(hardest)
             .compute(&[ft.clone()], lt.clone())
             .unwrap();
-        let expected = direct_triplet(&features, &labels, [b, c, h, w], 5, margin, isolated, hardest);
+        let expected = direct_triplet(
+            &features,
+            &labels,
+            [b, c, h, w],
+            5,
+            margin,
+            isolated,
+            hardest,
+        );
         let got: f32 = loss.into_scalar();
         // In f32 a unit vector's cosine with itself is 1 − 6e-8, so the self-distance is
         // sqrt(1.2e-7) ≈ 3e-4 instead of sqrt(1e-9): up to ~3e-5 per anchor.
@@ -292,7 +334,10 @@ fn triplet_loss_has_gradients_and_refuses_bad_inputs() {
         .unwrap();
     let grads = loss.backward();
     let grad = values(features.grad(&grads).unwrap());
-    assert!(grad.iter().all(|v| v.is_finite()) && grad.iter().any(|&v| v != 0.0), "{grad:?}");
+    assert!(
+        grad.iter().all(|v| v.is_finite()) && grad.iter().any(|&v| v != 0.0),
+        "{grad:?}"
+    );
 
     let err = TripletLossConfig::new()
         .compute(&[features.clone()], labels.clone())
@@ -319,7 +364,8 @@ mod framework {
             for y in 0..H {
                 for x in 0..W {
                     let xf = x as f32 - shift;
-                    v[(c * H + y) * W + x] = 0.5 + 0.3 * (0.7 * xf + 0.4 * y as f32 + c as f32).sin();
+                    v[(c * H + y) * W + x] =
+                        0.5 + 0.3 * (0.7 * xf + 0.4 * y as f32 + c as f32).sin();
                 }
             }
         }
@@ -337,8 +383,27 @@ mod framework {
 
     fn k(device: &Device) -> (Tensor<3>, Tensor<3>) {
         let (f, cx, cy) = (20.0f32, 15.5f32, 7.5f32);
-        let k = vec![f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
-        let ik = vec![1.0 / f, 0.0, -cx / f, 0.0, 0.0, 1.0 / f, -cy / f, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let k = vec![
+            f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let ik = vec![
+            1.0 / f,
+            0.0,
+            -cx / f,
+            0.0,
+            0.0,
+            1.0 / f,
+            -cy / f,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        ];
         (
             Tensor::from_data(TensorData::new(k, [1, 4, 4]), device),
             Tensor::from_data(TensorData::new(ik, [1, 4, 4]), device),
@@ -346,10 +411,18 @@ mod framework {
     }
 
     fn disps(value: f32, device: &Device) -> Vec<Tensor<4>> {
-        (0..4).map(|s| Tensor::full([1, 1, H >> s, W >> s], value, device)).collect()
+        (0..4)
+            .map(|s| Tensor::full([1, 1, H >> s, W >> s], value, device))
+            .collect()
     }
 
-    fn inputs(teacher: f32, student: f32, augmented: bool, config: &FrameworkLossConfig, device: &Device) -> FrameworkLossInputs {
+    fn inputs(
+        teacher: f32,
+        student: f32,
+        augmented: bool,
+        config: &FrameworkLossConfig,
+        device: &Device,
+    ) -> FrameworkLossInputs {
         let (k, inv_k) = k(device);
         // The cost volume trusts every pixel and agrees with the teacher.
         let teacher_depth = disp_to_depth(
@@ -364,8 +437,14 @@ mod framework {
             k,
             inv_k,
             transforms: vec![eye(device), eye(device)],
-            teacher: BranchInputs { disparities: disps(teacher, device), features: None },
-            student: BranchInputs { disparities: disps(student, device), features: None },
+            teacher: BranchInputs {
+                disparities: disps(teacher, device),
+                features: None,
+            },
+            student: BranchInputs {
+                disparities: disps(student, device),
+                features: None,
+            },
             confidence: Tensor::ones([1, 1, H / 4, W / 4], device),
             matching_depth: teacher_depth,
             augmented: vec![augmented],
@@ -381,12 +460,20 @@ mod framework {
     fn identical_branches_share_the_photometric_term_and_need_no_consistency() {
         let device = Device::flex();
         let config = FrameworkLossConfig::scipad_release().with_automask(false);
-        let out = config.compute(inputs(0.3, 0.3, false, &config, &device)).unwrap();
-        let (t, s) = (scalar(out.teacher_photometric), scalar(out.student_photometric));
+        let out = config
+            .compute(inputs(0.3, 0.3, false, &config, &device))
+            .unwrap();
+        let (t, s) = (
+            scalar(out.teacher_photometric),
+            scalar(out.student_photometric),
+        );
         assert!(t > 0.0 && (t - s).abs() < 1e-6 * t.max(1.0), "{t} vs {s}");
         assert_eq!(scalar(out.consistency), 0.0);
         assert!((scalar(out.multi_frame_fraction) - 1.0).abs() < 1e-6);
-        assert!((scalar(out.total) - 2.0 * t).abs() < 1e-5, "no smoothness, no triplet");
+        assert!(
+            (scalar(out.total) - 2.0 * t).abs() < 1e-5,
+            "no smoothness, no triplet"
+        );
     }
 
     #[test]
@@ -396,15 +483,26 @@ mod framework {
         for (config, scale_sum) in [
             // 1 + 1/2 + 1/4 + 1/8 (SCIPaD's release) and the mean over 4 scales (ManyDepth).
             (FrameworkLossConfig::scipad_release(), 1.875),
-            (FrameworkLossConfig::manydepth().with_smoothness_weight(0.0), 1.0),
+            (
+                FrameworkLossConfig::manydepth().with_smoothness_weight(0.0),
+                1.0,
+            ),
         ] {
-            let out = config.compute(inputs(dt, ds, true, &config, &device)).unwrap();
-            let depth = |d: f32| 1.0 / (1.0 / config.max_depth + (1.0 / config.min_depth - 1.0 / config.max_depth) * d as f64);
+            let out = config
+                .compute(inputs(dt, ds, true, &config, &device))
+                .unwrap();
+            let depth = |d: f32| {
+                1.0 / (1.0 / config.max_depth
+                    + (1.0 / config.min_depth - 1.0 / config.max_depth) * d as f64)
+            };
             let expected = (depth(ds) - depth(dt)).abs() * scale_sum;
             assert_eq!(scalar(out.student_photometric), 0.0);
             assert_eq!(scalar(out.multi_frame_fraction), 0.0);
             let got = scalar(out.consistency);
-            assert!((got - expected).abs() < 1e-4 * expected, "{got} vs {expected}");
+            assert!(
+                (got - expected).abs() < 1e-4 * expected,
+                "{got} vs {expected}"
+            );
             assert!((scalar(out.student) - got).abs() < 1e-6 * got.max(1.0));
         }
     }
@@ -421,6 +519,8 @@ mod framework {
         let out = config.compute(inputs).unwrap();
         let grads = out.total.backward();
         assert!(student.grad(&grads).is_some(), "the student is trained");
-        assert!(t.grad(&grads).is_none_or(|g| g.into_data().iter::<f32>().all(|v| v == 0.0)));
+        assert!(t
+            .grad(&grads)
+            .is_none_or(|g| g.into_data().iter::<f32>().all(|v| v == 0.0)));
     }
 }

@@ -56,7 +56,16 @@ pub fn fbm(
     gain: f64,
     footprint: f64,
 ) -> f64 {
-    fbm_faded(seed, x, y, base_wavelength, octaves, gain, footprint, (3.0, 6.0))
+    fbm_faded(
+        seed,
+        x,
+        y,
+        base_wavelength,
+        octaves,
+        gain,
+        footprint,
+        (3.0, 6.0),
+    )
 }
 
 /// [`fbm`] with the fade band given in footprints: an octave is gone below `fade.0`

@@ -221,7 +221,10 @@ fn single_drive_keeps_test_frames_out_of_training_snippets() {
     // Last fifth (frame 4) is test; train/val frames need +1 below 4.
     assert_eq!(s.splits[0].3, 1);
     let train = read_raw_split(dir.path().join("splits/synth/train_files.txt")).unwrap();
-    assert_eq!(train.iter().map(|l| l.frame).collect::<Vec<_>>(), vec![1, 2]);
+    assert_eq!(
+        train.iter().map(|l| l.frame).collect::<Vec<_>>(),
+        vec![1, 2]
+    );
 }
 
 #[test]

@@ -132,7 +132,10 @@ fn rich_textures_pin_depth_down_and_smooth_ones_do_not() {
     // Measured (seed 3, deterministic): smooth 0.235 (59% within 10%), rich 0.191 (64%).
     // Both are far below a constant depth's error: the frames do constrain depth per pixel;
     // what is left is mostly the image centre, where forward motion gives no parallax.
-    assert!(smooth < 0.3, "smooth textures: plane-sweep abs rel {smooth:.3}");
+    assert!(
+        smooth < 0.3,
+        "smooth textures: plane-sweep abs rel {smooth:.3}"
+    );
     assert!(rich < 0.21, "rich textures: plane-sweep abs rel {rich:.3}");
     assert!(
         rich < 0.9 * smooth,

@@ -117,7 +117,12 @@ fn pose_errors(
                 device,
             )
         };
-        let at = |o: i32| s.offsets.iter().position(|&x| x == o).expect("offsets 0 and +1");
+        let at = |o: i32| {
+            s.offsets
+                .iter()
+                .position(|&x| x == o)
+                .expect("offsets 0 and +1")
+        };
         let (f0, f1) = (image(at(0)), image(at(1)));
         let inv = invert_4x4(&s.k).unwrap();
         let inv_k = Tensor::<3>::from_data(

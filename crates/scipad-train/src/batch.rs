@@ -253,7 +253,8 @@ impl SharedBatchBuilder {
         let plane = self.layout.frame_len();
         let dst = b * plane..(b + 1) * plane;
         for f in 0..self.layout.n_frames {
-            s.frame(f).copy_to_f32(&mut self.batch.frames[f][dst.clone()]);
+            s.frame(f)
+                .copy_to_f32(&mut self.batch.frames[f][dst.clone()]);
             s.frame_aug(f)
                 .copy_to_f32(&mut self.batch.frames_aug[f][dst.clone()]);
         }

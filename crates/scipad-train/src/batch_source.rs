@@ -103,9 +103,9 @@ impl<'de> Deserialize<'de> for Decoders {
                 Ok(Decoders::Count(v as usize))
             }
             fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<Decoders, E> {
-                usize::try_from(v)
-                    .map(Decoders::Count)
-                    .map_err(|_| E::custom(format!("{v} decoders: expected 0 or more, or \"auto\"")))
+                usize::try_from(v).map(Decoders::Count).map_err(|_| {
+                    E::custom(format!("{v} decoders: expected 0 or more, or \"auto\""))
+                })
             }
             fn visit_str<E: serde::de::Error>(self, v: &str) -> std::result::Result<Decoders, E> {
                 v.parse().map_err(E::custom)
@@ -413,7 +413,11 @@ fn run_source<T, E, I>(
             return;
         }
     };
-    let _ = ready.send(Ok(SourcePlan::InProcess { loader: loader.clone(), threads }.describe()));
+    let _ = ready.send(Ok(SourcePlan::InProcess {
+        loader: loader.clone(),
+        threads,
+    }
+    .describe()));
     for item in groups {
         let item = item.and_then(|(tag, group)| {
             pool.install(|| {
@@ -465,7 +469,9 @@ where
             }
             return;
         };
-        let item = assemble(&mut pool, &group).map(|b| (tag, b)).map_err(E::from);
+        let item = assemble(&mut pool, &group)
+            .map(|b| (tag, b))
+            .map_err(E::from);
         let failed = item.is_err();
         if tx.send(item).is_err() || failed {
             return;
@@ -477,10 +483,9 @@ where
 fn assemble(pool: &mut DecodePool, group: &[usize]) -> Result<HostBatch> {
     let mut builder: Option<SharedBatchBuilder> = None;
     for &want in group {
-        let sample = pool
-            .next_sample()
-            .map_err(decode_error)?
-            .ok_or_else(|| TrainError::Runtime(format!("the decoders ran dry before snippet {want}")))?;
+        let sample = pool.next_sample().map_err(decode_error)?.ok_or_else(|| {
+            TrainError::Runtime(format!("the decoders ran dry before snippet {want}"))
+        })?;
         if sample.index() != want {
             return Err(TrainError::Runtime(format!(
                 "the decoders delivered snippet {} where snippet {want} was due",

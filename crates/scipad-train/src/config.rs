@@ -303,7 +303,10 @@ pub fn preset_layer(preset: LossPreset) -> &'static str {
 }
 
 /// The preset a user file or the overrides ask for (the last one wins).
-fn requested_preset(user: Option<&toml::Table>, overrides: &[String]) -> Result<Option<LossPreset>> {
+fn requested_preset(
+    user: Option<&toml::Table>,
+    overrides: &[String],
+) -> Result<Option<LossPreset>> {
     let mut name = user
         .and_then(|t| t.get("loss"))
         .and_then(|l| l.get("preset"))
@@ -318,12 +321,14 @@ fn requested_preset(user: Option<&toml::Table>, overrides: &[String]) -> Result<
     }
     match name {
         None => Ok(None),
-        Some(n) => LossPreset::parse(&n).map(Some).ok_or_else(|| TrainError::ConfigValue {
-            key: "loss.preset".into(),
-            message: format!(
+        Some(n) => LossPreset::parse(&n)
+            .map(Some)
+            .ok_or_else(|| TrainError::ConfigValue {
+                key: "loss.preset".into(),
+                message: format!(
                 "unknown preset `{n}` (expected monodepth2, scipad_release, manydepth or tridepth)"
             ),
-        }),
+            }),
     }
 }
 
@@ -404,10 +409,11 @@ impl TrainConfig {
             toml::from_str(DEFAULT_CONFIG_TOML).expect("the embedded default is a TOML table");
         let user = match path {
             Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|source| TrainError::ConfigIo {
-                    path: path.to_path_buf(),
-                    source,
-                })?;
+                let text =
+                    std::fs::read_to_string(path).map_err(|source| TrainError::ConfigIo {
+                        path: path.to_path_buf(),
+                        source,
+                    })?;
                 let origin = path.display().to_string();
                 let user: toml::Table =
                     toml::from_str(&text).map_err(|e| parse_error(&origin, e))?;

@@ -252,7 +252,11 @@ impl TrainStep {
 
     /// Which samples get the static-frame and which the zero-pose augmentation, drawn from
     /// the device's generator (seeded per step by the trainer, like the auto-mask noise).
-    fn draw_matching_augmentation(&self, b: usize, device: &burn::tensor::Device) -> (Vec<bool>, Vec<bool>) {
+    fn draw_matching_augmentation(
+        &self,
+        b: usize,
+        device: &burn::tensor::Device,
+    ) -> (Vec<bool>, Vec<bool>) {
         if !self.matching_augmentation {
             return (vec![false; b], vec![false; b]);
         }
@@ -260,12 +264,16 @@ impl TrainStep {
             .into_data()
             .iter::<f32>()
             .collect();
-        let stat: Vec<bool> = u.iter().map(|&u| (u as f64) < STATIC_FRAME_PROBABILITY).collect();
+        let stat: Vec<bool> = u
+            .iter()
+            .map(|&u| (u as f64) < STATIC_FRAME_PROBABILITY)
+            .collect();
         let zero: Vec<bool> = u
             .iter()
             .map(|&u| {
                 let u = u as f64;
-                u >= STATIC_FRAME_PROBABILITY && u < STATIC_FRAME_PROBABILITY + ZERO_POSE_PROBABILITY
+                u >= STATIC_FRAME_PROBABILITY
+                    && u < STATIC_FRAME_PROBABILITY + ZERO_POSE_PROBABILITY
             })
             .collect();
         (stat, zero)
@@ -285,7 +293,8 @@ impl TrainStep {
     ) -> Result<FrameworkLossOutput> {
         let (Some(framework), Some(multi)) = (&self.framework, &model.multi) else {
             return Err(TrainError::Model(
-                "the multi-frame step needs a framework loss.preset and model.depth = manydepth".into(),
+                "the multi-frame step needs a framework loss.preset and model.depth = manydepth"
+                    .into(),
             ));
         };
         let target = target_index(batch)?;
@@ -311,7 +320,9 @@ impl TrainStep {
 
         // ManyDepth's matching augmentations, per sample.
         let (stat, zero) = self.draw_matching_augmentation(b, &device);
-        let column = |flags: &[bool]| -> Vec<f32> { flags.iter().map(|&f| if f { 1.0 } else { 0.0 }).collect() };
+        let column = |flags: &[bool]| -> Vec<f32> {
+            flags.iter().map(|&f| if f { 1.0 } else { 0.0 }).collect()
+        };
         let s = Tensor::<4>::from_data(TensorData::new(column(&stat), [b, 1, 1, 1]), &device);
         let z = Tensor::<3>::from_data(TensorData::new(column(&zero), [b, 1, 1]), &device);
         // Static camera: the lookup frame is the current, un-augmented frame.
@@ -523,14 +534,44 @@ mod tests {
 
     fn batch(device: &Device) -> Batch {
         let b = 2;
-        let frames = vec![frame(b, 0.0, device), frame(b, -1.5, device), frame(b, 1.5, device)];
-        let (fx, fy, cx, cy) = (0.58 * W as f32, 1.92 * H as f32, 0.5 * W as f32, 0.5 * H as f32);
+        let frames = vec![
+            frame(b, 0.0, device),
+            frame(b, -1.5, device),
+            frame(b, 1.5, device),
+        ];
+        let (fx, fy, cx, cy) = (
+            0.58 * W as f32,
+            1.92 * H as f32,
+            0.5 * W as f32,
+            0.5 * H as f32,
+        );
         let k: Vec<f32> = (0..b)
-            .flat_map(|_| [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+            .flat_map(|_| {
+                [
+                    fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+                ]
+            })
             .collect();
         let inv_k: Vec<f32> = (0..b)
             .flat_map(|_| {
-                [1.0 / fx, 0.0, -cx / fx, 0.0, 0.0, 1.0 / fy, -cy / fy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+                [
+                    1.0 / fx,
+                    0.0,
+                    -cx / fx,
+                    0.0,
+                    0.0,
+                    1.0 / fy,
+                    -cy / fy,
+                    0.0,
+                    0.0,
+                    0.0,
+                    1.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    1.0,
+                ]
             })
             .collect();
         Batch {
@@ -556,11 +597,17 @@ mod tests {
         assert_eq!(config(&["model.max_depth=90"]).model.max_depth, 90.0);
         // The defaults stay Monodepth2's.
         let d = TrainConfig::default();
-        assert_eq!((d.model.depth, d.loss.preset), (DepthNetKind::Single, LossPreset::Monodepth2));
+        assert_eq!(
+            (d.model.depth, d.loss.preset),
+            (DepthNetKind::Single, LossPreset::Monodepth2)
+        );
         assert_eq!(d.loss.smoothness_weight, 0.001);
         // A framework preset needs the student, and the student a framework preset.
-        let err = TrainConfig::load(None, &["loss.preset=tridepth".into(), "model.depth=single".into()])
-            .unwrap_err();
+        let err = TrainConfig::load(
+            None,
+            &["loss.preset=tridepth".into(), "model.depth=single".into()],
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("model.depth"), "{err}");
         let err = TrainConfig::load(None, &["model.depth=manydepth".into()]).unwrap_err();
         assert!(err.to_string().contains("model.depth"), "{err}");
@@ -568,7 +615,10 @@ mod tests {
         assert!(err.to_string().contains("loss.preset"), "{err}");
         let step = TrainStep::from_config(&c);
         let f = step.framework.unwrap();
-        assert_eq!((f.max_depth, f.smoothness_weight, f.triplet.weight), (80.0, 0.0, 0.1));
+        assert_eq!(
+            (f.max_depth, f.smoothness_weight, f.triplet.weight),
+            (80.0, 0.0, 0.1)
+        );
     }
 
     #[test]
@@ -607,12 +657,18 @@ mod tests {
         let grads = out.total.backward();
         for (name, coverage) in [
             ("teacher", gradient_coverage(&model.depth, &grads)),
-            ("student", gradient_coverage(model.multi.as_ref().unwrap(), &grads)),
+            (
+                "student",
+                gradient_coverage(model.multi.as_ref().unwrap(), &grads),
+            ),
         ] {
             assert!(coverage.is_complete(), "{name}: {coverage:#?}");
         }
         let pose = gradient_coverage(&model.pose, &grads);
-        assert!(pose.trainable > 0 && pose.non_finite.is_empty(), "{pose:#?}");
+        assert!(
+            pose.trainable > 0 && pose.non_finite.is_empty(),
+            "{pose:#?}"
+        );
         assert!(
             pose.trainable_without_grad.len() < pose.trainable / 2,
             "the PoseNet is trained through the teacher's loss: {pose:#?}"
@@ -626,15 +682,22 @@ mod tests {
         assert_ne!(before, after);
 
         // Labels turn the triplet loss on.
-        let labels: Vec<f32> = (0..2 * H * W).map(|i| if (i % W) < W / 2 { 1.0 } else { 2.0 }).collect();
+        let labels: Vec<f32> = (0..2 * H * W)
+            .map(|i| if (i % W) < W / 2 { 1.0 } else { 2.0 })
+            .collect();
         let labels = Tensor::<4>::from_data(TensorData::new(labels, [2, 1, H, W]), &device);
-        let (_, metrics) = step.gradients_with_labels(&model, &batch, Some(labels), 2).unwrap();
+        let (_, metrics) = step
+            .gradients_with_labels(&model, &batch, Some(labels), 2)
+            .unwrap();
         assert!(metrics.triplet > 0.0, "{metrics:?}");
     }
 
     #[test]
     fn a_few_adam_steps_lower_the_framework_loss_on_one_batch() {
-        let c = config(&["loss.matching_augmentation=false", "model.pose_net=baseline"]);
+        let c = config(&[
+            "loss.matching_augmentation=false",
+            "model.pose_net=baseline",
+        ]);
         let device = Device::flex().autodiff();
         device.seed(5);
         let (mut model, _) = build_model(&c.model, &device).unwrap();

@@ -155,12 +155,7 @@ fn identity_motion(n: usize) -> Vec<[M4; 2]> {
 
 /// Per-pixel photometric error of `depth` under `motion`: the minimum over the two sources of
 /// the trainer's reprojection error, `[B·H·W]` on the host.
-fn error_map(
-    batch: &HostBatch,
-    depth: &[f32],
-    motion: &[[M4; 2]],
-    device: &Device,
-) -> Vec<f32> {
+fn error_map(batch: &HostBatch, depth: &[f32], motion: &[[M4; 2]], device: &Device) -> Vec<f32> {
     let b = batch.to_device(device);
     let n = batch.shape[0];
     let depth = Tensor::<4>::from_data(TensorData::new(depth.to_vec(), [n, 1, H, W]), device);
@@ -189,7 +184,13 @@ fn mean(v: &[f32]) -> f64 {
 }
 
 /// Mean photometric error over the pixels with ground truth (sky is not judged).
-fn photometric(batch: &HostBatch, depth: &[f32], motion: &[[M4; 2]], set: &Set, device: &Device) -> f64 {
+fn photometric(
+    batch: &HostBatch,
+    depth: &[f32],
+    motion: &[[M4; 2]],
+    set: &Set,
+    device: &Device,
+) -> f64 {
     let e = error_map(batch, depth, motion, device);
     let judged: Vec<f32> = e
         .iter()
@@ -202,7 +203,10 @@ fn photometric(batch: &HostBatch, depth: &[f32], motion: &[[M4; 2]], set: &Set, 
 
 /// The ground truth as the depth a warp needs: sky (0) at 100 m.
 fn gt_depth(set: &Set) -> Vec<f32> {
-    set.gt.iter().map(|&d| if d > 0.0 { d } else { 100.0 }).collect()
+    set.gt
+        .iter()
+        .map(|&d| if d > 0.0 { d } else { 100.0 })
+        .collect()
 }
 
 /// Abs Rel per image, averaged, without and with median scaling.
@@ -440,7 +444,11 @@ fn analyse(texture: Texture, label: &str, samples: usize) -> Report {
             .iter()
             .map(|s| Sample {
                 frames: s.frames.iter().map(|f| f.flipped_horizontally()).collect(),
-                frames_aug: s.frames_aug.iter().map(|f| f.flipped_horizontally()).collect(),
+                frames_aug: s
+                    .frames_aug
+                    .iter()
+                    .map(|f| f.flipped_horizontally())
+                    .collect(),
                 k,
                 flipped: true,
                 ..s.clone()
@@ -514,7 +522,10 @@ fn analyse(texture: Texture, label: &str, samples: usize) -> Report {
         r.truth, r.identity, r.constant, r.doubled, r.halved
     );
     eprintln!("[{label}] depth scale scan: {:?}", r.scale_scan);
-    eprintln!("[{label}] principal point offset scan (dcx, dcy): {:?}", r.k_scan);
+    eprintln!(
+        "[{label}] principal point offset scan (dcx, dcy): {:?}",
+        r.k_scan
+    );
     eprintln!(
         "[{label}] flipped snippet: loader's K {:.4}, old cx' = W - cx {:.4} (unflipped {:.4})",
         r.flipped_loader, r.flipped_old, r.truth
@@ -558,27 +569,60 @@ fn the_true_depth_is_the_photometric_optimum_but_not_the_only_one() {
     ] {
         assert!(r.truth < 0.5 * e, "truth {:.4} vs {what} {e:.4}", r.truth);
     }
-    let best_scale = r.scale_scan.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+    let best_scale = r
+        .scale_scan
+        .iter()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
     assert_eq!(best_scale.0, 1.0, "depth scale scan {:?}", r.scale_scan);
     for &((dcx, dcy), e) in &r.k_scan {
         if dcx.abs() == 1.0 || dcy.abs() == 1.0 {
-            assert!(e > 1.01 * r.truth, "principal point moved by ({dcx}, {dcy}) px: {e:.5} vs {:.5}", r.truth);
+            assert!(
+                e > 1.01 * r.truth,
+                "principal point moved by ({dcx}, {dcy}) px: {e:.5} vs {:.5}",
+                r.truth
+            );
         }
     }
     // A flipped snippet with the loader's K is explained exactly as well as the plain one;
     // the old `cx' = W - cx` was 1 px off.
-    assert!((r.flipped_loader - r.truth).abs() < 0.005 * r.truth, "flipped {:.5} vs {:.5}", r.flipped_loader, r.truth);
-    assert!(r.flipped_old > 1.02 * r.truth, "old flip K {:.5} vs {:.5}", r.flipped_old, r.truth);
+    assert!(
+        (r.flipped_loader - r.truth).abs() < 0.005 * r.truth,
+        "flipped {:.5} vs {:.5}",
+        r.flipped_loader,
+        r.truth
+    );
+    assert!(
+        r.flipped_old > 1.02 * r.truth,
+        "old flip K {:.5} vs {:.5}",
+        r.flipped_old,
+        r.truth
+    );
     // 2. The frames constrain depth per pixel: the plane sweep's winners sit near the truth.
-    assert!(r.sweep.0 < 0.3 && r.sweep_box.0 < 0.22, "plane sweep {:?}, 5x5 {:?}", r.sweep, r.sweep_box);
-    assert!(r.sweep.0 < 0.6 * r.flat.0, "plane sweep {:?} vs flat {:?}", r.sweep, r.flat);
+    assert!(
+        r.sweep.0 < 0.3 && r.sweep_box.0 < 0.22,
+        "plane sweep {:?}, 5x5 {:?}",
+        r.sweep,
+        r.sweep_box
+    );
+    assert!(
+        r.sweep.0 < 0.6 * r.flat.0,
+        "plane sweep {:?} vs flat {:?}",
+        r.sweep,
+        r.flat
+    );
     // 3. But a free per-pixel map finds lower photometric errors than the truth's, away from
     // it from a flat start and right next to it from the truth: without a prior (the
     // networks' smoothness) the per-pixel objective does not single the truth out, so a
     // free map's depth error says nothing about the data.
     assert!(r.free_photometric < r.truth && r.from_truth_photometric < 0.6 * r.truth);
     assert!(r.from_truth.0 < 0.2, "from the truth: {:?}", r.from_truth);
-    assert!(r.free.0 < r.flat.0, "free {:?} vs flat {:?}", r.free, r.flat);
+    assert!(
+        r.free.0 < r.flat.0,
+        "free {:?} vs flat {:?}",
+        r.free,
+        r.flat
+    );
 }
 
 #[test]

@@ -329,7 +329,12 @@ fn prepare_synthetic(args: &QuickstartArgs, preset: Preset) -> Result<()> {
     );
     let started = Instant::now();
     let summary = scipad_synth::generate(&opts, &|done, _| bar.set_position(done as u64))
-        .with_context(|| format!("rendering the synthetic dataset into {}", abs(partial).display()))?;
+        .with_context(|| {
+            format!(
+                "rendering the synthetic dataset into {}",
+                abs(partial).display()
+            )
+        })?;
     bar.finish_and_clear();
     std::fs::write(
         partial.join(MARKER),
@@ -337,7 +342,11 @@ fn prepare_synthetic(args: &QuickstartArgs, preset: Preset) -> Result<()> {
     )
     .with_context(|| format!("cannot write {}", abs(&partial.join(MARKER)).display()))?;
     std::fs::rename(partial, data).with_context(|| {
-        format!("cannot rename {} to {}", abs(partial).display(), abs(data).display())
+        format!(
+            "cannot rename {} to {}",
+            abs(partial).display(),
+            abs(data).display()
+        )
     })?;
     let splits: Vec<String> = summary
         .splits
@@ -384,8 +393,16 @@ fn plan_data(args: &QuickstartArgs, preset: Preset) -> Result<DataPlan> {
                 }
                 Ok(p.to_string_lossy().into_owned())
             };
-            let train = file(&args.train_split, "splits/eigen_zhou/train_files.txt", "--train-split")?;
-            let test = file(&args.eval_split, "splits/eigen/test_files.txt", "--eval-split")?;
+            let train = file(
+                &args.train_split,
+                "splits/eigen_zhou/train_files.txt",
+                "--train-split",
+            )?;
+            let test = file(
+                &args.eval_split,
+                "splits/eigen/test_files.txt",
+                "--eval-split",
+            )?;
             Ok(DataPlan {
                 path: root.to_string_lossy().into_owned(),
                 train_split: train,
@@ -421,7 +438,10 @@ fn install_signal_handlers() {
     for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
         // SAFETY: the handler only stores to an atomic.
         unsafe {
-            libc::signal(sig, on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t);
+            libc::signal(
+                sig,
+                on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t,
+            );
         }
     }
 }
@@ -437,8 +457,14 @@ fn stop_requested() -> Option<i32> {
 // Supervised children
 
 enum Event {
-    Line { child: usize, stdout: bool, text: String },
-    Eof { child: usize },
+    Line {
+        child: usize,
+        stdout: bool,
+        text: String,
+    },
+    Eof {
+        child: usize,
+    },
 }
 
 /// A service process: its own process group, output into its log file.
@@ -547,7 +573,14 @@ fn spawn(
     let tail = Arc::new(Mutex::new(VecDeque::new()));
     let stdout = child.stdout.take().expect("piped");
     let stderr = child.stderr.take().expect("piped");
-    read_lines(stdout, true, index, file.clone(), tail.clone(), events.clone());
+    read_lines(
+        stdout,
+        true,
+        index,
+        file.clone(),
+        tail.clone(),
+        events.clone(),
+    );
     read_lines(stderr, false, index, file, tail.clone(), events.clone());
     Ok(Service {
         name: name.to_string(),
@@ -590,7 +623,11 @@ fn read_lines(
                 }
                 t.push_back(text.clone());
             }
-            let _ = events.send(Event::Line { child, stdout, text });
+            let _ = events.send(Event::Line {
+                child,
+                stdout,
+                text,
+            });
         }
         let _ = events.send(Event::Eof { child });
     });
@@ -658,7 +695,11 @@ impl Supervisor {
     /// Waits for the next event, at most `timeout`; checks for exits and signals.
     /// `Ok(Some(event))`, `Ok(None)` on timeout, `Err(stop)` when something ended the run.
     /// `expected_exit` says which services may exit now (with status 0).
-    fn next(&mut self, timeout: Duration, expected_exit: &dyn Fn(usize) -> bool) -> Result<Option<Event>, Stop> {
+    fn next(
+        &mut self,
+        timeout: Duration,
+        expected_exit: &dyn Fn(usize) -> bool,
+    ) -> Result<Option<Event>, Stop> {
         if let Some(sig) = stop_requested() {
             return Err(Stop::Interrupted(sig));
         }
@@ -702,7 +743,10 @@ impl Supervisor {
             }
             if Instant::now() > until {
                 return Err(Stop::Failed(
-                    *which.iter().find(|&&i| self.services[i].status.is_none()).unwrap(),
+                    *which
+                        .iter()
+                        .find(|&&i| self.services[i].status.is_none())
+                        .unwrap(),
                 ));
             }
             let set: BTreeSet<usize> = which.iter().copied().collect();
@@ -796,7 +840,11 @@ impl Supervisor {
         match stop {
             Stop::Interrupted(sig) => {
                 self.stop_all();
-                let name = if sig == libc::SIGINT { "Ctrl-C" } else { "a signal" };
+                let name = if sig == libc::SIGINT {
+                    "Ctrl-C"
+                } else {
+                    "a signal"
+                };
                 eprintln!(
                     "[quickstart] interrupted by {name}: stopped {}. {resume_hint}",
                     self.services
@@ -824,7 +872,11 @@ impl Supervisor {
                     abs(&s.log).display(),
                     s.tail_text()
                 );
-                anyhow::anyhow!("{} {how}; every service was stopped (logs in {})", s.name, abs(&self.logs).display())
+                anyhow::anyhow!(
+                    "{} {how}; every service was stopped (logs in {})",
+                    s.name,
+                    abs(&self.logs).display()
+                )
             }
         }
     }
@@ -937,17 +989,25 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
     // folder; the services then run there and every path in the run is relative to it.
     let mut args = args.clone();
     if let Some(k) = &args.kitti {
-        args.kitti = Some(std::fs::canonicalize(k).with_context(|| format!("--kitti {}: no such folder", k.display()))?);
+        args.kitti = Some(
+            std::fs::canonicalize(k)
+                .with_context(|| format!("--kitti {}: no such folder", k.display()))?,
+        );
     }
-    for p in [&mut args.train_split, &mut args.eval_split].into_iter().flatten() {
-        *p = std::fs::canonicalize(&*p).with_context(|| format!("{}: no such file", p.display()))?;
+    for p in [&mut args.train_split, &mut args.eval_split]
+        .into_iter()
+        .flatten()
+    {
+        *p =
+            std::fs::canonicalize(&*p).with_context(|| format!("{}: no such file", p.display()))?;
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let out = std::fs::canonicalize(&args.out)?;
     std::env::set_current_dir(&out).with_context(|| format!("cannot enter {}", out.display()))?;
     for d in ["logs", "tmp", "store"] {
-        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", abs(Path::new(d)).display()))?;
+        std::fs::create_dir_all(d)
+            .with_context(|| format!("cannot create {}", abs(Path::new(d)).display()))?;
     }
     let bins = find_binaries()?;
     let data = plan_data(&args, preset)?;
@@ -980,7 +1040,8 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
         overrides.push("data.intrinsics=\"calibration\"".into());
     }
     overrides.extend(args.set.iter().cloned());
-    let config = TrainConfig::load(None, &overrides).context("the quickstart's configuration (check --set)")?;
+    let config = TrainConfig::load(None, &overrides)
+        .context("the quickstart's configuration (check --set)")?;
     scipad_train::config::BackendKind::parse(&args.backend)?;
     let snippets = scipad_train::trainer::open_training_data(&config)
         .context("opening the training data")?
@@ -994,7 +1055,10 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
             args.batch_size
         );
     }
-    let total = config.run.max_steps.min(per_epoch * config.optim.epochs as u64);
+    let total = config
+        .run
+        .max_steps
+        .min(per_epoch * config.optim.epochs as u64);
     if total < args.steps {
         eprintln!(
             "[quickstart] {} epochs of {per_epoch} steps cap the run at {total} steps (optim.epochs)",
@@ -1041,7 +1105,10 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
     let mut serving: Option<(usize, String)> = None;
     let final_step = match resumed {
         Some(step) if step >= total => {
-            eprintln!("[quickstart] already done: run {RUN} is at step {step} of {total} ({})", abs(Path::new("store")).display());
+            eprintln!(
+                "[quickstart] already done: run {RUN} is at step {step} of {total} ({})",
+                abs(Path::new("store")).display()
+            );
             if eval_result(&store, step)?.is_none() {
                 eprintln!("[quickstart] the final checkpoint has no evaluation yet: running the evaluation service once");
                 let e = sup.start("eval", &bins.eval, &eval_args(true))?;
@@ -1055,7 +1122,18 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
                 Some(step) => eprintln!("[quickstart] resuming run {RUN} from its checkpoint at step {step} (of {total})"),
                 None => eprintln!("[quickstart] training run {RUN}: {total} steps, {} workers x batch {} at {height}x{width}, {snippets} snippets ({per_epoch} steps per epoch), backend {}", args.workers, args.batch_size, args.backend),
             }
-            serving = train(&mut sup, &bins, &args, status, &data, &overrides, &store, total, resumed, &eval_args(false))?;
+            serving = train(
+                &mut sup,
+                &bins,
+                &args,
+                status,
+                &data,
+                &overrides,
+                &store,
+                total,
+                resumed,
+                &eval_args(false),
+            )?;
             total
         }
     };
@@ -1073,7 +1151,10 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
     if report.is_file() {
         println!("report: {}", abs(&report).display());
     } else {
-        bail!("the evaluation of step {final_step} wrote no report ({} is missing)", abs(&report).display());
+        bail!(
+            "the evaluation of step {final_step} wrote no report ({} is missing)",
+            abs(&report).display()
+        );
     }
     println!("logs: {}", abs(Path::new("logs")).display());
     match serving {
@@ -1096,7 +1177,9 @@ fn linger(sup: &mut Supervisor, coord: usize, url: &str, secs: u64) -> Result<()
     if secs == 0 {
         return Ok(());
     }
-    eprintln!("[quickstart] lingering: the status page stays up at {url} for {secs} s (Ctrl-C ends it)");
+    eprintln!(
+        "[quickstart] lingering: the status page stays up at {url} for {secs} s (Ctrl-C ends it)"
+    );
     let until = Instant::now() + Duration::from_secs(secs);
     while Instant::now() < until && sup.services[coord].status.is_none() {
         match sup.next(Duration::from_millis(100), &|i| i == coord) {
@@ -1163,9 +1246,11 @@ fn train(
     )
     .expect("static template");
     sup.bar.set_style(
-        ProgressStyle::with_template("[quickstart] {spinner} {msg} [{elapsed_precise}]").expect("static template"),
+        ProgressStyle::with_template("[quickstart] {spinner} {msg} [{elapsed_precise}]")
+            .expect("static template"),
     );
-    sup.bar.set_message("coordinator: indexing the dataset, building the initial weights");
+    sup.bar
+        .set_message("coordinator: indexing the dataset, building the initial weights");
     sup.bar.enable_steady_tick(Duration::from_millis(200));
 
     // The coordinator prints its bound address once it is ready for workers, then (with
@@ -1175,7 +1260,11 @@ fn train(
     while address.is_none() || (status.is_some() && status_url.is_none()) {
         match sup.next(Duration::from_millis(100), &|_| false) {
             Err(stop) => return Err(sup.fail(stop, &hint)),
-            Ok(Some(Event::Line { child, stdout, text })) => {
+            Ok(Some(Event::Line {
+                child,
+                stdout,
+                text,
+            })) => {
                 if child == coord && stdout {
                     if let Some(a) = text.strip_prefix("scipad-coord: listening on ") {
                         address = Some(a.trim().to_string());
@@ -1183,7 +1272,9 @@ fn train(
                     }
                     if let Some(rest) = text.strip_prefix("scipad-coord: status page on ") {
                         let url = rest.split_whitespace().next().unwrap_or(rest).to_string();
-                        sup.say(&format!("[quickstart] status page: {url} (metrics: {url}metrics)"));
+                        sup.say(&format!(
+                            "[quickstart] status page: {url} (metrics: {url}metrics)"
+                        ));
                         status_url = Some(url);
                         continue;
                     }
@@ -1216,12 +1307,18 @@ fn train(
             w.extend(["--decoders".to_string(), k.clone()]);
         }
         if let Some(s) = status {
-            w.extend(["--metrics".to_string(), SocketAddr::new(s.ip(), 0).to_string()]);
+            w.extend([
+                "--metrics".to_string(),
+                SocketAddr::new(s.ip(), 0).to_string(),
+            ]);
         }
         workers.push(sup.start(&format!("worker{rank}"), &bins.worker, &w)?);
     }
     let eval = sup.start("eval", &bins.eval, eval_args)?;
-    sup.bar.set_message(format!("waiting for {} workers to join {address}", args.workers));
+    sup.bar.set_message(format!(
+        "waiting for {} workers to join {address}",
+        args.workers
+    ));
 
     let start_step = resumed.unwrap_or(0);
     let mut training = false;
@@ -1259,12 +1356,23 @@ fn train(
                             sup.bar.set_length(total);
                         }
                         sup.bar.set_position(step);
-                        let loss = field(&text, "loss").and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN);
-                        let ips = field(&text, "images_per_second").and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN);
-                        sup.bar.set_message(format!("training: loss {loss:.4}, {ips:.2} img/s"));
-                        if !sup.tty && (step == total || step == start_step + 1 || last_plain.elapsed() > Duration::from_secs(10)) {
+                        let loss = field(&text, "loss")
+                            .and_then(|v| v.parse::<f64>().ok())
+                            .unwrap_or(f64::NAN);
+                        let ips = field(&text, "images_per_second")
+                            .and_then(|v| v.parse::<f64>().ok())
+                            .unwrap_or(f64::NAN);
+                        sup.bar
+                            .set_message(format!("training: loss {loss:.4}, {ips:.2} img/s"));
+                        if !sup.tty
+                            && (step == total
+                                || step == start_step + 1
+                                || last_plain.elapsed() > Duration::from_secs(10))
+                        {
                             last_plain = Instant::now();
-                            eprintln!("[quickstart] step {step}/{total}: loss {loss:.4}, {ips:.2} img/s");
+                            eprintln!(
+                                "[quickstart] step {step}/{total}: loss {loss:.4}, {ips:.2} img/s"
+                            );
                         }
                     }
                 }
@@ -1289,9 +1397,12 @@ fn train(
         bail!("the run ended at checkpoint {final_step}, expected {total}");
     }
     sup.bar.set_style(
-        ProgressStyle::with_template("[quickstart] {spinner} {msg} [{elapsed_precise}]").expect("static template"),
+        ProgressStyle::with_template("[quickstart] {spinner} {msg} [{elapsed_precise}]")
+            .expect("static template"),
     );
-    sup.bar.set_message(format!("evaluation service: evaluating the final checkpoint (step {final_step})"));
+    sup.bar.set_message(format!(
+        "evaluation service: evaluating the final checkpoint (step {final_step})"
+    ));
     sup.bar.enable_steady_tick(Duration::from_millis(200));
     if !sup.tty {
         eprintln!("[quickstart] training done; waiting for the evaluation service's result for step {final_step}");
@@ -1338,7 +1449,11 @@ const ODOM_ORDER: [&str; 6] = [
 ];
 
 fn ordered(keys: BTreeSet<String>, order: &[&str]) -> Vec<String> {
-    let mut out: Vec<String> = order.iter().filter(|k| keys.contains(**k)).map(|k| k.to_string()).collect();
+    let mut out: Vec<String> = order
+        .iter()
+        .filter(|k| keys.contains(**k))
+        .map(|k| k.to_string())
+        .collect();
     out.extend(keys.into_iter().filter(|k| !order.contains(&k.as_str())));
     out
 }
@@ -1357,19 +1472,30 @@ pub fn metrics_table(result: &EvalResult) -> String {
         let parts: Vec<&str> = k.split('/').collect();
         match parts.as_slice() {
             ["odom", m] => {
-                odom.entry("mean".into()).or_default().insert(m.to_string(), v);
+                odom.entry("mean".into())
+                    .or_default()
+                    .insert(m.to_string(), v);
             }
             ["odom", seq, m] => {
-                odom.entry(seq.to_string()).or_default().insert(m.to_string(), v);
+                odom.entry(seq.to_string())
+                    .or_default()
+                    .insert(m.to_string(), v);
             }
             [proto, m] => {
-                depth.entry(proto.to_string()).or_default().insert(m.to_string(), v);
+                depth
+                    .entry(proto.to_string())
+                    .or_default()
+                    .insert(m.to_string(), v);
             }
             _ => {}
         }
     }
     let mut s = String::new();
-    let mut table = |title: &str, label: &str, rows: &BTreeMap<String, BTreeMap<String, f64>>, order: &[&str], mean_last: bool| {
+    let mut table = |title: &str,
+                     label: &str,
+                     rows: &BTreeMap<String, BTreeMap<String, f64>>,
+                     order: &[&str],
+                     mean_last: bool| {
         if rows.is_empty() {
             return;
         }
@@ -1383,21 +1509,39 @@ pub fn metrics_table(result: &EvalResult) -> String {
             s.push_str(&format!(" {c:>w$}", w = width(c.as_str())));
         }
         s.push('\n');
-        let mut names: Vec<&String> = rows.keys().filter(|n| !mean_last || n.as_str() != "mean").collect();
+        let mut names: Vec<&String> = rows
+            .keys()
+            .filter(|n| !mean_last || n.as_str() != "mean")
+            .collect();
         if mean_last && rows.contains_key("mean") {
             names.push(rows.keys().find(|n| n.as_str() == "mean").unwrap());
         }
         for n in names {
             s.push_str(&format!("  {n:<10}"));
             for c in &cols {
-                let v = rows[n].get(c).map(|&v| format_value(v)).unwrap_or_else(|| "-".into());
+                let v = rows[n]
+                    .get(c)
+                    .map(|&v| format_value(v))
+                    .unwrap_or_else(|| "-".into());
                 s.push_str(&format!(" {v:>w$}", w = width(c.as_str())));
             }
             s.push('\n');
         }
     };
-    table("depth (median-scaled)", "protocol", &depth, &DEPTH_ORDER, false);
-    table("odometry (aligned trajectories)", "sequence", &odom, &ODOM_ORDER, true);
+    table(
+        "depth (median-scaled)",
+        "protocol",
+        &depth,
+        &DEPTH_ORDER,
+        false,
+    );
+    table(
+        "odometry (aligned trajectories)",
+        "sequence",
+        &odom,
+        &ODOM_ORDER,
+        true,
+    );
     s
 }
 
@@ -1408,15 +1552,13 @@ fn print_metrics(result: &EvalResult, data: &DataPlan) {
         result.run,
         result.step,
         data.eval_split.join(" "),
-        abs(
-            &Path::new("store")
-                .join("runs")
-                .join(RUN)
-                .join("checkpoints")
-                .join(format!("{:010}", result.step))
-                .join("eval")
-                .join("results.json")
-        )
+        abs(&Path::new("store")
+            .join("runs")
+            .join(RUN)
+            .join("checkpoints")
+            .join(format!("{:010}", result.step))
+            .join("eval")
+            .join("results.json"))
         .display()
     );
     print!("{}", metrics_table(result));
@@ -1438,10 +1580,16 @@ mod tests {
     fn log_lines_lose_only_their_timestamp() {
         let l = "2026-12-15T08:10:02.509898Z  INFO scipad_dist::coordinator: step committed step=3 total=10 loss=0.09";
         let s = strip_timestamp(l);
-        assert_eq!(s, "INFO scipad_dist::coordinator: step committed step=3 total=10 loss=0.09");
+        assert_eq!(
+            s,
+            "INFO scipad_dist::coordinator: step committed step=3 total=10 loss=0.09"
+        );
         assert_eq!(field(s, "step"), Some("3"));
         assert_eq!(field(s, "loss"), Some("0.09"));
         assert_eq!(field(s, "total"), Some("10"));
-        assert_eq!(strip_timestamp("scipad-coord: listening on 1"), "scipad-coord: listening on 1");
+        assert_eq!(
+            strip_timestamp("scipad-coord: listening on 1"),
+            "scipad-coord: listening on 1"
+        );
     }
 }

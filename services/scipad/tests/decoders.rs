@@ -114,7 +114,10 @@ impl Running {
             }
         }
         let _ = self.child.kill();
-        panic!("no matching line within {LIMIT:?}:\n{}", self.log.join("\n"));
+        panic!(
+            "no matching line within {LIMIT:?}:\n{}",
+            self.log.join("\n")
+        );
     }
 
     /// Waits for the end; returns the whole log after asserting success.
@@ -161,7 +164,11 @@ fn parameters(dir: &Path, name: &str, step: u64) -> Vec<u32> {
 fn decoder_children(pid: u32) -> Vec<u32> {
     let mut out = Vec::new();
     for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Some(child) = entry.file_name().to_str().and_then(|n| n.parse::<u32>().ok()) else {
+        let Some(child) = entry
+            .file_name()
+            .to_str()
+            .and_then(|n| n.parse::<u32>().ok())
+        else {
             continue;
         };
         // /proc/<pid>/stat: "pid (comm) state ppid ..."; comm may hold spaces.
@@ -283,7 +290,12 @@ fn decoded_batches_are_the_in_process_batches_bit_for_bit() {
         assert_same_batch(a, b);
     }
     for err in [local_err, decoded_err] {
-        assert!(err.as_deref().unwrap_or_default().contains("lease 5 refused"), "{err:?}");
+        assert!(
+            err.as_deref()
+                .unwrap_or_default()
+                .contains("lease 5 refused"),
+            "{err:?}"
+        );
     }
     // Decoders that cannot start are an error naming them (no silent fallback unless
     // data.decoders = "auto").
@@ -331,13 +343,25 @@ fn a_run_fed_by_decoders_is_the_in_process_run_bit_for_bit() {
         .current_dir(dir.path())
         .output()
         .unwrap();
-    assert!(printed.status.success(), "{}", String::from_utf8_lossy(&printed.stderr));
+    assert!(
+        printed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&printed.stderr)
+    );
     let decode_json: serde_json::Value = serde_json::from_slice(&printed.stdout).unwrap();
     assert_eq!(decode_json["payload"], "u8");
     assert_eq!(decode_json["seed"], 7);
     std::fs::write(dir.path().join("decode.json"), &printed.stdout).unwrap();
     let mut sidecar = Command::new(WORKER)
-        .args(["decode", "--pool", pool.as_str(), "--slot", "0", "--config", "decode.json"])
+        .args([
+            "decode",
+            "--pool",
+            pool.as_str(),
+            "--slot",
+            "0",
+            "--config",
+            "decode.json",
+        ])
         .current_dir(dir.path())
         .stderr(Stdio::piped())
         .spawn()
@@ -351,13 +375,20 @@ fn a_run_fed_by_decoders_is_the_in_process_run_bit_for_bit() {
     let local = start(&with("local", &["--decoders", "0"]), dir.path());
     let spawned = start(&with("spawned", &["--decoders", "2"]), dir.path());
     let side = start(
-        &with("sidecar", &["--decoders", "1", "--decoder-service", pool.as_str()]),
+        &with(
+            "sidecar",
+            &["--decoders", "1", "--decoder-service", pool.as_str()],
+        ),
         dir.path(),
     );
     let mut killed = start(&with("killed", &["--decoders", "2"]), dir.path());
     // Kill one of its decoders once the first step is done (steps 2..5 are still ahead,
     // some of their snippets assigned to it).
-    assert!(killed.wait_for(|l| l.contains("\"message\":\"step\"")), "{}", killed.log.join("\n"));
+    assert!(
+        killed.wait_for(|l| l.contains("\"message\":\"step\"")),
+        "{}",
+        killed.log.join("\n")
+    );
     let victims = decoder_children(killed.child.id());
     assert_eq!(victims.len(), 2, "decoders of the worker: {victims:?}");
     let status = Command::new("kill")
@@ -375,7 +406,10 @@ fn a_run_fed_by_decoders_is_the_in_process_run_bit_for_bit() {
     // The sidecar exits once its pool (the worker) is gone.
     let started = Instant::now();
     while sidecar.try_wait().unwrap().is_none() {
-        assert!(started.elapsed() < Duration::from_secs(30), "the sidecar did not exit");
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the sidecar did not exit"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     let mut sidecar_log = String::new();
@@ -385,7 +419,11 @@ fn a_run_fed_by_decoders_is_the_in_process_run_bit_for_bit() {
     // Each run says where its batches came from, and how long it waited for them.
     let source = |log: &[String]| events(log, "training starts")[0]["fields"]["data"].to_string();
     assert!(source(&logs[0].1).contains("in-process"), "{:?}", logs[0].1);
-    assert!(source(&logs[1].1).contains("2 decoder process"), "{:?}", logs[1].1);
+    assert!(
+        source(&logs[1].1).contains("2 decoder process"),
+        "{:?}",
+        logs[1].1
+    );
     assert!(source(&logs[2].1).contains(&pool), "{:?}", logs[2].1);
     for (name, log) in &logs {
         let done = &events(log, "training done")[0]["fields"];
@@ -403,7 +441,11 @@ fn a_run_fed_by_decoders_is_the_in_process_run_bit_for_bit() {
     assert_eq!(reference.len(), 5, "{:?}", logs[0].1);
     let weights = parameters(dir.path(), "local", 5);
     for (name, log) in &logs[1..] {
-        assert_eq!(losses(log), reference, "{name}: losses differ from in-process loading");
+        assert_eq!(
+            losses(log),
+            reference,
+            "{name}: losses differ from in-process loading"
+        );
         assert!(
             parameters(dir.path(), name, 5) == weights,
             "{name}: the final weights differ from in-process loading"
@@ -426,7 +468,10 @@ fn bad_decoder_flags_are_clear_errors() {
     };
     let out = run(&["--decoders", "many"]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("--decoders") && err.contains("many"), "{err}");
+    assert!(
+        !out.status.success() && err.contains("--decoders") && err.contains("many"),
+        "{err}"
+    );
     let out = run(&["--decoder-service", "pool-x"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(

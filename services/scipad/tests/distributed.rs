@@ -8,6 +8,9 @@ use std::time::{Duration, Instant};
 use burn::tensor::Device;
 use scipad_synth::{generate, SynthOptions};
 
+mod proxy;
+use proxy::FaultProxy;
+
 /// The run shared by the tests: the tiny model at 64×192 on the synthetic set.
 const TINY: [&str; 10] = [
     "--set",
@@ -594,22 +597,21 @@ fn fault_seed() -> u64 {
 /// Three workers with fixed ranks; `fault`: (rank, `SCIPAD_FAULT_KILL` value) for one.
 /// Returns each worker's output and the coordinator's.
 fn run_three(dir: &Path, name: &str, fault: Option<(usize, &str)>) -> (Vec<Output>, Output) {
-    let (ws, c) = start_three(
-        dir,
-        name,
-        fault.map(|(r, v)| (r, scipad_dist::fault::FAULT_KILL_ENV, v)),
-    );
+    let (ws, c) = start_three(dir, name, free_port(), &|rank, _, cmd| {
+        if let Some((_, kill)) = fault.filter(|(k, _)| *k == rank) {
+            cmd.env(scipad_dist::fault::FAULT_KILL_ENV, kill);
+        }
+    });
     let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
     (outs, finish(c, "coordinator", LIMIT))
 }
 
-/// The processes of [`run_three`], started; `fault`: (rank, variable, value) for one worker.
-fn start_three(
-    dir: &Path,
-    name: &str,
-    fault: Option<(usize, &str, &str)>,
-) -> (Vec<Child>, Child) {
-    let port = free_port();
+/// What a test changes in one worker's command: (rank, arguments, command with its env).
+type Customize<'a> = &'a dyn Fn(usize, &mut Vec<String>, &mut Command);
+
+/// The processes of [`run_three`], started (the coordinator on `port`); `customize` edits
+/// each worker's arguments (`--coord 127.0.0.1:PORT` first) and environment.
+fn start_three(dir: &Path, name: &str, port: u16, customize: Customize) -> (Vec<Child>, Child) {
     let name_set = format!("run.name=\"{name}\"");
     let c = coord(
         &args(&[
@@ -651,35 +653,82 @@ fn start_three(
     );
     let ws: Vec<Child> = (0..3)
         .map(|rank| {
-            let r = rank.to_string();
-            let mut cmd = Command::new(env!("CARGO_BIN_EXE_scipad-worker"));
-            cmd.args([
+            let mut a: Vec<String> = [
                 "--coord",
                 &format!("127.0.0.1:{port}"),
                 "--no-progress",
                 "--insecure",
                 "--rank",
-                &r,
+                &rank.to_string(),
                 "--data",
                 "synth",
                 "--store",
                 "store",
-            ])
-            .current_dir(dir)
-            .env("RUST_LOG", "info")
-            .env_remove("RANK")
-            .env_remove("WORLD_SIZE")
-            .env_remove(scipad_dist::fault::FAULT_KILL_ENV)
-            .env_remove(scipad_dist::fault::FAULT_STOP_ENV)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-            if let Some((_, var, value)) = fault.filter(|(k, _, _)| *k == rank) {
-                cmd.env(var, value);
-            }
-            cmd.spawn().expect("worker starts")
+            ]
+            .map(String::from)
+            .to_vec();
+            let mut cmd = Command::new(env!("CARGO_BIN_EXE_scipad-worker"));
+            cmd.current_dir(dir)
+                .env("RUST_LOG", "info")
+                .env_remove("RANK")
+                .env_remove("WORLD_SIZE")
+                .env_remove(scipad_dist::fault::FAULT_KILL_ENV)
+                .env_remove(scipad_dist::fault::FAULT_STOP_ENV)
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped());
+            customize(rank, &mut a, &mut cmd);
+            cmd.args(&a).spawn().expect("worker starts")
         })
         .collect();
     (ws, c)
+}
+
+/// A coordinator's stderr, read as it comes (its stdout stays for `finish`).
+struct CoordinatorLog(std::sync::Arc<std::sync::Mutex<String>>);
+
+impl CoordinatorLog {
+    fn follow(c: &mut Child) -> Self {
+        use std::io::BufRead;
+        let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+        let stderr = c.stderr.take().unwrap();
+        let l = log.clone();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines() {
+                let mut l = l.lock().unwrap();
+                l.push_str(&line.unwrap_or_default());
+                l.push('\n');
+            }
+        });
+        CoordinatorLog(log)
+    }
+
+    fn text(&self) -> String {
+        self.0.lock().unwrap().clone()
+    }
+
+    fn wait_for(&self, needle: &str) {
+        let started = Instant::now();
+        while !self.text().contains(needle) {
+            assert!(
+                started.elapsed() < LIMIT,
+                "no {needle:?} in the coordinator's log:\n{}",
+                self.text()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+/// Waits until run `name` has committed (and checkpointed) `step`.
+fn wait_for_checkpoint(dir: &Path, name: &str, step: u64) {
+    let manifest = dir.join(format!(
+        "store/runs/{name}/checkpoints/{step:010}/manifest.json"
+    ));
+    let started = Instant::now();
+    while !manifest.exists() {
+        assert!(started.elapsed() < LIMIT, "no checkpoint {step} of {name}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// Every snippet exactly once in each epoch of a run's ledger (12 snippets).
@@ -701,46 +750,27 @@ fn assert_exactly_once(report: &serde_json::Value) {
 /// worker finds itself fenced out, exits with an error saying so, and cannot end the run.
 #[test]
 fn a_stopped_worker_is_declared_lost_and_fenced_out_when_it_wakes() {
-    use std::io::BufRead;
     let dir = tempfile::tempdir().unwrap();
     synth(dir.path(), 14);
-    let (mut ws, mut c) = start_three(
-        dir.path(),
-        "hang",
-        Some((1, scipad_dist::fault::FAULT_STOP_ENV, "step:3")),
-    );
-    // The coordinator's log, read as it comes, until the world is re-formed.
-    let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
-    let stderr = c.stderr.take().unwrap();
-    let reader = {
-        let log = log.clone();
-        std::thread::spawn(move || {
-            for line in std::io::BufReader::new(stderr).lines() {
-                let line = line.unwrap_or_default();
-                let mut l = log.lock().unwrap();
-                l.push_str(&line);
-                l.push('\n');
-            }
-        })
-    };
-    let started = Instant::now();
-    while !log.lock().unwrap().contains("world re-formed") {
-        assert!(
-            started.elapsed() < LIMIT,
-            "no re-form:\n{}",
-            log.lock().unwrap()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let (mut ws, mut c) = start_three(dir.path(), "hang", free_port(), &|rank, _, cmd| {
+        if rank == 1 {
+            cmd.env(scipad_dist::fault::FAULT_STOP_ENV, "step:3");
+        }
+    });
+    let log = CoordinatorLog::follow(&mut c);
+    log.wait_for("world re-formed");
     let stopped = ws.remove(1);
     // SAFETY: a signal to our own child.
     assert_eq!(unsafe { libc::kill(stopped.id() as i32, libc::SIGCONT) }, 0);
     let woken = finish(stopped, "the woken worker", LIMIT);
     let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
     let oc = finish(c, "coordinator", LIMIT);
-    reader.join().unwrap();
-    let log = log.lock().unwrap().clone();
-    assert!(!woken.status.success(), "the woken worker:\n{}", text(&woken));
+    let log = log.text();
+    assert!(
+        !woken.status.success(),
+        "the woken worker:\n{}",
+        text(&woken)
+    );
     assert!(
         text(&woken).contains("fault injection: SIGSTOP") && text(&woken).contains("fenced out"),
         "the woken worker:\n{}",
@@ -782,11 +812,20 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
     let (outs, oc) = run_three(dir.path(), "elastic", Some((rank, &kill)));
     for (r, o) in outs.iter().enumerate() {
         if r == rank {
-            assert_eq!(o.status.signal(), Some(9), "rank {r} was to be killed:\n{}", text(o));
+            assert_eq!(
+                o.status.signal(),
+                Some(9),
+                "rank {r} was to be killed:\n{}",
+                text(o)
+            );
             assert!(text(o).contains("fault injection: SIGKILL"), "{}", text(o));
         } else {
             assert!(o.status.success(), "survivor rank {r}:\n{}", text(o));
-            assert!(text(o).contains("rejoined the re-formed world"), "{}", text(o));
+            assert!(
+                text(o).contains("rejoined the re-formed world"),
+                "{}",
+                text(o)
+            );
         }
     }
     assert!(oc.status.success(), "coordinator:\n{}", text(&oc));
@@ -796,7 +835,9 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
     }
 
     let read = |name: &str| -> serde_json::Value {
-        let p = dir.path().join(format!("store/runs/{name}/coordinator.json"));
+        let p = dir
+            .path()
+            .join(format!("store/runs/{name}/coordinator.json"));
         serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
     };
     let (report, reference) = (read("elastic"), read("ref"));
@@ -812,7 +853,11 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
         .flat_map(|d| d.as_array().unwrap().iter().map(|v| v.as_u64().unwrap()))
         .collect();
     data_ranks.sort();
-    assert_eq!(data_ranks, [0, 1, 2], "every data rank still computed: {reform}");
+    assert_eq!(
+        data_ranks,
+        [0, 1, 2],
+        "every data rank still computed: {reform}"
+    );
     // Every snippet exactly once per epoch, in the reference run's order.
     assert_eq!(report["ledger"], reference["ledger"]);
     assert_exactly_once(&report);
@@ -859,7 +904,10 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
     let want = parameters(&store, "ref", after);
     let moved = norm_diff(&want, &parameters(&store, "ref", after - 1));
     let differ = norm_diff(&parameters(&store, "elastic", after), &want);
-    let last = norm_diff(&parameters(&store, "elastic", 8), &parameters(&store, "ref", 8));
+    let last = norm_diff(
+        &parameters(&store, "elastic", 8),
+        &parameters(&store, "ref", 8),
+    );
     // Later steps amplify the rounding (this tiny network at lr 0.05 is chaotic around
     // step 7: up to a fifth of a step at the end, measured in session 7), so only the
     // first update after the fault is held to a tight bound.
@@ -872,4 +920,121 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
         differ < 1e-2 * moved,
         "step {after}: the elastic run differs by {differ:e}, one step moves {moved:e}"
     );
+}
+
+/// A ring connection reset in the middle of an all-reduce (through a proxy in front of rank
+/// 1's collective service): nobody is lost, so the world re-forms with the same three
+/// workers and the same data ranks, the void step is redone from the rolled-back state, and
+/// the run ends on exactly the uninterrupted run's weights.
+#[test]
+fn a_ring_connection_reset_mid_all_reduce_reforms_the_same_world_and_ends_on_the_same_bits() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    let listen = free_port();
+    let ring = FaultProxy::start(format!("127.0.0.1:{listen}"));
+    let via = ring.address();
+    let (ws, c) = start_three(dir.path(), "reset", free_port(), &|rank, a, _| {
+        if rank == 1 {
+            a.extend(["--listen".into(), format!("127.0.0.1:{listen}")]);
+            a.extend(["--advertise".into(), via.clone()]);
+        }
+    });
+    wait_for_checkpoint(dir.path(), "reset", 2);
+    // Hold rank 0 → rank 1 traffic until step 3's all-reduce is stuck in the proxy, then
+    // break the connection under it.
+    ring.hold();
+    let started = Instant::now();
+    while ring.held() == 0 {
+        assert!(started.elapsed() < LIMIT, "no all-reduce traffic held");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    ring.reset();
+    ring.heal();
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    let oc = finish(c, "coordinator", LIMIT);
+    for o in outs.iter().chain([&oc]) {
+        assert!(o.status.success(), "{}", text(o));
+    }
+    let (refs, rc) = run_three(dir.path(), "ref", None);
+    for o in refs.iter().chain([&rc]) {
+        assert!(o.status.success(), "reference run:\n{}", text(o));
+    }
+    let read = |name: &str| -> serde_json::Value {
+        let p = dir
+            .path()
+            .join(format!("store/runs/{name}/coordinator.json"));
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let (report, reference) = (read("reset"), read("ref"));
+    assert!(report["generation"].as_u64().unwrap() >= 2, "{report}");
+    let reform = &report["reforms"][0];
+    assert_eq!(reform["workers"], 3, "{reform}");
+    assert_eq!(
+        reform["data_ranks"],
+        serde_json::json!([[0], [1], [2]]),
+        "{reform}"
+    );
+    assert!(
+        reform["lost"][0]
+            .as_str()
+            .unwrap()
+            .contains("failed all-reduce"),
+        "{reform}"
+    );
+    assert_eq!(report["ledger"], reference["ledger"]);
+    assert_exactly_once(&report);
+    let store = dir.path().join("store");
+    let (after, want) = (parameters(&store, "reset", 8), parameters(&store, "ref", 8));
+    assert!(
+        after
+            .iter()
+            .zip(&want)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "the re-formed run's weights differ from the uninterrupted run's"
+    );
+}
+
+/// A worker cut off from the coordinator (a partition through a proxy: heartbeats and its
+/// commit stop arriving, its ring links still work): declared lost after the heartbeat
+/// timeout, the other two go on; when the partition heals, its held calls are refused and
+/// it exits fenced out, without ending the run.
+#[test]
+fn a_worker_partitioned_from_the_coordinator_is_fenced_out_and_the_run_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    let port = free_port();
+    let link = FaultProxy::start(format!("127.0.0.1:{port}"));
+    let via = link.address();
+    let (mut ws, mut c) = start_three(dir.path(), "partition", port, &|rank, a, _| {
+        if rank == 2 {
+            a[1] = via.clone();
+        }
+    });
+    let log = CoordinatorLog::follow(&mut c);
+    wait_for_checkpoint(dir.path(), "partition", 2);
+    link.hold();
+    log.wait_for("world re-formed");
+    link.heal();
+    let cut = finish(ws.remove(2), "the partitioned worker", LIMIT);
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    let oc = finish(c, "coordinator", LIMIT);
+    assert!(!cut.status.success(), "{}", text(&cut));
+    assert!(text(&cut).contains("fenced out"), "{}", text(&cut));
+    for o in outs.iter().chain([&oc]) {
+        assert!(o.status.success(), "{}{}", text(o), log.text());
+    }
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("store/runs/partition/coordinator.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(report["committed_steps"], 8, "{report}");
+    assert_eq!(report["reforms"][0]["workers"], 2, "{report}");
+    assert!(
+        report["reforms"][0]["lost"][0]
+            .as_str()
+            .unwrap()
+            .contains("worker rank 2 of generation 1"),
+        "{report}"
+    );
+    assert_exactly_once(&report);
 }

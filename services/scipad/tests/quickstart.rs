@@ -29,7 +29,11 @@ fn check_table(o: &Output, out: &Path, step: u64) {
 
 fn run_ok(out: &Path, steps: u64) -> Output {
     let o = quickstart(out, steps).output().expect("scipad starts");
-    assert!(o.status.success(), "quickstart --steps {steps} failed:\n{}", text(&o));
+    assert!(
+        o.status.success(),
+        "quickstart --steps {steps} failed:\n{}",
+        text(&o)
+    );
     o
 }
 
@@ -40,10 +44,18 @@ fn quickstart_trains_evaluates_resumes_and_reprints() {
 
     let first = run_ok(&out, 3);
     let err = String::from_utf8_lossy(&first.stderr);
-    assert!(err.contains("training run quickstart: 3 steps, 2 workers"), "{}", text(&first));
+    assert!(
+        err.contains("training run quickstart: 3 steps, 2 workers"),
+        "{}",
+        text(&first)
+    );
     for name in ["coord", "worker0", "worker1", "eval"] {
         let log = out.join(format!("logs/{name}.log"));
-        assert!(std::fs::metadata(&log).unwrap().len() > 0, "{} is empty", log.display());
+        assert!(
+            std::fs::metadata(&log).unwrap().len() > 0,
+            "{} is empty",
+            log.display()
+        );
     }
     check_table(&first, &out, 3);
 
@@ -103,8 +115,15 @@ fn ctrl_c_stops_every_service() {
     let mut seen = Vec::new();
     let mut pids = BTreeSet::new();
     let limit = Instant::now() + Duration::from_secs(240);
-    while !seen.iter().any(|l: &String| l.starts_with("[quickstart] step 1/")) {
-        assert!(Instant::now() < limit, "no step in time:\n{}", seen.join("\n"));
+    while !seen
+        .iter()
+        .any(|l: &String| l.starts_with("[quickstart] step 1/"))
+    {
+        assert!(
+            Instant::now() < limit,
+            "no step in time:\n{}",
+            seen.join("\n")
+        );
         if let Ok(line) = rx.recv_timeout(Duration::from_millis(200)) {
             if let Some(rest) = line.split_once("(pid ").map(|(_, r)| r) {
                 if line.starts_with("[quickstart] started") {
@@ -117,7 +136,12 @@ fn ctrl_c_stops_every_service() {
             panic!("quickstart exited early ({st}):\n{}", seen.join("\n"));
         }
     }
-    assert_eq!(pids.len(), 4, "coord, 2 workers, eval:\n{}", seen.join("\n"));
+    assert_eq!(
+        pids.len(),
+        4,
+        "coord, 2 workers, eval:\n{}",
+        seen.join("\n")
+    );
     let all = descendants(child.id());
     assert!(all.is_superset(&pids), "{all:?} vs {pids:?}");
 
@@ -152,7 +176,10 @@ fn ctrl_c_stops_every_service() {
         if left.is_empty() {
             break;
         }
-        assert!(Instant::now() < deadline, "still running after Ctrl-C: {left:?}");
+        assert!(
+            Instant::now() < deadline,
+            "still running after Ctrl-C: {left:?}"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
 }

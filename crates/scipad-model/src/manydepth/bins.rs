@@ -43,7 +43,10 @@ pub fn depth_bins(min_depth: f64, max_depth: f64, n: usize, binning: DepthBinnin
         }
     };
     match binning {
-        DepthBinning::Linear => linspace(min_depth, max_depth).into_iter().map(|d| d as f32).collect(),
+        DepthBinning::Linear => linspace(min_depth, max_depth)
+            .into_iter()
+            .map(|d| d as f32)
+            .collect(),
         DepthBinning::Inverse => linspace(1.0 / max_depth, 1.0 / min_depth)
             .into_iter()
             .rev()
@@ -129,7 +132,10 @@ pub fn depth_range(depth: Tensor<4>) -> (f64, f64) {
     let flat = depth.detach().reshape([b, c * h * w]);
     let min = flat.clone().min_dim(1).mean(); // [1]
     let max = flat.max_dim(1).mean(); // [1]
-    let v: Vec<f32> = Tensor::cat(vec![min, max], 0).into_data().iter::<f32>().collect();
+    let v: Vec<f32> = Tensor::cat(vec![min, max], 0)
+        .into_data()
+        .iter::<f32>()
+        .collect();
     (v[0] as f64, v[1] as f64)
 }
 
@@ -164,8 +170,14 @@ mod tests {
         assert_eq!((t.min_depth, t.max_depth), (0.1, 10.0));
         // Teacher range 2..50 m: widened to 1.8..55, blended 1 %.
         t.update(2.0, 50.0, 0.1);
-        assert!((t.min_depth - (0.1 * 0.99 + 1.8 * 0.01)).abs() < 1e-12, "{t:?}");
-        assert!((t.max_depth - (10.0 * 0.99 + 55.0 * 0.01)).abs() < 1e-12, "{t:?}");
+        assert!(
+            (t.min_depth - (0.1 * 0.99 + 1.8 * 0.01)).abs() < 1e-12,
+            "{t:?}"
+        );
+        assert!(
+            (t.max_depth - (10.0 * 0.99 + 55.0 * 0.01)).abs() < 1e-12,
+            "{t:?}"
+        );
         // A teacher minimum of 0.1 m widens to 0.09 m, below the floor: the floor is used.
         let mut t = DepthBinTracker::default();
         t.update(0.1, 10.0 / 1.1, 0.1);
@@ -176,7 +188,10 @@ mod tests {
         for _ in 0..5000 {
             t.update(1.0, 20.0, 0.1);
         }
-        assert!((t.min_depth - 0.9).abs() < 1e-9 && (t.max_depth - 22.0).abs() < 1e-9, "{t:?}");
+        assert!(
+            (t.min_depth - 0.9).abs() < 1e-9 && (t.max_depth - 22.0).abs() < 1e-9,
+            "{t:?}"
+        );
         let bins = t.bins(3, DepthBinning::Linear);
         assert!((bins[1] - 11.45).abs() < 1e-4, "{bins:?}");
     }
@@ -187,7 +202,10 @@ mod tests {
         let device = Device::flex();
         // Image 0 spans 1..4 m, image 1 spans 3..10 m: means 2 and 7.
         let depth = Tensor::<4>::from_data(
-            TensorData::new(vec![1.0f32, 4.0, 2.0, 3.0, 10.0, 3.0, 5.0, 4.0], [2, 1, 2, 2]),
+            TensorData::new(
+                vec![1.0f32, 4.0, 2.0, 3.0, 10.0, 3.0, 5.0, 4.0],
+                [2, 1, 2, 2],
+            ),
             &device,
         );
         assert_eq!(depth_range(depth.clone()), (2.0, 7.0));

@@ -92,7 +92,9 @@ pub fn build_cost_volume(
         got: got.to_vec(),
     };
     if bins.is_empty() {
-        return Err(ManyDepthError::Invalid("the cost volume needs at least one depth bin".into()));
+        return Err(ManyDepthError::Invalid(
+            "the cost volume needs at least one depth bin".into(),
+        ));
     }
     if h <= 2 * BORDER || w <= 2 * BORDER {
         return Err(shape_err(
@@ -162,11 +164,24 @@ pub fn build_cost_volume(
             let pix = project
                 .forward(points.clone(), k_i.clone(), pose)
                 .map_err(ManyDepthError::Camera)?; // [D, h, w, 2]
-            let feats = lookup.features.clone().slice([i..i + 1]).expand([d, c, h, w]);
+            let feats = lookup
+                .features
+                .clone()
+                .slice([i..i + 1])
+                .expand([d, c, h, w]);
             let warped = feats.grid_sample_2d(pix.clone(), sample.clone()); // [D, C, h, w]
-            // Back to pixels of the map, as `(g / 2 + 0.5) · (size − 1)`.
-            let x = pix.clone().slice([0..d, 0..h, 0..w, 0..1]).div_scalar(2.0).add_scalar(0.5).mul_scalar(wm1);
-            let y = pix.slice([0..d, 0..h, 0..w, 1..2]).div_scalar(2.0).add_scalar(0.5).mul_scalar(hm1);
+                                                                            // Back to pixels of the map, as `(g / 2 + 0.5) · (size − 1)`.
+            let x = pix
+                .clone()
+                .slice([0..d, 0..h, 0..w, 0..1])
+                .div_scalar(2.0)
+                .add_scalar(0.5)
+                .mul_scalar(wm1);
+            let y = pix
+                .slice([0..d, 0..h, 0..w, 1..2])
+                .div_scalar(2.0)
+                .add_scalar(0.5)
+                .mul_scalar(hm1);
             let inside = x
                 .clone()
                 .greater_equal_elem(BORDER as f64)
@@ -195,7 +210,10 @@ pub fn build_cost_volume(
             .clone()
             .mask_fill(cost.clone().equal_elem(0.0), ZERO_COST_STAND_IN)
             .argmin(0); // [1, 1, h, w]
-        let depth = bins_t.clone().select(0, lowest.reshape([h * w])).reshape([1, 1, h, w]);
+        let depth = bins_t
+            .clone()
+            .select(0, lowest.reshape([h * w]))
+            .reshape([1, 1, h, w]);
         volumes.push(cost.reshape([1, d, h, w]) * confidence.clone());
         confidences.push(confidence);
         matching.push(depth);

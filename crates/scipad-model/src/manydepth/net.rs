@@ -89,11 +89,16 @@ impl ManyDepthNetConfig {
         let start = DepthBinTracker::default();
         let range = vec![start.min_depth as f32, start.max_depth as f32];
         Ok(ManyDepthNet {
-            depth_bin_range: RunningState::new(Tensor::from_data(TensorData::new(range, [2]), device)),
+            depth_bin_range: RunningState::new(Tensor::from_data(
+                TensorData::new(range, [2]),
+                device,
+            )),
             encoder: encoder_config.init(device),
             reduce_conv,
             decoder: DepthDecoderConfig::new(encoder_channels)
-                .with_decoder_channels([16, 32, 64, 128, 256].map(|c| c / self.size.width_divisor()))
+                .with_decoder_channels(
+                    [16, 32, 64, 128, 256].map(|c| c / self.size.width_divisor()),
+                )
                 .init(device),
             num_depth_bins: self.num_depth_bins,
             binning: self.binning,
@@ -176,7 +181,12 @@ impl ManyDepthNet {
 
     /// The current adaptive range (one device-to-host transfer).
     pub fn depth_bin_tracker(&self) -> DepthBinTracker {
-        let v: Vec<f32> = self.depth_bin_range.value_sync().into_data().iter::<f32>().collect();
+        let v: Vec<f32> = self
+            .depth_bin_range
+            .value_sync()
+            .into_data()
+            .iter::<f32>()
+            .collect();
         DepthBinTracker {
             min_depth: v[0] as f64,
             max_depth: v[1] as f64,
@@ -199,7 +209,12 @@ impl ManyDepthNet {
 
     /// The hypotheses for `[min, max]` with this network's count and spread.
     pub fn bins(&self, min_depth_bin: f64, max_depth_bin: f64) -> Vec<f32> {
-        super::bins::depth_bins(min_depth_bin, max_depth_bin, self.num_depth_bins, self.binning)
+        super::bins::depth_bins(
+            min_depth_bin,
+            max_depth_bin,
+            self.num_depth_bins,
+            self.binning,
+        )
     }
 
     /// Predicts disparities for the current frame given the lookup frames and poses.
@@ -221,7 +236,11 @@ impl ManyDepthNet {
             max_depth_bin,
         } = input;
         self.encoder.check_input(image.dims())?;
-        if !(min_depth_bin.is_finite() && max_depth_bin.is_finite() && 0.0 < min_depth_bin && min_depth_bin < max_depth_bin) {
+        if !(min_depth_bin.is_finite()
+            && max_depth_bin.is_finite()
+            && 0.0 < min_depth_bin
+            && min_depth_bin < max_depth_bin)
+        {
             return Err(ManyDepthError::Invalid(format!(
                 "depth bins need 0 < min < max, got {min_depth_bin}..{max_depth_bin}"
             )));
@@ -253,10 +272,15 @@ impl ManyDepthNet {
         let lookup_features: Vec<Tensor<4>> = if n == 0 {
             Vec::new()
         } else {
-            let images = Tensor::cat(lookups.iter().map(|l| l.image.clone().detach()).collect(), 0);
+            let images = Tensor::cat(
+                lookups.iter().map(|l| l.image.clone().detach()).collect(),
+                0,
+            );
             let (_, feats) = self.matching_features(images); // [n·B, enc1, H/4, W/4]
             let feats = feats.detach();
-            (0..n).map(|i| feats.clone().slice([i * b..(i + 1) * b])).collect()
+            (0..n)
+                .map(|i| feats.clone().slice([i * b..(i + 1) * b]))
+                .collect()
         };
 
         // The cost volume outside autodiff, lifted back as a constant.
@@ -278,7 +302,13 @@ impl ManyDepthNet {
             })
             .collect();
         let bins = self.bins(min_depth_bin, max_depth_bin);
-        let cost = build_cost_volume(current.clone().detach().inner(), &lookups_inner, k4, inv_k4, &bins)?;
+        let cost = build_cost_volume(
+            current.clone().detach().inner(),
+            &lookups_inner,
+            k4,
+            inv_k4,
+            &bins,
+        )?;
         let lift = |t: Tensor<4>| match strategy {
             Some(s) => Tensor::from_inner(t).with_gradient_checkpointing_strategy(s),
             None => t,
@@ -297,7 +327,9 @@ impl ManyDepthNet {
         let l2 = self.encoder.forward_layer(2, post); // [B, enc2, H/8, W/8]
         let l3 = self.encoder.forward_layer(3, l2.clone()); // [B, enc3, H/16, W/16]
         let l4 = self.encoder.forward_layer(4, l3.clone()); // [B, enc4, H/32, W/32]
-        let decoded = self.decoder.forward_with_features(&[stem, current, l2, l3, l4]);
+        let decoded = self
+            .decoder
+            .forward_with_features(&[stem, current, l2, l3, l4]);
         Ok(ManyDepthOutput {
             disp: decoded.disp,
             features: decoded.features,

@@ -31,6 +31,6 @@ pub mod points;
 pub use caffe::{caffe, caffe_with, CaffeOptions, FeatureFlow};
 pub use error::ScipadPoseError;
 pub use net::{
-    Frame0Features, ScipadPoseDetails, ScipadPoseInput, ScipadPoseNet, ScipadPoseNetConfig, ScipadPoseOutput,
-    SourceFrame, TableVAblation,
+    Frame0Features, ScipadPoseDetails, ScipadPoseInput, ScipadPoseNet, ScipadPoseNetConfig,
+    ScipadPoseOutput, SourceFrame, TableVAblation,
 };
