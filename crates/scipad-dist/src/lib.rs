@@ -11,8 +11,9 @@
 pub mod coordinator;
 pub mod env;
 pub mod error;
-pub mod fault;
 pub mod flat;
+/// Fault injection for the reliability tests (`SCIPAD_FAULT_KILL`, `SCIPAD_FAULT_STOP`).
+pub use scipad_store::fault;
 pub mod ring;
 pub mod security;
 pub mod status;

@@ -473,6 +473,7 @@ impl CheckpointWriter {
             parts: self.parts,
             extra: self.extra,
         };
+        crate::fault::point("upload", manifest.step);
         let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialises");
         let key = layout::manifest_key(&manifest.run, manifest.step);
         self.store.put(&key, json.into(), PutMode::Create).await?;

@@ -48,6 +48,7 @@ pub mod blocking;
 pub mod checkpoint;
 pub mod error;
 pub mod eval;
+pub mod fault;
 pub mod layout;
 pub mod manifest;
 pub mod retention;

@@ -798,10 +798,17 @@ fn a_stopped_worker_is_declared_lost_and_fenced_out_when_it_wakes() {
 fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() {
     use std::os::unix::process::ExitStatusExt;
     let seed = fault_seed();
-    let rank = (seed % 3) as usize;
-    let point = ["step", "allreduce", "applied"][(seed / 3 % 3) as usize];
-    // 12 snippets, 3 workers × batch 1: 4 steps per epoch, 8 in all; the kill is in 2..=7.
-    let step = 2 + seed / 9 % 6;
+    let point = ["step", "allreduce", "applied", "upload"][(seed / 3 % 4) as usize];
+    // 12 snippets, 3 workers × batch 1: 4 steps per epoch, 8 in all; the kill is in 2..=7
+    // (2..=6 for an upload, so that two steps follow it). Rank 0 writes the checkpoints.
+    let (rank, step) = if point == "upload" {
+        (0, 2 + seed / 12 % 5)
+    } else {
+        ((seed % 3) as usize, 2 + seed / 12 % 6)
+    };
+    // The first step the re-formed world computes: the one in flight, or after an upload
+    // (which follows the commit) the next.
+    let void = if point == "upload" { step + 1 } else { step };
     eprintln!(
         "fault seed {seed}: SIGKILL rank {rank} at {point} of step {step} \
          (replay: SCIPAD_FAULT_SEED={seed})"
@@ -844,7 +851,7 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
     assert_eq!(report["committed_steps"], 8, "{report}");
     assert_eq!(report["generation"], 2, "{report}");
     let reform = &report["reforms"][0];
-    assert_eq!(reform["committed_step"], step - 1, "{reform}");
+    assert_eq!(reform["committed_step"], void - 1, "{reform}");
     assert_eq!(reform["workers"], 2, "{reform}");
     let mut data_ranks: Vec<u64> = reform["data_ranks"]
         .as_array()
@@ -867,14 +874,14 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
         report["steps"].as_array().unwrap(),
         reference["steps"].as_array().unwrap(),
     );
-    for (a, b) in steps.iter().zip(ref_steps).take(step as usize - 1) {
+    for (a, b) in steps.iter().zip(ref_steps).take(void as usize - 1) {
         assert_eq!(a["loss"], b["loss"], "step {} before the fault", a["step"]);
     }
     // The void step, done again from the rolled-back state, sees the same weights and
     // batches: its loss is the reference's but for the order of the mean's terms. A replica
     // that kept a half-applied update would be a whole step off.
     let loss = |s: &serde_json::Value| s["loss"].as_f64().unwrap();
-    for (a, b) in steps.iter().zip(ref_steps).skip(step as usize - 1) {
+    for (a, b) in steps.iter().zip(ref_steps).skip(void as usize - 1) {
         eprintln!(
             "step {}: loss {} vs reference {} (relative difference {:e})",
             a["step"],
@@ -883,10 +890,10 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
             (loss(a) - loss(b)).abs() / loss(b)
         );
     }
-    let (redone, was) = (&steps[step as usize - 1], &ref_steps[step as usize - 1]);
+    let (redone, was) = (&steps[void as usize - 1], &ref_steps[void as usize - 1]);
     assert!(
         (loss(redone) - loss(was)).abs() <= 1e-6 * loss(was),
-        "step {step} redone after the rollback: loss {} vs {}",
+        "step {void} after the re-form: loss {} vs {}",
         loss(redone),
         loss(was)
     );
@@ -900,7 +907,12 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
             .sum::<f64>()
             .sqrt()
     };
-    let after = step + 1;
+    if point == "upload" {
+        // The interrupted checkpoint has no manifest: no reader takes it.
+        let dir = store.join(format!("runs/elastic/checkpoints/{step:010}"));
+        assert!(!dir.join("manifest.json").exists(), "{}", dir.display());
+    }
+    let after = void + 1;
     let want = parameters(&store, "ref", after);
     let moved = norm_diff(&want, &parameters(&store, "ref", after - 1));
     let differ = norm_diff(&parameters(&store, "elastic", after), &want);

@@ -7,7 +7,11 @@
 //! - `step`: the gradient of the step is computed, its all-reduce not started;
 //! - `allreduce`: in the middle of the all-reduce (after the first reduce-scatter chunk
 //!   was sent);
-//! - `applied`: the averaged update is applied on this replica, not yet committed.
+//! - `applied`: the averaged update is applied on this replica, not yet committed;
+//! - `upload`: a checkpoint of this step has its parts in the store, not yet its manifest.
+//!
+//! It lives in the store crate, the lowest one that needs a point; `scipad_dist::fault`
+//! re-exports it.
 //!
 //! Unset (always, outside tests) it costs one environment lookup per process.
 
