@@ -23,7 +23,7 @@ use scipad_proto::v1::*;
 use scipad_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use scipad_train::backend::open_device;
 use scipad_train::batch_source::{BatchSource, Decoders, SourcePlan, WaitStats};
-use scipad_train::checkpoint::CheckpointSink;
+use scipad_train::checkpoint::{CheckpointFailures, CheckpointSink};
 use scipad_train::config::{BackendKind, TrainConfig};
 use scipad_train::trainer::{
     open_training_data, CheckpointState, RunInfo, StepReport, TrainObserver, Trainer,
@@ -303,6 +303,8 @@ struct Progress {
     last_checksum: String,
     data_wait: WaitStats,
     started: bool,
+    /// Rank 0's failed checkpoints in a row (a new rank 0 after a re-form starts afresh).
+    failures: CheckpointFailures,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -412,6 +414,7 @@ fn train_under_coordinator(
         last_checksum: String::new(),
         data_wait: WaitStats::default(),
         started: false,
+        failures: CheckpointFailures::new(config.run.checkpoint_failures),
     };
     // One generation after the other: a lost peer voids the step in flight, the replica
     // rolls back to the last committed step and rejoins, and the re-formed world goes on.
@@ -703,22 +706,29 @@ fn train_generation(
                     (lease.epoch, done_in_epoch)
                 };
                 let upload = Instant::now();
-                let saved = sink.save(
-                    trainer,
-                    &CheckpointState {
-                        step,
-                        epoch,
-                        batches_done,
-                        learning_rate: lease.learning_rate,
-                        last: metrics,
-                    },
-                );
-                let location = saved.inspect_err(|_| metrics::worker().error("checkpoint"))?;
+                let state = CheckpointState {
+                    step,
+                    epoch,
+                    batches_done,
+                    learning_rate: lease.learning_rate,
+                    last: metrics,
+                };
+                let last = step >= joined.total_steps;
+                let saved = sink.save_or_tolerate(trainer, &state, last, &mut progress.failures);
                 let w = metrics::worker();
-                w.checkpoint_upload_seconds
-                    .observe(upload.elapsed().as_secs_f64());
-                w.checkpoints.inc();
-                observer.on_checkpoint(&location, step);
+                match saved {
+                    Ok(Some(location)) => {
+                        w.checkpoint_upload_seconds
+                            .observe(upload.elapsed().as_secs_f64());
+                        w.checkpoints.inc();
+                        observer.on_checkpoint(&location, step);
+                    }
+                    Ok(None) => w.error("checkpoint"),
+                    Err(e) => {
+                        w.error("checkpoint");
+                        return Err(e.into());
+                    }
+                }
             }
             progress.steps += 1;
             if let Some(c) = checksum {

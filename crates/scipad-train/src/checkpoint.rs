@@ -141,6 +141,23 @@ pub struct CheckpointSink {
     retention: RetentionPolicy,
 }
 
+/// How many failed checkpoints in a row a run survives (`run.checkpoint_failures`); the
+/// last step's checkpoint must always succeed, since nothing would retry it.
+#[derive(Debug, Clone, Copy)]
+pub struct CheckpointFailures {
+    allowed: u32,
+    in_a_row: u32,
+}
+
+impl CheckpointFailures {
+    pub fn new(allowed: u32) -> Self {
+        CheckpointFailures {
+            allowed,
+            in_a_row: 0,
+        }
+    }
+}
+
 impl CheckpointSink {
     /// Opens `config`'s store for checkpoints of `config.run_name()` trained by `world_size`
     /// replicas. The configuration saved with each checkpoint is `config` (not the trainer's
@@ -221,6 +238,41 @@ impl CheckpointSink {
             Err(e) => tracing::warn!("retention after {location} failed (kept everything): {e}"),
         }
         Ok(location)
+    }
+
+    /// [`CheckpointSink::save`] under a run's failure policy: a failed checkpoint (a full
+    /// disk, an unreachable store) is logged and the run goes on, the next checkpoint
+    /// retrying; `failures` decides when it is one too many. `Ok(None)`: failed, tolerated.
+    ///
+    /// # Errors
+    /// The save failed and `failures` says the run must stop (its error names the checkpoint).
+    pub fn save_or_tolerate(
+        &self,
+        trainer: &Trainer,
+        state: &CheckpointState,
+        last: bool,
+        failures: &mut CheckpointFailures,
+    ) -> Result<Option<String>> {
+        match self.save(trainer, state) {
+            Ok(location) => {
+                failures.in_a_row = 0;
+                Ok(Some(location))
+            }
+            Err(e) => {
+                failures.in_a_row += 1;
+                if last || failures.in_a_row > failures.allowed {
+                    return Err(e);
+                }
+                tracing::error!(
+                    error = %e,
+                    in_a_row = failures.in_a_row,
+                    allowed = failures.allowed,
+                    "checkpoint failed; training goes on and the next checkpoint retries \
+                     (run.checkpoint_failures)"
+                );
+                Ok(None)
+            }
+        }
     }
 
     /// Writes `name` (e.g. `coordinator.json`) into the run's folder, replacing it.

@@ -164,6 +164,9 @@ pub struct RunConfig {
     pub log_every: u64,
     /// Also checkpoint every this many steps (0 = only at epoch ends and at the end).
     pub checkpoint_every: u64,
+    /// Failed checkpoints in a row the run survives (logged, retried at the next one);
+    /// 0 = the first failure ends the run. The last step's checkpoint must succeed.
+    pub checkpoint_failures: u32,
     /// Data-parallel runs: replicas compare a checksum of their parameters every this
     /// many steps (0 = never).
     pub checksum_every: u64,

@@ -493,13 +493,16 @@ pub fn train(
 
     let mut first = None;
     let mut last_checkpoint = None;
+    let mut failures = crate::checkpoint::CheckpointFailures::new(config.run.checkpoint_failures);
     let mut save = |trainer: &Trainer,
                     observer: &mut dyn TrainObserver,
                     state: CheckpointState|
      -> Result<()> {
-        let location = sink.save(trainer, &state)?;
-        observer.on_checkpoint(&location, state.step);
-        last_checkpoint = Some(location);
+        let last = state.step >= total_steps;
+        if let Some(location) = sink.save_or_tolerate(trainer, &state, last, &mut failures)? {
+            observer.on_checkpoint(&location, state.step);
+            last_checkpoint = Some(location);
+        }
         Ok(())
     };
     while trainer.step < total_steps {

@@ -208,3 +208,47 @@ fn a_corrupt_latest_checkpoint_is_skipped_and_the_previous_one_used() {
         "resumed from step 3, the weights differ from the uninterrupted run's"
     );
 }
+
+/// A store that refuses a checkpoint (here step 2's folder is taken by a file, as a full
+/// disk or an unreachable bucket would refuse it): the run goes on, the next checkpoints
+/// are written, the refused one is not half there, and the run ends on the uninterrupted
+/// weights. With `run.checkpoint_failures = 0` the same refusal ends the run, naming it.
+#[test]
+fn a_refused_checkpoint_is_survived_and_the_next_one_written() {
+    let _l = lock();
+    let (_, full) = uninterrupted();
+    let dir = tempfile::tempdir().unwrap();
+    let taken = dir.path().join("store/runs/refused/checkpoints/0000000002");
+    std::fs::create_dir_all(taken.parent().unwrap()).unwrap();
+    std::fs::write(&taken, b"not a folder").unwrap();
+    let device = open_device(BackendKind::Flex).unwrap();
+    let s = train(
+        &config(dir.path(), "refused", 0),
+        &device,
+        &mut Recorder::default(),
+    )
+    .unwrap();
+    assert_eq!(s.steps, 6);
+    assert!(
+        taken.is_file(),
+        "the refused checkpoint's place was touched"
+    );
+    assert_eq!(&parameters(dir.path(), "refused", 6), full);
+    assert!(dir
+        .path()
+        .join("store/runs/refused/checkpoints/0000000003/manifest.json")
+        .is_file());
+
+    let dir = tempfile::tempdir().unwrap();
+    let taken = dir.path().join("store/runs/strict/checkpoints/0000000002");
+    std::fs::create_dir_all(taken.parent().unwrap()).unwrap();
+    std::fs::write(&taken, b"not a folder").unwrap();
+    let mut c = config(dir.path(), "strict", 0);
+    c.run.checkpoint_failures = 0;
+    let e = train(&c, &device, &mut Recorder::default()).unwrap_err();
+    let message = e.to_string();
+    assert!(
+        matches!(e, TrainError::Checkpoint { .. }) && message.contains("0000000002"),
+        "{message}"
+    );
+}
