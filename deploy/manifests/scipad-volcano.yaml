@@ -140,6 +140,7 @@ spec:
             - --set=run.name="scipad"
             - --set=run.resume="auto"
             - --heartbeat-timeout=30
+            - --min-workers=1
             - --join-timeout=3600
             - --log-format=json
             - --auth-token-file=/etc/scipad-auth/token

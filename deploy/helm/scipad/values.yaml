@@ -68,8 +68,11 @@ auth:
 coordinator:
   # The gRPC port (scipad-coord --listen 0.0.0.0:PORT) behind the coordinator's Service.
   port: 29400
-  # Seconds without a worker heartbeat before the run stops naming the lost worker.
+  # Seconds without a worker heartbeat before the worker counts as lost.
   heartbeatTimeout: 30
+  # A lost worker's share moves to the survivors while at least this many are left (the
+  # global batch and learning rate stay); equal to workers.count: any loss ends the run.
+  minWorkers: 1
   # Seconds to wait for every trainer to join (queues and image pulls take time).
   joinTimeout: 3600
   resources:

@@ -64,6 +64,7 @@ spec:
             - --set={{ . }}
             {{- end }}
             - --heartbeat-timeout={{ .Values.coordinator.heartbeatTimeout }}
+            - --min-workers={{ .Values.coordinator.minWorkers }}
             - --join-timeout={{ .Values.coordinator.joinTimeout }}
             - --log-format=json
             {{- include "scipad.authArg" . | nindent 12 }}
