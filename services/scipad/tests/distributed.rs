@@ -199,6 +199,15 @@ fn two_workers_train_two_epochs_using_every_snippet_once_per_epoch() {
     assert!(text(&oc).contains("step committed"), "{}", text(&oc));
 }
 
+/// The Euclidean distance between two parameter vectors.
+fn norm_diff(a: &[f32], b: &[f32]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
 /// Parameters of the checkpoint at `step` of run `name`.
 fn parameters(store: &Path, name: &str, step: u64) -> Vec<f32> {
     let dir = store.join(format!("runs/{name}/checkpoints/{step:010}"));
@@ -269,13 +278,6 @@ fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
     // one SGD step moved the weights sets the scale the difference is measured against.
     let whole_before = parameters(&store, "whole", 2);
     assert_eq!(split.len(), whole.len());
-    let norm_diff = |a: &[f32], b: &[f32]| {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
-            .sum::<f64>()
-            .sqrt()
-    };
     let moved = norm_diff(&whole, &whole_before);
     let differ = norm_diff(&split, &whole);
     eprintln!("|one SGD step| = {moved:e}; |split - whole| after 3 steps = {differ:e}");
@@ -900,13 +902,6 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
     // The first update after the fault: the same gradients summed in another order, a
     // float32 rounding apart. A lost or doubled data rank would be a third of a step off.
     let store = dir.path().join("store");
-    let norm_diff = |a: &[f32], b: &[f32]| {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
-            .sum::<f64>()
-            .sqrt()
-    };
     if point == "upload" {
         // The interrupted checkpoint has no manifest: no reader takes it.
         let dir = store.join(format!("runs/elastic/checkpoints/{step:010}"));
