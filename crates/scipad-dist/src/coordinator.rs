@@ -97,7 +97,9 @@ pub struct RunReport {
     /// Data ranks: the workers the run started with (it keeps their data order when some
     /// are lost).
     pub world_size: usize,
-    /// The last generation (1 when the world was never re-formed).
+    /// The first generation of this coordinator (its start time in milliseconds, so a
+    /// restarted coordinator fences out the previous one's workers) and the last one.
+    pub first_generation: u64,
     pub generation: u64,
     pub reforms: Vec<ReformRecord>,
     pub snippets: usize,
@@ -166,6 +168,8 @@ struct State {
 pub(crate) struct Shared {
     /// Data ranks: the world the run started with.
     world: usize,
+    /// The generation of the first world this coordinator forms (its start time in ms).
+    first_generation: u64,
     min_workers: usize,
     config: TrainConfig,
     config_toml: String,
@@ -579,7 +583,7 @@ impl Service {
         }
         let rank = {
             let mut s = sh.state.lock().unwrap();
-            if s.complete || s.reforming.is_some() || s.generation > 1 {
+            if s.complete || s.reforming.is_some() || s.generation > sh.first_generation {
                 return Err(Status::failed_precondition(format!(
                     "the world of {} workers is complete; this run takes no more",
                     sh.world
@@ -649,9 +653,18 @@ impl Service {
             .await?;
         std::mem::forget(guard);
         if rank == 0 {
-            tracing::info!(world = sh.world, generation = 1, "rendezvous complete");
+            tracing::info!(
+                world = sh.world,
+                generation = sh.first_generation,
+                "rendezvous complete"
+            );
         }
-        Ok(Response::new(sh.join_reply(rank, sh.world, 1, &peers)))
+        Ok(Response::new(sh.join_reply(
+            rank,
+            sh.world,
+            sh.first_generation,
+            &peers,
+        )))
     }
 
     /// A survivor of generation `rejoin_generation` asks for its place in the next one. The
@@ -1229,8 +1242,15 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     } else {
         None
     };
+    // Each coordinator process numbers its generations from its start time in milliseconds:
+    // a restarted coordinator's generations are above every earlier one's, so workers and
+    // ring traffic of the previous incarnation are fenced out as stale generations are.
+    let first_generation = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_millis() as u64);
     let shared = Arc::new(Shared {
         world,
+        first_generation,
         min_workers: options.min_workers,
         digest: config_digest(&config),
         config_toml,
@@ -1245,7 +1265,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             members: (0..world).map(|_| None).collect(),
             pending: (0..world).map(|_| None).collect(),
             committed: resume_step,
-            generation: 1,
+            generation: first_generation,
             ..Default::default()
         }),
         changed: Notify::new(),
@@ -1401,6 +1421,7 @@ fn write_report(
     let s = shared.state.lock().unwrap();
     let report = RunReport {
         world_size: world,
+        first_generation: shared.first_generation,
         generation: s.generation,
         reforms: s.reforms.clone(),
         snippets,

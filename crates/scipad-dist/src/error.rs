@@ -16,6 +16,10 @@ pub enum DistError {
     /// step in flight is void, and the worker rejoins rather than fails.
     #[error("the world is being re-formed as generation {0}")]
     Reformed(u64),
+    /// A call to the coordinator found it gone (UNAVAILABLE, or the connection broke under
+    /// the call): a worker reconnects and joins the restarted coordinator's run.
+    #[error("the coordinator is unreachable: {0}")]
+    CoordinatorLost(String),
     #[error("launcher environment: {0}")]
     Environment(String),
     #[error("cannot listen on {address}: {message}")]
@@ -67,6 +71,9 @@ impl From<tonic::Status> for DistError {
             | tonic::Code::AlreadyExists
             | tonic::Code::FailedPrecondition => DistError::Refused(s.message().to_string()),
             tonic::Code::Unauthenticated => DistError::Unauthenticated(s.message().to_string()),
+            tonic::Code::Unavailable | tonic::Code::Unknown => {
+                DistError::CoordinatorLost(s.message().to_string())
+            }
             _ => DistError::RunFailed(s.message().to_string()),
         }
     }

@@ -161,12 +161,6 @@ pub fn run_worker(
             .serve_with_incoming(TcpListenerStream::new(listener)),
     );
 
-    let channel = rt.block_on(connect_channel(
-        &options.coordinator,
-        options.connect_patience,
-        &options.security,
-    ))?;
-    let mut coord = client(channel);
     let backend = options
         .backend
         .map(|b| b.name().to_string())
@@ -182,21 +176,68 @@ pub fn run_worker(
         rejoin_generation: 0,
         rejoin_rank: 0,
     };
-    let joined = rt.block_on(coord.join(request.clone()))?.into_inner();
-    tracing::info!(rank = joined.rank, world = joined.world_size, generation = joined.generation, collective = %advertise, "joined the run");
-
-    let mut current = (joined.generation, joined.rank);
-    let result = train_under_coordinator(
-        &rt,
-        &mut coord,
-        &options,
-        joined,
-        &request,
-        &ring_checks,
-        inbox_rx,
-        &mut current,
-        observer,
-    );
+    let inbox = Arc::new(tokio::sync::Mutex::new(inbox_rx));
+    // A coordinator that goes away mid-run (a crash, a rescheduled pod) is waited for: the
+    // worker reconnects with back-off for up to `connect_patience` and joins the restarted
+    // coordinator's run, which resumes from its last checkpoint.
+    let mut lost_coordinator: Option<Instant> = None;
+    let (result, coord, current) = loop {
+        let channel = match rt.block_on(connect_channel(
+            &options.coordinator,
+            options.connect_patience,
+            &options.security,
+        )) {
+            Ok(c) => c,
+            Err(e) => {
+                server.abort();
+                rt.shutdown_timeout(Duration::from_secs(1));
+                return Err(e);
+            }
+        };
+        let mut coord = client(channel);
+        let joined = match rt.block_on(coord.join(request.clone())) {
+            Ok(j) => j.into_inner(),
+            // A restarted coordinator still loading its checkpoint: not an answer yet.
+            Err(s)
+                if lost_coordinator.is_some_and(|t| t.elapsed() < options.connect_patience)
+                    && matches!(DistError::from(s.clone()), DistError::CoordinatorLost(_)) =>
+            {
+                std::thread::sleep(Duration::from_millis(500));
+                continue;
+            }
+            Err(s) => {
+                server.abort();
+                rt.shutdown_timeout(Duration::from_secs(1));
+                return Err(s.into());
+            }
+        };
+        tracing::info!(rank = joined.rank, world = joined.world_size, generation = joined.generation, collective = %advertise, "joined the run");
+        let mut current = (joined.generation, joined.rank);
+        let result = train_under_coordinator(
+            &rt,
+            &mut coord,
+            &options,
+            joined,
+            &request,
+            &ring_checks,
+            &inbox,
+            &mut current,
+            observer,
+        );
+        match result {
+            Err(DistError::CoordinatorLost(why)) => {
+                tracing::warn!(
+                    error = %why,
+                    patience_s = options.connect_patience.as_secs(),
+                    "the coordinator is gone; reconnecting to join its restarted run (it resumes from its last checkpoint)"
+                );
+                metrics::worker().error("coordinator_lost");
+                lost_coordinator = Some(Instant::now());
+            }
+            other => break (other, coord, current),
+        }
+    };
+    let mut coord = coord;
     if let Err(e) = &result {
         metrics::worker().error(match e {
             DistError::Train(_) => "train",
@@ -277,6 +318,15 @@ fn start_heartbeats(
     })
 }
 
+/// A task that ends when this is dropped (every way out of the training loop).
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
 /// The replica's state at the last committed step: what a void step rolls back to.
 struct Committed {
     trainer: TrainerSnapshot,
@@ -315,7 +365,7 @@ fn train_under_coordinator(
     mut joined: JoinReply,
     request: &JoinRequest,
     ring_checks: &RingInbox,
-    inbox_rx: tokio::sync::mpsc::UnboundedReceiver<RingChunk>,
+    inbox: &Arc<tokio::sync::Mutex<tokio::sync::mpsc::UnboundedReceiver<RingChunk>>>,
     current: &mut (u64, u32),
     observer: &mut dyn TrainObserver,
 ) -> Result<WorkerSummary> {
@@ -343,7 +393,9 @@ fn train_under_coordinator(
     let stopped = Arc::new(AtomicBool::new(false));
     let newest = Arc::new(AtomicU64::new(generation));
     let verdict: Verdict = Default::default();
-    let mut heartbeat = start_heartbeats(rt, coord, generation, rank, &stopped, &newest, &verdict);
+    let mut heartbeat = AbortOnDrop(start_heartbeats(
+        rt, coord, generation, rank, &stopped, &newest, &verdict,
+    ));
 
     // The initial weights, so every replica starts identical (on resume: the checkpoint's
     // weights, then its optimiser state).
@@ -407,7 +459,6 @@ fn train_under_coordinator(
             joined.dataset_snippets
         )));
     }
-    let inbox = Arc::new(tokio::sync::Mutex::new(inbox_rx));
     let mut committed = Committed::take(&trainer);
     let mut progress = Progress {
         steps: 0,
@@ -435,7 +486,7 @@ fn train_under_coordinator(
             options,
             &config,
             &joined,
-            &inbox,
+            inbox,
             &stopped,
             &newest,
             &loader,
@@ -475,8 +526,7 @@ fn train_under_coordinator(
                         committed.trainer.step
                     )));
                 }
-                heartbeat.abort();
-                heartbeat = start_heartbeats(
+                heartbeat = AbortOnDrop(start_heartbeats(
                     rt,
                     coord,
                     next.generation,
@@ -484,11 +534,11 @@ fn train_under_coordinator(
                     &stopped,
                     &newest,
                     &verdict,
-                );
+                ));
                 joined = next;
             }
             Err(e) => {
-                heartbeat.abort();
+                drop(heartbeat);
                 // The coordinator's word (fenced out, the run failed elsewhere) says more
                 // than what it left behind here (an interrupted all-reduce).
                 return Err(match verdict.lock().unwrap().take() {
@@ -498,7 +548,7 @@ fn train_under_coordinator(
             }
         }
     }
-    heartbeat.abort();
+    drop(heartbeat);
     Ok(WorkerSummary {
         rank: joined.rank,
         world_size: joined.world_size,

@@ -611,46 +611,50 @@ type Customize<'a> = &'a dyn Fn(usize, &mut Vec<String>, &mut Command);
 
 /// The processes of [`run_three`], started (the coordinator on `port`); `customize` edits
 /// each worker's arguments (`--coord 127.0.0.1:PORT` first) and environment.
-fn start_three(dir: &Path, name: &str, port: u16, customize: Customize) -> (Vec<Child>, Child) {
+/// The coordinator of the three-worker runs: 12 snippets, batch 1, 8 steps, SGD on running
+/// BatchNorm statistics, every step checkpointed; `extra` appended.
+fn coord_three(dir: &Path, name: &str, port: u16, extra: &[&str]) -> Child {
     let name_set = format!("run.name=\"{name}\"");
-    let c = coord(
-        &args(&[
-            "--workers",
-            "3",
-            "--heartbeat-timeout",
-            "2",
-            "--data",
-            "synth",
-            "--store",
-            "store",
-            "--set",
-            "optim.batch_size=1",
-            "--set",
-            "optim.epochs=2",
-            "--set",
-            "optim.optimizer=\"sgd\"",
-            "--set",
-            "optim.learning_rate=0.05",
-            "--set",
-            "model.batch_norm=\"running\"",
-            "--set",
-            "data.augment=false",
-            "--set",
-            "loss.automask=false",
-            "--set",
-            "loss.avg_reprojection=true",
-            "--set",
-            "run.checksum_every=1",
-            "--set",
-            "run.checkpoint_every=1",
-            "--set",
-            "run.keep_last=10",
-            "--set",
-            name_set.as_str(),
-        ]),
-        port,
-        dir,
-    );
+    let mut a = args(&[
+        "--workers",
+        "3",
+        "--heartbeat-timeout",
+        "2",
+        "--data",
+        "synth",
+        "--store",
+        "store",
+        "--set",
+        "optim.batch_size=1",
+        "--set",
+        "optim.epochs=2",
+        "--set",
+        "optim.optimizer=\"sgd\"",
+        "--set",
+        "optim.learning_rate=0.05",
+        "--set",
+        "model.batch_norm=\"running\"",
+        "--set",
+        "data.augment=false",
+        "--set",
+        "loss.automask=false",
+        "--set",
+        "loss.avg_reprojection=true",
+        "--set",
+        "run.checksum_every=1",
+        "--set",
+        "run.checkpoint_every=1",
+        "--set",
+        "run.keep_last=10",
+        "--set",
+        name_set.as_str(),
+    ]);
+    a.extend_from_slice(extra);
+    coord(&a, port, dir)
+}
+
+fn start_three(dir: &Path, name: &str, port: u16, customize: Customize) -> (Vec<Child>, Child) {
+    let c = coord_three(dir, name, port, &[]);
     let ws: Vec<Child> = (0..3)
         .map(|rank| {
             let mut a: Vec<String> = [
@@ -731,6 +735,18 @@ fn wait_for_checkpoint(dir: &Path, name: &str, step: u64) {
     }
 }
 
+/// How many times a run's world was re-formed, from its report's generations (the reforms
+/// recorded must agree).
+fn generations(report: &serde_json::Value) -> u64 {
+    let n = report["generation"].as_u64().unwrap() - report["first_generation"].as_u64().unwrap();
+    assert_eq!(
+        report["reforms"].as_array().unwrap().len() as u64,
+        n,
+        "{report}"
+    );
+    n
+}
+
 /// Every snippet exactly once in each epoch of a run's ledger (12 snippets).
 fn assert_exactly_once(report: &serde_json::Value) {
     for (epoch, used) in report["ledger"].as_array().unwrap().iter().enumerate() {
@@ -789,7 +805,7 @@ fn a_stopped_worker_is_declared_lost_and_fenced_out_when_it_wakes() {
     )
     .unwrap();
     assert_eq!(report["committed_steps"], 8, "{report}");
-    assert_eq!(report["generation"], 2, "{report}");
+    assert_eq!(generations(&report), 1, "{report}");
     assert_eq!(report["reforms"][0]["committed_step"], 2, "{report}");
     assert_exactly_once(&report);
 }
@@ -849,7 +865,7 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
     };
     let (report, reference) = (read("elastic"), read("ref"));
     assert_eq!(report["committed_steps"], 8, "{report}");
-    assert_eq!(report["generation"], 2, "{report}");
+    assert_eq!(generations(&report), 1, "{report}");
     let reform = &report["reforms"][0];
     assert_eq!(reform["committed_step"], void - 1, "{reform}");
     assert_eq!(reform["workers"], 2, "{reform}");
@@ -978,7 +994,7 @@ fn a_ring_connection_reset_mid_all_reduce_reforms_the_same_world_and_ends_on_the
         serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
     };
     let (report, reference) = (read("reset"), read("ref"));
-    assert!(report["generation"].as_u64().unwrap() >= 2, "{report}");
+    assert!(generations(&report) >= 1, "{report}");
     let reform = &report["reforms"][0];
     assert_eq!(reform["workers"], 3, "{reform}");
     assert_eq!(
@@ -1049,4 +1065,59 @@ fn a_worker_partitioned_from_the_coordinator_is_fenced_out_and_the_run_goes_on()
         "{report}"
     );
     assert_exactly_once(&report);
+}
+
+/// SIGKILL the coordinator mid-run and start it again with `--resume` on the same address:
+/// the workers notice, reconnect with back-off and join its run, which goes on from the
+/// last checkpoint; a new incarnation's generations fence out anything of the old one, and
+/// the run ends on exactly the uninterrupted run's weights.
+#[test]
+fn a_killed_coordinator_restarted_with_resume_is_rejoined_and_the_run_ends_on_the_same_bits() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    let port = free_port();
+    let (ws, mut c) = start_three(dir.path(), "crash", port, &|_, _, _| {});
+    wait_for_checkpoint(dir.path(), "crash", 3);
+    c.kill().unwrap();
+    let _ = c.wait();
+    let c = coord_three(dir.path(), "crash", port, &["--resume"]);
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    let oc = finish(c, "restarted coordinator", LIMIT);
+    for o in &outs {
+        assert!(o.status.success(), "worker:\n{}", text(o));
+        assert!(
+            text(o).contains("the coordinator is gone; reconnecting"),
+            "{}",
+            text(o)
+        );
+    }
+    assert!(oc.status.success(), "restarted coordinator:\n{}", text(&oc));
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("store/runs/crash/coordinator.json")).unwrap(),
+    )
+    .unwrap();
+    let resumed = report["resumed_from"].as_u64().unwrap();
+    assert!((3..8).contains(&resumed), "{report}");
+    assert_eq!(report["committed_steps"], 8, "{report}");
+    // The restarted coordinator served the rest of the run: each remaining step once.
+    let served: usize = report["ledger"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_array().unwrap().len())
+        .sum();
+    assert_eq!(served as u64, (8 - resumed) * 3, "{report}");
+    let (refs, rc) = run_three(dir.path(), "ref", None);
+    for o in refs.iter().chain([&rc]) {
+        assert!(o.status.success(), "reference run:\n{}", text(o));
+    }
+    let store = dir.path().join("store");
+    let (after, want) = (parameters(&store, "crash", 8), parameters(&store, "ref", 8));
+    assert!(
+        after
+            .iter()
+            .zip(&want)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "the run across a coordinator restart ends on other weights than the uninterrupted one"
+    );
 }
