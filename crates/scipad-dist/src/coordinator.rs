@@ -141,6 +141,8 @@ struct State {
     /// Every rank joined (the rendezvous is over; ranks are fixed until a re-form).
     complete: bool,
     generation: u64,
+    /// This coordinator's first generation (see `Shared::first_generation`).
+    first_generation: u64,
     /// While the world is being re-formed: the generation it is formed from.
     reforming: Option<u64>,
     /// Why the current re-form started (the workers lost).
@@ -505,9 +507,22 @@ impl Shared {
     }
 }
 
+/// The answer to a call of an earlier coordinator's generation: UNAVAILABLE, which a worker
+/// takes as its coordinator gone (it joins this one's run afresh), not as being fenced.
+fn restarted(s: &State, generation: u64) -> Status {
+    Status::unavailable(format!(
+        "this coordinator was restarted: generation {generation} belongs to an earlier one \
+         (this one's generations start at {}); join its run again",
+        s.first_generation
+    ))
+}
+
 /// The answer to a call of another generation than the current: a survivor of a re-form
 /// under way is told to rejoin; anyone else was fenced out (declared lost) or is confused.
 fn superseded(s: &State, generation: u64, rank: u32) -> Status {
+    if generation < s.first_generation {
+        return restarted(s, generation);
+    }
     if s.reforming == Some(generation) && s.members.get(rank as usize).is_some_and(Option::is_some)
     {
         return crate::error::reformed_status(s.generation);
@@ -868,6 +883,9 @@ impl Service {
         let sh = &self.0;
         let r = request.into_inner();
         let mut s = sh.state.lock().unwrap();
+        if r.generation < s.first_generation {
+            return Err(restarted(&s, r.generation));
+        }
         // The current generation's workers, and the survivors of a re-form under way (still
         // by their old ranks) keep their places with heartbeats.
         let current = r.generation == s.generation && s.complete;
@@ -1266,6 +1284,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             pending: (0..world).map(|_| None).collect(),
             committed: resume_step,
             generation: first_generation,
+            first_generation,
             ..Default::default()
         }),
         changed: Notify::new(),
