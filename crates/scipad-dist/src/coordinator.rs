@@ -25,7 +25,7 @@ use scipad_train::checkpoint::{find_resume, CheckpointSink};
 use scipad_train::config::TrainConfig;
 use scipad_train::model::build_model;
 use scipad_train::sampler::{epoch_batches, steps_per_epoch};
-use scipad_train::schedule::learning_rate;
+use scipad_train::schedule::learning_rate_at;
 use scipad_train::trainer::open_training_data;
 use serde::Serialize;
 use tokio::sync::Notify;
@@ -806,12 +806,7 @@ impl Service {
             step: r.step,
             epoch,
             snippets,
-            learning_rate: learning_rate(
-                c.optim.learning_rate,
-                &c.optim.lr_milestones,
-                c.optim.lr_gamma,
-                epoch,
-            ),
+            learning_rate: learning_rate_at(c, epoch),
             done: false,
             checkpoint,
         }))

@@ -1,36 +1,81 @@
-//! The model's gradients and BatchNorm buffers as one flat `f32` buffer, and back.
+//! The model's gradients and running state as one flat `f32` buffer, and back.
 //!
-//! The all-reduce works on one contiguous buffer: the trainable parameters' gradients in the
-//! module's visiting order (fixed by the model's structure, so the same on every replica),
-//! then the BatchNorm running statistics. Frozen parameters are left out (they have no
-//! gradient). A trainable parameter the backward pass did not reach contributes zeros.
-//!
-//! BatchNorm policy (PyTorch DDP's default): each replica normalises with its own batch
-//! statistics; the running statistics of rank 0 are broadcast every step. The broadcast
-//! rides on the same all-reduce: rank 0 puts its statistics in the buffer section and the
-//! others put zeros, so the sum is rank 0's values exactly.
+//! The all-reduce works on one contiguous buffer in three sections:
+//! 1. the trainable parameters' gradients in the module's visiting order (fixed by the
+//!    model's structure, so the same on every replica). Frozen parameters are left out (they
+//!    have no gradient); a trainable parameter the backward pass did not reach contributes
+//!    zeros. The sum is divided by the number of data ranks.
+//! 2. the BatchNorm running statistics, broadcast from rank 0 (PyTorch DDP's default): each
+//!    replica normalises with its own batch statistics; rank 0 puts its running statistics
+//!    here and the others zeros, so the sum is rank 0's values exactly.
+//! 3. running state that follows the batch linearly, averaged over the data ranks: ManyDepth's
+//!    adaptive depth-bin range (`depth_bin_range`). Each replica blends in its own batch's
+//!    teacher range from the same starting value, so the mean of the replicas' updates is the
+//!    update the whole global batch would have made (up to the 0.1 m floor, applied per
+//!    replica) and every replica ends the step with the same range.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use sha2::{Digest, Sha256};
 
-/// Field names of the float tensors burn visits that are buffers, not parameters.
-const BUFFER_NAMES: [&str; 2] = ["running_mean", "running_var"];
-
-fn is_buffer(path: &[String]) -> bool {
-    path.last()
-        .is_some_and(|name| BUFFER_NAMES.contains(&name.as_str()))
+/// How replicas agree on a float tensor that is running state, not a parameter.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum State {
+    /// Rank 0's value (BatchNorm running statistics).
+    Broadcast,
+    /// The mean over data ranks (ManyDepth's depth-bin range).
+    Averaged,
 }
 
-/// A flat gradient + buffer vector and where its sections are.
+/// The running state a visited float tensor is, from its field name; `None` for parameters.
+fn state_of(path: &[String]) -> Option<State> {
+    match path.last().map(String::as_str) {
+        Some("running_mean" | "running_var") => Some(State::Broadcast),
+        Some("depth_bin_range") => Some(State::Averaged),
+        _ => None,
+    }
+}
+
+/// A flat gradient + state vector and where its sections are.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FlatGradients {
     pub values: Vec<f32>,
-    /// `values[..gradient_len]` are gradients, the rest BatchNorm running statistics.
+    /// `values[..gradient_len]` are gradients, then the broadcast BatchNorm statistics, then
+    /// the last `averaged_len` values: the state averaged over data ranks.
     pub gradient_len: usize,
+    pub averaged_len: usize,
     /// Trainable parameters the backward pass did not reach on this replica.
     pub missing: usize,
+}
+
+impl FlatGradients {
+    /// After the all-reduce sum over `data_world` data ranks: the gradients' and the
+    /// averaged state's means (the broadcast section is already rank 0's value).
+    pub fn average(&mut self, data_world: usize) {
+        let scale = 1.0 / data_world as f32;
+        let averaged_from = self.values.len() - self.averaged_len;
+        self.values[..self.gradient_len]
+            .iter_mut()
+            .for_each(|g| *g *= scale);
+        self.values[averaged_from..]
+            .iter_mut()
+            .for_each(|v| *v *= scale);
+    }
+
+    /// Adds another data rank's vector of the same model (the sum the all-reduce makes).
+    pub fn add(&mut self, other: &FlatGradients) {
+        assert_eq!(
+            (self.values.len(), self.gradient_len, self.averaged_len),
+            (other.values.len(), other.gradient_len, other.averaged_len),
+            "flat gradients of another model"
+        );
+        self.values
+            .iter_mut()
+            .zip(&other.values)
+            .for_each(|(a, b)| *a += b);
+        self.missing = self.missing.max(other.missing);
+    }
 }
 
 struct Flatten<'a> {
@@ -38,6 +83,7 @@ struct Flatten<'a> {
     path: Vec<String>,
     gradients: Vec<f32>,
     buffers: Vec<f32>,
+    averaged: Vec<f32>,
     missing: usize,
     with_buffers: bool,
 }
@@ -53,13 +99,20 @@ impl ModuleVisitor for Flatten<'_> {
 
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let n = param.shape().num_elements();
-        if is_buffer(&self.path) {
-            if self.with_buffers {
+        match state_of(&self.path) {
+            Some(State::Broadcast) if self.with_buffers => {
                 self.buffers.extend(tensor_values(param.val()));
-            } else {
-                self.buffers.resize(self.buffers.len() + n, 0.0);
+                return;
             }
-            return;
+            Some(State::Broadcast) => {
+                self.buffers.resize(self.buffers.len() + n, 0.0);
+                return;
+            }
+            Some(State::Averaged) => {
+                self.averaged.extend(tensor_values(param.val()));
+                return;
+            }
+            None => {}
         }
         if !param.is_require_grad() {
             return;
@@ -82,7 +135,7 @@ fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 }
 
 /// Flattens `grads` of `model`, with `model`'s BatchNorm running statistics if
-/// `with_buffers` (rank 0) or zeros in their place (the other ranks).
+/// `with_buffers` (rank 0) or zeros in their place (the other ranks), and the averaged state.
 ///
 /// `model` must be the autodiff model the gradients belong to, with its running statistics
 /// synchronised (see [`sync_running_statistics`]).
@@ -92,27 +145,32 @@ pub fn flatten<M: Module>(model: &M, grads: &GradientsParams, with_buffers: bool
         path: Vec::new(),
         gradients: Vec::new(),
         buffers: Vec::new(),
+        averaged: Vec::new(),
         missing: 0,
         with_buffers,
     };
     model.visit(&mut v);
     let gradient_len = v.gradients.len();
+    let averaged_len = v.averaged.len();
     let mut values = v.gradients;
     values.extend(v.buffers);
+    values.extend(v.averaged);
     FlatGradients {
         values,
         gradient_len,
+        averaged_len,
         missing: v.missing,
     }
 }
 
-/// `model`'s BatchNorm running statistics alone (an empty gradient section), e.g. to put
-/// back with [`set_running_statistics`] after a rollback: burn's running statistics are
-/// shared between clones of a module, so a clone alone does not keep their values.
+/// `model`'s running state alone (an empty gradient section), e.g. to put back with
+/// [`set_running_statistics`] after a rollback: burn's running state is shared between
+/// clones of a module, so a clone alone does not keep its values.
 pub fn running_statistics<M: Module>(model: &M) -> FlatGradients {
     struct Buffers {
         path: Vec<String>,
         values: Vec<f32>,
+        averaged: Vec<f32>,
     }
     impl ModuleVisitor for Buffers {
         fn enter_module(&mut self, name: &str, _container_type: &str) {
@@ -122,19 +180,25 @@ pub fn running_statistics<M: Module>(model: &M) -> FlatGradients {
             self.path.pop();
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if is_buffer(&self.path) {
-                self.values.extend(tensor_values(param.val()));
+            match state_of(&self.path) {
+                Some(State::Broadcast) => self.values.extend(tensor_values(param.val())),
+                Some(State::Averaged) => self.averaged.extend(tensor_values(param.val())),
+                None => {}
             }
         }
     }
     let mut b = Buffers {
         path: Vec::new(),
         values: Vec::new(),
+        averaged: Vec::new(),
     };
     model.visit(&mut b);
+    let averaged_len = b.averaged.len();
+    b.values.extend(b.averaged);
     FlatGradients {
         values: b.values,
         gradient_len: 0,
+        averaged_len,
         missing: 0,
     }
 }
@@ -163,7 +227,7 @@ impl ModuleVisitor for Unflatten<'_> {
     }
 
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if is_buffer(&self.path) || !param.is_require_grad() {
+        if state_of(&self.path).is_some() || !param.is_require_grad() {
             return;
         }
         let shape = param.shape();
@@ -217,8 +281,10 @@ pub fn gradient_device<M: Module>(model: &M, grads: &GradientsParams) -> Option<
 }
 
 struct SetBuffers<'a> {
-    values: &'a [f32],
-    offset: usize,
+    broadcast: &'a [f32],
+    averaged: &'a [f32],
+    /// Values taken from each section so far.
+    taken: [usize; 2],
     path: Vec<String>,
 }
 
@@ -232,13 +298,16 @@ impl ModuleMapper for SetBuffers<'_> {
     }
 
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        if !is_buffer(&self.path) {
-            return param;
-        }
+        let (section, values) = match state_of(&self.path) {
+            None => return param,
+            Some(State::Broadcast) => (0, self.broadcast),
+            Some(State::Averaged) => (1, self.averaged),
+        };
         let shape = param.shape();
         let n = shape.num_elements();
-        let slice = self.values[self.offset..self.offset + n].to_vec();
-        self.offset += n;
+        let from = self.taken[section];
+        let slice = values[from..from + n].to_vec();
+        self.taken[section] += n;
         param.map(|t| {
             let device = t.device();
             Tensor::from_data(TensorData::new(slice, shape), &device)
@@ -246,18 +315,21 @@ impl ModuleMapper for SetBuffers<'_> {
     }
 }
 
-/// Writes the buffer section of `flat` (rank 0's running statistics) into `model`.
+/// Writes the running-state sections of `flat` (rank 0's BatchNorm statistics, the
+/// averaged state) into `model`.
 pub fn set_running_statistics<M: Module>(model: M, flat: &FlatGradients) -> M {
+    let averaged_from = flat.values.len() - flat.averaged_len;
     let mut m = SetBuffers {
-        values: &flat.values[flat.gradient_len..],
-        offset: 0,
+        broadcast: &flat.values[flat.gradient_len..averaged_from],
+        averaged: &flat.values[averaged_from..],
+        taken: [0, 0],
         path: Vec::new(),
     };
     let model = model.map(&mut m);
     assert_eq!(
-        m.offset,
-        flat.values.len() - flat.gradient_len,
-        "running statistics of another model"
+        m.taken,
+        [averaged_from - flat.gradient_len, flat.averaged_len],
+        "running state of another model"
     );
     model
 }

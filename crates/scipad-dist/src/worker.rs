@@ -669,12 +669,18 @@ fn train_generation(
             let mut snippets = 0;
             let mut losses = Vec::with_capacity(data_ranks.len());
             let mut device = None;
-            for &data_rank in &data_ranks {
+            for (i, &data_rank) in data_ranks.iter().enumerate() {
+                if i > 0 {
+                    // Each data rank starts from the step's running state, as its own replica
+                    // would (the first one moved the depth-bin range and BatchNorm statistics).
+                    trainer.map_model(|m| set_running_statistics(m, &committed.statistics));
+                }
                 // The source ends where the leases say the run is done.
                 let Some((item, wait)) = source.next_batch() else {
                     return Ok(());
                 };
                 let (lease, batch) = item?;
+                trainer.prepare_epoch(lease.epoch, joined.steps_per_epoch);
                 if stopped.load(Ordering::SeqCst) {
                     return Err(DistError::RunFailed("the coordinator ended the run".into()));
                 }
@@ -691,11 +697,7 @@ fn train_generation(
                 summed = Some(match summed {
                     None => flat,
                     Some(mut acc) => {
-                        acc.values
-                            .iter_mut()
-                            .zip(&flat.values)
-                            .for_each(|(a, b)| *a += b);
-                        acc.missing = acc.missing.max(flat.missing);
+                        acc.add(&flat);
                         acc
                     }
                 });
@@ -711,10 +713,7 @@ fn train_generation(
             let stats = rt.block_on(ring.all_reduce_sum(step, &mut flat.values))?;
             metrics::worker().allreduce_seconds.observe(stats.seconds);
             metrics::worker().allreduce_bytes.inc_by(stats.bytes_sent);
-            let scale = 1.0 / data_world as f32;
-            flat.values[..flat.gradient_len]
-                .iter_mut()
-                .for_each(|g| *g *= scale);
+            flat.average(data_world as usize);
             let grads = unflatten(trainer.model(), &flat, &device);
             trainer.apply(grads, lease.learning_rate);
             trainer.map_model(|m| set_running_statistics(m, &flat));

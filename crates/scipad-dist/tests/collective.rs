@@ -285,3 +285,73 @@ mod batch_norm_policy {
         }
     }
 }
+
+/// ManyDepth's depth-bin range is averaged over the data ranks, not broadcast: every replica
+/// ends the step with the range the whole global batch would have given, and a rollback puts
+/// it back (burn shares running state between clones, so a clone alone would not).
+mod averaged_state {
+    use burn::module::Module;
+    use burn::tensor::{Device, Tensor, TensorData};
+    use scipad_dist::flat::{
+        flatten, running_statistics, set_running_statistics, sync_running_statistics,
+    };
+    use scipad_train::config::{DepthNetKind, TrainConfig};
+    use scipad_train::model::{build_model, ScipadModel};
+
+    fn range(model: &ScipadModel) -> (f64, f64) {
+        let t = model.multi.as_ref().unwrap().depth_bin_tracker();
+        (t.min_depth, t.max_depth)
+    }
+
+    fn teacher_depth(value: f32, device: &Device) -> Tensor<4> {
+        Tensor::from_data(TensorData::new(vec![value; 2 * 64], [2, 1, 8, 8]), device)
+    }
+
+    #[test]
+    fn the_depth_bin_range_is_the_mean_of_the_replicas_updates() {
+        let device = Device::default();
+        let mut config = TrainConfig::default().model;
+        config.depth = DepthNetKind::Manydepth;
+        config.size = scipad_train::config::SizeConfig::Tiny;
+        let replicas: Vec<ScipadModel> = (0..2)
+            .map(|_| {
+                device.seed(1);
+                build_model(&config, &device).unwrap().0
+            })
+            .collect();
+        let start = range(&replicas[0]);
+        let before = running_statistics(&replicas[0]);
+        assert_eq!(before.averaged_len, 2, "the range is the averaged section");
+        // Different batches: the teacher sees 2 m everywhere on one replica, 6 m on the other.
+        for (model, depth) in replicas.iter().zip([2.0, 6.0]) {
+            model
+                .multi
+                .as_ref()
+                .unwrap()
+                .record_teacher_depth(teacher_depth(depth, &device));
+            sync_running_statistics(model);
+        }
+        assert_ne!(range(&replicas[0]), range(&replicas[1]));
+        let grads = burn::optim::GradientsParams::new();
+        let mut sum = flatten(&replicas[0], &grads, true);
+        sum.add(&flatten(&replicas[1], &grads, false));
+        sum.average(2);
+        // One update with the global batch's mean range (4 m): min 0.9 · 4, max 1.1 · 4.
+        let expected = (
+            start.0 * 0.99 + 0.9 * 4.0 * 0.01,
+            start.1 * 0.99 + 1.1 * 4.0 * 0.01,
+        );
+        for model in replicas {
+            let model = set_running_statistics(model, &sum);
+            let (min, max) = range(&model);
+            assert!(
+                (min - expected.0).abs() < 1e-5 && (max - expected.1).abs() < 1e-5,
+                "({min}, {max}) vs {expected:?}"
+            );
+            // Rolled back to the step's start.
+            let model = set_running_statistics(model, &before);
+            assert_eq!(range(&model), start);
+            let _ = model.valid();
+        }
+    }
+}

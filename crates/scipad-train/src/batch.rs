@@ -182,6 +182,13 @@ impl IntoDeviceBatch for HostBatch {
     }
 }
 
+/// Already on the device (tests and benchmarks that build batches there).
+impl IntoDeviceBatch for Batch {
+    fn into_device_batch(self, _device: &Device) -> Batch {
+        self
+    }
+}
+
 impl IntoDeviceBatch for &HostBatch {
     fn into_device_batch(self, device: &Device) -> Batch {
         self.to_device(device)

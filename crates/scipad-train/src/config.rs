@@ -135,6 +135,12 @@ pub struct OptimConfig {
     pub beta_2: f64,
     pub epsilon: f64,
     pub weight_decay: f64,
+    /// Multi-frame framework: at the start of this epoch (0-based) the teacher DepthNet and
+    /// the PoseNet freeze (no more updates, BatchNorm on running statistics, the depth-bin
+    /// range fixed) and the student goes on with a fresh optimiser and the schedule started
+    /// again, as ManyDepth's `freeze_teacher` does (`--freeze_teacher_epoch`, 15). 0 = never
+    /// (SCIPaD's release trains the teacher throughout).
+    pub freeze_teacher_epoch: u32,
 }
 
 /// `[run]`: what runs, for how long, and where it writes.
@@ -276,11 +282,12 @@ impl LossPreset {
 ///
 /// - `scipad_release`: fengyi233/SCIPaD (commit 9d24467) `utils/config/defaults.py`
 ///   (max_depth 80 at line 48, sgt 0.1 at 30, sgt_isolated_margin 0.35 at 34,
-///   scheduler_step_size 15 at 80), `configs/kitti_raw.yaml` (epochs 30, batch 8 at lines
-///   7-8), and `trainer.py`, which has no smoothness term.
+///   scheduler_step_size 15 at 80, `freeze_teacher_and_pose = False`, no freeze epoch),
+///   `configs/kitti_raw.yaml` (epochs 30, batch 8 at lines 7-8), and `trainer.py`, which has
+///   no smoothness term.
 /// - `manydepth`: nianticlabs/manydepth (commit a36212b) `manydepth/options.py`
 ///   (disparity_smoothness 1e-3, max_depth 100, batch_size 12, num_epochs 20,
-///   scheduler_step_size 15); no triplet loss.
+///   scheduler_step_size 15, freeze_teacher_epoch 15); no triplet loss.
 /// - `tridepth`: xingyuuchen/tri-depth (commit 4ae4085) `manydepth/options.py`: ManyDepth's
 ///   values plus sgt 0.1 and sgt_isolated_margin 0.65 (lines 27-31).
 /// - `monodepth2`: nothing (the embedded defaults are Monodepth2's).
@@ -295,12 +302,12 @@ pub fn preset_layer(preset: LossPreset) -> &'static str {
         LossPreset::Manydepth => {
             "[model]\ndepth = \"manydepth\"\nmax_depth = 100.0\n\
              [loss]\nsmoothness_weight = 0.001\ntriplet_weight = 0.0\n\
-             [optim]\nbatch_size = 12\nepochs = 20\nlr_milestones = [15]\n"
+             [optim]\nbatch_size = 12\nepochs = 20\nlr_milestones = [15]\nfreeze_teacher_epoch = 15\n"
         }
         LossPreset::Tridepth => {
             "[model]\ndepth = \"manydepth\"\nmax_depth = 100.0\n\
              [loss]\nsmoothness_weight = 0.001\ntriplet_weight = 0.1\ntriplet_margin = 0.65\n\
-             [optim]\nbatch_size = 12\nepochs = 20\nlr_milestones = [15]\n"
+             [optim]\nbatch_size = 12\nepochs = 20\nlr_milestones = [15]\nfreeze_teacher_epoch = 15\n"
         }
     }
 }
@@ -506,6 +513,16 @@ impl TrainConfig {
                      manydepth or tridepth (got loss.preset = {:?})",
                     if framework { "single" } else { "manydepth" },
                     self.loss.preset
+                ),
+            );
+        }
+        if self.optim.freeze_teacher_epoch > 0 && !framework {
+            return bad(
+                "optim.freeze_teacher_epoch",
+                format!(
+                    "{} freezes the multi-frame framework's teacher; the single-frame \
+                     DepthNet has none (set 0, or model.depth = manydepth)",
+                    self.optim.freeze_teacher_epoch
                 ),
             );
         }

@@ -692,6 +692,84 @@ mod tests {
         assert!(metrics.triplet > 0.0, "{metrics:?}");
     }
 
+    /// Every float tensor of `m` (parameters and running statistics), in visiting order.
+    fn values<M: burn::module::Module>(m: &M) -> Vec<f32> {
+        struct Values(Vec<f32>);
+        impl burn::module::ModuleVisitor for Values {
+            fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+                self.0.extend(p.val().into_data().iter::<f32>());
+            }
+        }
+        let mut v = Values(Vec::new());
+        m.visit(&mut v);
+        v.0
+    }
+
+    #[test]
+    fn the_teacher_freezes_at_its_epoch_and_the_student_trains_on() {
+        use crate::schedule::learning_rate_at;
+        use crate::trainer::Trainer;
+        let c = config(&[
+            "loss.automask=false",
+            "loss.matching_augmentation=false",
+            "optim.freeze_teacher_epoch=1",
+        ]);
+        let (mut trainer, _) = Trainer::new(c, &Device::flex()).unwrap();
+        let batch = batch(trainer.device());
+        let state = |t: &Trainer| {
+            let m = t.model();
+            (
+                values(&m.depth),
+                values(&m.pose),
+                values(m.multi.as_ref().unwrap()),
+            )
+        };
+        // Epoch 0 (one step per epoch): everything trains.
+        trainer.prepare_epoch(0, 1);
+        let start = state(&trainer);
+        trainer.train_step(batch.clone(), 1e-3).unwrap();
+        assert!(!trainer.teacher_frozen());
+        let after_first = state(&trainer);
+        assert_ne!(start.0, after_first.0, "the teacher trains before the freeze");
+        assert_ne!(start.1, after_first.1, "the PoseNet trains before the freeze");
+        let unfrozen = trainer.snapshot();
+
+        // Epoch 1: teacher and PoseNet (weights and BatchNorm statistics) and the depth-bin
+        // range stay as they are; the student trains on.
+        trainer.prepare_epoch(1, 1);
+        assert!(trainer.teacher_frozen());
+        let range = trainer.model().multi.as_ref().unwrap().depth_bin_tracker();
+        trainer.train_step(batch.clone(), 1e-3).unwrap();
+        assert_eq!(
+            range,
+            trainer.model().multi.as_ref().unwrap().depth_bin_tracker(),
+            "the depth-bin range follows a frozen teacher"
+        );
+        let after_second = state(&trainer);
+        assert_eq!(after_first.0, after_second.0, "the frozen teacher moved");
+        assert_eq!(after_first.1, after_second.1, "the frozen PoseNet moved");
+        assert_ne!(after_first.2, after_second.2, "the student stopped training");
+
+        // A rollback to before the freeze thaws it again.
+        trainer.rollback(&unfrozen);
+        assert!(!trainer.teacher_frozen());
+
+        // ManyDepth's schedule starts again at the freeze; SCIPaD's release never freezes.
+        let many = TrainConfig::load(None, &["loss.preset=manydepth".into()]).unwrap();
+        assert_eq!(many.optim.freeze_teacher_epoch, 15);
+        let rates: Vec<f64> = [14, 15, 29, 30]
+            .iter()
+            .map(|&e| learning_rate_at(&many, e))
+            .collect();
+        assert_eq!(rates, vec![1e-4, 1e-4, 1e-4, 1e-4 * 0.1]);
+        let release = config(&[]);
+        assert_eq!(release.optim.freeze_teacher_epoch, 0);
+        assert_eq!(learning_rate_at(&release, 15), 1e-4 * 0.1);
+        // The single-frame DepthNet has no teacher to freeze.
+        let err = TrainConfig::load(None, &["optim.freeze_teacher_epoch=3".into()]).unwrap_err();
+        assert!(err.to_string().contains("optim.freeze_teacher_epoch"), "{err}");
+    }
+
     #[test]
     fn a_few_adam_steps_lower_the_framework_loss_on_one_batch() {
         let c = config(&[

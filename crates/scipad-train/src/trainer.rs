@@ -27,7 +27,7 @@ use crate::config::{
 use crate::error::{Result, TrainError};
 use crate::model::{build_model, ScipadModel};
 use crate::sampler::{epoch_batches, steps_per_epoch};
-use crate::schedule::learning_rate;
+use crate::schedule::{learning_rate_at, teacher_freeze_epoch};
 use crate::step::{StepMetrics, TrainStep};
 
 /// The model, the optimiser and the step counter of one replica.
@@ -38,6 +38,7 @@ pub struct TrainerSnapshot {
     optim: ModuleOptimizer,
     /// The step counter (optimiser steps applied) at the snapshot.
     pub step: u64,
+    teacher_frozen: bool,
 }
 
 pub struct Trainer {
@@ -48,6 +49,8 @@ pub struct Trainer {
     step_fn: TrainStep,
     /// Optimiser steps applied so far.
     pub step: u64,
+    /// The multi-frame framework's teacher no longer trains (`optim.freeze_teacher_epoch`).
+    teacher_frozen: bool,
 }
 
 impl Trainer {
@@ -74,17 +77,7 @@ impl Trainer {
         if config.model.batch_norm == BatchNormMode::Running {
             model = model.map(&mut BatchNormToRunningStatistics::default());
         }
-        let o = &config.optim;
-        let decay = (o.weight_decay > 0.0).then(|| WeightDecayConfig::new(o.weight_decay as f32));
-        let optim = match o.optimizer {
-            OptimizerKind::Adam => AdamConfig::new()
-                .with_beta_1(o.beta_1 as f32)
-                .with_beta_2(o.beta_2 as f32)
-                .with_epsilon(o.epsilon as f32)
-                .with_weight_decay(decay)
-                .init(),
-            OptimizerKind::Sgd => SgdConfig::new().with_weight_decay(decay).init(),
-        };
+        let optim = new_optimizer(&config.optim);
         let step_fn = TrainStep::from_config(&config);
         Ok((
             Trainer {
@@ -94,9 +87,62 @@ impl Trainer {
                 optim,
                 step_fn,
                 step: 0,
+                teacher_frozen: false,
             },
             loaded,
         ))
+    }
+
+    /// Called before each step with the step's epoch: at `optim.freeze_teacher_epoch` the
+    /// multi-frame framework's teacher DepthNet and PoseNet freeze (ManyDepth's
+    /// `freeze_teacher`): their parameters stop taking gradients, their BatchNorms normalise
+    /// with the running statistics, the depth-bin range stops following the teacher, and the
+    /// student continues with a fresh optimiser. A run resumed past the freeze freezes again
+    /// but keeps the optimiser state its checkpoint restored (the student's, after the freeze).
+    pub fn prepare_epoch(&mut self, epoch: u32, steps_per_epoch: u64) {
+        let Some(freeze) = teacher_freeze_epoch(&self.config) else {
+            return;
+        };
+        if epoch < freeze || self.teacher_frozen {
+            return;
+        }
+        self.map_model(|m| ScipadModel {
+            depth: m
+                .depth
+                .no_grad()
+                .map(&mut BatchNormToRunningStatistics::default()),
+            pose: m
+                .pose
+                .no_grad()
+                .map(&mut BatchNormToRunningStatistics::default()),
+            multi: m.multi,
+        });
+        self.set_teacher_frozen(true);
+        // Steps applied before the freeze's first step: the optimiser holds the teacher's
+        // moments, so it starts afresh (a checkpoint from after the freeze has none).
+        let reset = self.step <= freeze as u64 * steps_per_epoch;
+        if reset {
+            self.optim = new_optimizer(&self.config.optim);
+        }
+        tracing::info!(
+            epoch,
+            step = self.step + 1,
+            optimiser_reset = reset,
+            "teacher DepthNet and PoseNet frozen; the multi-frame student trains on"
+        );
+    }
+
+    /// Whether the multi-frame framework's teacher is frozen (see [`Self::prepare_epoch`]).
+    pub fn teacher_frozen(&self) -> bool {
+        self.teacher_frozen
+    }
+
+    fn set_teacher_frozen(&mut self, frozen: bool) {
+        self.teacher_frozen = frozen;
+        if let Some(f) = self.step_fn.framework.as_mut() {
+            // The teacher's loss leaves the objective and its depth stops moving the range.
+            f.train_teacher = !frozen;
+        }
     }
 
     /// The autodiff device the model lives on.
@@ -119,6 +165,7 @@ impl Trainer {
             model: self.model().clone(),
             optim: self.optim.clone(),
             step: self.step,
+            teacher_frozen: self.teacher_frozen,
         }
     }
 
@@ -127,6 +174,7 @@ impl Trainer {
         self.model = Some(snapshot.model.clone());
         self.optim = snapshot.optim.clone();
         self.step = snapshot.step;
+        self.set_teacher_frozen(snapshot.teacher_frozen);
     }
 
     /// Replaces the model by `f(model)` (e.g. weights received from a peer).
@@ -242,6 +290,20 @@ impl Trainer {
         self.optim = optim;
         self.step = step;
         Ok(())
+    }
+}
+
+/// The optimiser `[optim]` describes, with no state.
+fn new_optimizer(o: &crate::config::OptimConfig) -> ModuleOptimizer {
+    let decay = (o.weight_decay > 0.0).then(|| WeightDecayConfig::new(o.weight_decay as f32));
+    match o.optimizer {
+        OptimizerKind::Adam => AdamConfig::new()
+            .with_beta_1(o.beta_1 as f32)
+            .with_beta_2(o.beta_2 as f32)
+            .with_epsilon(o.epsilon as f32)
+            .with_weight_decay(decay)
+            .init(),
+        OptimizerKind::Sgd => SgdConfig::new().with_weight_decay(decay).init(),
     }
 }
 
@@ -506,12 +568,8 @@ pub fn train(
         Ok(())
     };
     while trainer.step < total_steps {
-        let lr = learning_rate(
-            config.optim.learning_rate,
-            &config.optim.lr_milestones,
-            config.optim.lr_gamma,
-            epoch,
-        );
+        let lr = learning_rate_at(&config, epoch);
+        trainer.prepare_epoch(epoch, per_epoch);
         // A resumed epoch continues after the batches its checkpoint had applied.
         let in_epoch = (per_epoch - skip).min(total_steps - trainer.step);
         let mut batches_done = std::mem::take(&mut skip);

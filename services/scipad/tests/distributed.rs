@@ -215,6 +215,76 @@ fn parameters(store: &Path, name: &str, step: u64) -> Vec<f32> {
     scipad_dist::flat::parameter_values(&model)
 }
 
+/// ManyDepth's framework over two workers: the replicas stay identical every step (the
+/// coordinator compares checksums, which cover the depth-bin range each replica updates from
+/// its own batch), and at `optim.freeze_teacher_epoch` both freeze the teacher together.
+#[test]
+fn two_workers_train_the_multi_frame_framework_and_freeze_its_teacher_together() {
+    let dir = tempfile::tempdir().unwrap();
+    // 8 frames make 6 snippets: 2 workers × batch 1 → 3 steps per epoch.
+    synth(dir.path(), 8);
+    let port = free_port();
+    let c = coord(
+        &args(&[
+            "--workers",
+            "2",
+            "--data",
+            "synth",
+            "--store",
+            "store",
+            "--set",
+            "loss.preset=\"manydepth\"",
+            "--set",
+            "optim.batch_size=1",
+            "--set",
+            "optim.epochs=2",
+            "--set",
+            "optim.freeze_teacher_epoch=1",
+            "--set",
+            "run.name=\"md\"",
+            "--set",
+            "run.checksum_every=1",
+        ]),
+        port,
+        dir.path(),
+    );
+    let ws: Vec<Child> = (0..2)
+        .map(|_| worker(&["--data", "synth", "--store", "store"], port, dir.path()))
+        .collect();
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    let oc = finish(c, "coordinator", LIMIT);
+    for o in &outs {
+        assert!(o.status.success(), "worker:\n{}", text(o));
+        assert!(
+            text(o).contains("teacher DepthNet and PoseNet frozen"),
+            "{}",
+            text(o)
+        );
+    }
+    assert!(oc.status.success(), "coordinator:\n{}", text(&oc));
+    let load = |step: u64| {
+        let ck = dir
+            .path()
+            .join(format!("store/runs/md/checkpoints/{step:010}"));
+        scipad_train::probe::load_checkpoint(&ck, &Device::flex())
+            .unwrap()
+            .1
+    };
+    let (epoch0, last) = (load(3), load(6));
+    use scipad_dist::flat::parameter_values as pv;
+    assert_eq!(pv(&epoch0.depth), pv(&last.depth), "the frozen teacher moved");
+    assert_eq!(pv(&epoch0.pose), pv(&last.pose), "the frozen PoseNet moved");
+    let (s0, s1) = (epoch0.multi.unwrap(), last.multi.unwrap());
+    assert_ne!(pv(&s0), pv(&s1), "the student stopped training");
+    let (r0, r1) = (s0.depth_bin_tracker(), s1.depth_bin_tracker());
+    assert_eq!(r0, r1, "the range followed a frozen teacher");
+    assert_ne!(
+        (r0.min_depth, r0.max_depth),
+        (0.1, 10.0),
+        "the range never followed the teacher"
+    );
+}
+
 #[test]
 fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
     let dir = tempfile::tempdir().unwrap();
