@@ -730,8 +730,14 @@ mod tests {
         trainer.train_step(batch.clone(), 1e-3).unwrap();
         assert!(!trainer.teacher_frozen());
         let after_first = state(&trainer);
-        assert_ne!(start.0, after_first.0, "the teacher trains before the freeze");
-        assert_ne!(start.1, after_first.1, "the PoseNet trains before the freeze");
+        assert_ne!(
+            start.0, after_first.0,
+            "the teacher trains before the freeze"
+        );
+        assert_ne!(
+            start.1, after_first.1,
+            "the PoseNet trains before the freeze"
+        );
         let unfrozen = trainer.snapshot();
 
         // Epoch 1: teacher and PoseNet (weights and BatchNorm statistics) and the depth-bin
@@ -748,7 +754,10 @@ mod tests {
         let after_second = state(&trainer);
         assert_eq!(after_first.0, after_second.0, "the frozen teacher moved");
         assert_eq!(after_first.1, after_second.1, "the frozen PoseNet moved");
-        assert_ne!(after_first.2, after_second.2, "the student stopped training");
+        assert_ne!(
+            after_first.2, after_second.2,
+            "the student stopped training"
+        );
 
         // A rollback to before the freeze thaws it again.
         trainer.rollback(&unfrozen);
@@ -767,7 +776,10 @@ mod tests {
         assert_eq!(learning_rate_at(&release, 15), 1e-4 * 0.1);
         // The single-frame DepthNet has no teacher to freeze.
         let err = TrainConfig::load(None, &["optim.freeze_teacher_epoch=3".into()]).unwrap_err();
-        assert!(err.to_string().contains("optim.freeze_teacher_epoch"), "{err}");
+        assert!(
+            err.to_string().contains("optim.freeze_teacher_epoch"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -272,7 +272,11 @@ fn two_workers_train_the_multi_frame_framework_and_freeze_its_teacher_together()
     };
     let (epoch0, last) = (load(3), load(6));
     use scipad_dist::flat::parameter_values as pv;
-    assert_eq!(pv(&epoch0.depth), pv(&last.depth), "the frozen teacher moved");
+    assert_eq!(
+        pv(&epoch0.depth),
+        pv(&last.depth),
+        "the frozen teacher moved"
+    );
     assert_eq!(pv(&epoch0.pose), pv(&last.pose), "the frozen PoseNet moved");
     let (s0, s1) = (epoch0.multi.unwrap(), last.multi.unwrap());
     assert_ne!(pv(&s0), pv(&s1), "the student stopped training");
@@ -287,6 +291,32 @@ fn two_workers_train_the_multi_frame_framework_and_freeze_its_teacher_together()
 
 #[test]
 fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
+    batch_split_matches_whole(&[], 1e-2);
+}
+
+/// The same with ManyDepth's framework, whose depth-bin range, averaged over the replicas,
+/// must be the whole batch's (its matching augmentation draws per sample, so it is off here).
+/// The bound is looser: the cost volume's argmin over depth bins and the consistency mask are
+/// per-pixel discontinuities that float32 summation order can flip (measured 1.65e-2 of a
+/// step, session 8; a wrongly scaled or missing gradient part is of the order of a step).
+#[test]
+fn two_workers_with_batch_b_match_one_worker_with_batch_2b_in_the_multi_frame_framework() {
+    batch_split_matches_whole(
+        &[
+            "--set",
+            "loss.preset=\"manydepth\"",
+            "--set",
+            "loss.matching_augmentation=false",
+            "--set",
+            "optim.epochs=30",
+        ],
+        5e-2,
+    );
+}
+
+/// Runs 3 SGD steps as 2 workers × batch 2 and as 1 worker × batch 4 and compares the
+/// weights, relative to one step's size, against `bound`.
+fn batch_split_matches_whole(extra: &[&str], bound: f64) {
     let dir = tempfile::tempdir().unwrap();
     synth(dir.path(), 10);
     // SGD (Adam would hide a wrongly scaled gradient), BatchNorm on its running statistics,
@@ -319,6 +349,7 @@ fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
         let batch_set = format!("optim.batch_size={batch}");
         let name_set = format!("run.name=\"{name}\"");
         let mut a = args(&common);
+        a.extend_from_slice(extra);
         a.extend([
             "--workers",
             workers_s.as_str(),
@@ -360,9 +391,23 @@ fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
     // below: measured 1.8e-3 of a step with the rich synthetic textures (session 5), 100x
     // under this bound and 500x under a real fault.
     assert!(
-        differ < 1e-2 * moved,
+        differ < bound * moved,
         "split differs by {differ:e}, one step moves {moved:e}"
     );
+    let range = |name: &str| {
+        let ck = store.join(format!("runs/{name}/checkpoints/{:010}", 3));
+        let (_, model) = scipad_train::probe::load_checkpoint(&ck, &Device::flex()).unwrap();
+        model.multi.map(|m| m.depth_bin_tracker())
+    };
+    // Measured 1e-6 m apart; rank 0's range broadcast instead of the mean would be off by
+    // 0.01 of the batches' difference in teacher range (1e-3 m and more).
+    if let (Some(s), Some(w)) = (range("split"), range("whole")) {
+        eprintln!("depth-bin range: split {s:?}, whole {w:?}");
+        assert!(
+            (s.min_depth - w.min_depth).abs() < 1e-4 && (s.max_depth - w.max_depth).abs() < 1e-4,
+            "the replicas' range {s:?} is not the whole batch's {w:?}"
+        );
+    }
 }
 
 #[test]
