@@ -49,8 +49,6 @@ pub struct Trainer {
     step_fn: TrainStep,
     /// Optimiser steps applied so far.
     pub step: u64,
-    /// The multi-frame framework's teacher no longer trains (`optim.freeze_teacher_epoch`).
-    teacher_frozen: bool,
 }
 
 impl Trainer {
@@ -87,7 +85,6 @@ impl Trainer {
                 optim,
                 step_fn,
                 step: 0,
-                teacher_frozen: false,
             },
             loaded,
         ))
@@ -103,7 +100,7 @@ impl Trainer {
         let Some(freeze) = teacher_freeze_epoch(&self.config) else {
             return;
         };
-        if epoch < freeze || self.teacher_frozen {
+        if epoch < freeze || self.teacher_frozen() {
             return;
         }
         self.map_model(|m| ScipadModel {
@@ -133,12 +130,15 @@ impl Trainer {
     }
 
     /// Whether the multi-frame framework's teacher is frozen (see [`Self::prepare_epoch`]).
+    /// The objective's `train_teacher` is the one place this is kept.
     pub fn teacher_frozen(&self) -> bool {
-        self.teacher_frozen
+        self.step_fn
+            .framework
+            .as_ref()
+            .is_some_and(|f| !f.train_teacher)
     }
 
     fn set_teacher_frozen(&mut self, frozen: bool) {
-        self.teacher_frozen = frozen;
         if let Some(f) = self.step_fn.framework.as_mut() {
             // The teacher's loss leaves the objective and its depth stops moving the range.
             f.train_teacher = !frozen;
@@ -165,7 +165,7 @@ impl Trainer {
             model: self.model().clone(),
             optim: self.optim.clone(),
             step: self.step,
-            teacher_frozen: self.teacher_frozen,
+            teacher_frozen: self.teacher_frozen(),
         }
     }
 

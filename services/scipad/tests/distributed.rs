@@ -208,11 +208,17 @@ fn norm_diff(a: &[f32], b: &[f32]) -> f64 {
         .sqrt()
 }
 
+/// The model of the checkpoint at `step` of run `name`.
+fn checkpoint_model(store: &Path, name: &str, step: u64) -> scipad_train::model::ScipadModel {
+    let dir = store.join(format!("runs/{name}/checkpoints/{step:010}"));
+    scipad_train::probe::load_checkpoint(&dir, &Device::flex())
+        .unwrap()
+        .1
+}
+
 /// Parameters of the checkpoint at `step` of run `name`.
 fn parameters(store: &Path, name: &str, step: u64) -> Vec<f32> {
-    let dir = store.join(format!("runs/{name}/checkpoints/{step:010}"));
-    let (_, model) = scipad_train::probe::load_checkpoint(&dir, &Device::flex()).unwrap();
-    scipad_dist::flat::parameter_values(&model)
+    scipad_dist::flat::parameter_values(&checkpoint_model(store, name, step))
 }
 
 /// ManyDepth's framework over two workers: the replicas stay identical every step (the
@@ -262,15 +268,11 @@ fn two_workers_train_the_multi_frame_framework_and_freeze_its_teacher_together()
         );
     }
     assert!(oc.status.success(), "coordinator:\n{}", text(&oc));
-    let load = |step: u64| {
-        let ck = dir
-            .path()
-            .join(format!("store/runs/md/checkpoints/{step:010}"));
-        scipad_train::probe::load_checkpoint(&ck, &Device::flex())
-            .unwrap()
-            .1
-    };
-    let (epoch0, last) = (load(3), load(6));
+    let store = dir.path().join("store");
+    let (epoch0, last) = (
+        checkpoint_model(&store, "md", 3),
+        checkpoint_model(&store, "md", 6),
+    );
     use scipad_dist::flat::parameter_values as pv;
     assert_eq!(
         pv(&epoch0.depth),
@@ -395,9 +397,9 @@ fn batch_split_matches_whole(extra: &[&str], bound: f64) {
         "split differs by {differ:e}, one step moves {moved:e}"
     );
     let range = |name: &str| {
-        let ck = store.join(format!("runs/{name}/checkpoints/{:010}", 3));
-        let (_, model) = scipad_train::probe::load_checkpoint(&ck, &Device::flex()).unwrap();
-        model.multi.map(|m| m.depth_bin_tracker())
+        checkpoint_model(&store, name, 3)
+            .multi
+            .map(|m| m.depth_bin_tracker())
     };
     // Measured 1e-6 m apart; rank 0's range broadcast instead of the mean would be off by
     // 0.01 of the batches' difference in teacher range (1e-3 m and more).
