@@ -3,21 +3,24 @@
 #
 # Build here (scripts/install-llvm-for-cuda.sh once):
 #   CARGO_TARGET_DIR=~/.cache/scipad/target-cuda cargo bench --no-run -p scipad-train -p scipad-dist \
-#     --features scipad-train/cuda,scipad-dist/cuda,scipad-train/wgpu,scipad-dist/wgpu
-#   then strip the train_step-*, learning-* and backend_agreement-* binaries of
-#   target-cuda/release/deps and xz them into .device-bin/<name>.xz (git-ignored).
+#     -p scipad-decode --features scipad-train/cuda,scipad-dist/cuda   (+ scipad-*/wgpu for wgpu)
+#   CARGO_TARGET_DIR=~/.cache/scipad/target-cuda cargo build --release -p scipad-decode
+#   (about 45 min cold on the 2-core VM), then `bash scripts/pack-device-bins.sh`, which strips
+#   the bench binaries of target-cuda/release/deps and xz's them into .device-bin-*/ (git-ignored).
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
-#   benches/gpu.sh check|fast|agree|more|learn OUT_DIR
+#   benches/gpu.sh check|fast|agree|more|learn|learn16 OUT_DIR
 #
 # check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
 #        the PyTorch reference at the same settings (eager, TF32 on and off).
 # fast:  the step profile, the step at every size, agreement, PyTorch eager b8.
 # more:  batch 12 and 320x1024; torch.compile.
-# learn: the learning benchmark (SCIPaD and baseline PoseNet; f32 and bf16) at 192x640.
+# learn: the learning benchmark at 192x640, f32: SCIPaD PoseNet + DepthNet, SCIPaD PoseNet in
+#        SCIPaD's multi-frame framework (student and teacher scored), baseline PoseNet.
+# learn16: SCIPaD PoseNet + DepthNet in bf16, and with the unfrozen flow backbone.
 # Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
 set -u
-mode=${1:?check|fast|agree|more|learn}
+mode=${1:?check|fast|agree|more|learn|learn16}
 out=${2:?OUT_DIR}
 work=/tmp/scipad-gpu
 bin=/tmp/scipad-bin
@@ -120,9 +123,17 @@ case $mode in
   learn)
     steps=${LEARN_STEPS:-600}
     common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every 100 --drives 4 --frames 60"
+    # SCIPaD's PoseNet with the single-frame DepthNet, then inside SCIPaD's framework (the
+    # multi-frame student and its teacher, both scored), then the baseline PoseNet.
     run learn-scipad-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose scipad --precision f32 $common
-    run learn-scipad-bf16 ${LEARN_TIMEOUT:-170} $bin/learning --pose scipad --precision bf16 $common
+    run learn-scipad-manydepth-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose scipad --depth manydepth --precision f32 $common
     run learn-baseline-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose baseline --precision f32 $common
+    ;;
+  learn16)
+    steps=${LEARN_STEPS:-600}
+    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every 100 --drives 4 --frames 60"
+    run learn-scipad-bf16 ${LEARN_TIMEOUT:-250} $bin/learning --pose scipad --precision bf16 $common
+    run learn-scipad-unfrozen-f32 ${LEARN_TIMEOUT:-250} $bin/learning --pose scipad --unfrozen --precision f32 $common
     ;;
 esac
 tar czf "$out/results.tgz" -C "$work" .

@@ -22,5 +22,6 @@ pub mod velodyne;
 // Frame pipeline (dataset item -> training sample).
 pub mod augment;
 pub mod decode;
+pub mod labels;
 pub mod resize;
 pub mod snippet;

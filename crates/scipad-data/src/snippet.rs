@@ -35,6 +35,7 @@ use crate::augment::{self, AugmentConfig, AugmentDraw, JitterParams};
 use crate::dataset::{Dataset, NormalisedIntrinsics};
 use crate::decode::{decode_rgb8, Rgb8Image};
 use crate::error::{DataError, Result};
+use crate::labels::{decode_label_png, label_key, LabelMap};
 use crate::resize::LanczosResizer;
 
 /// How [`SnippetLoader`] builds samples.
@@ -79,6 +80,9 @@ pub struct Sample {
     pub k: [[f32; 4]; 4],
     pub flipped: bool,
     pub jitter: Option<JitterParams>,
+    /// The target frame's semantic labels at the training size, flipped with it
+    /// ([`SnippetLoader::with_labels`]; `None` without).
+    pub labels: Option<LabelMap>,
 }
 
 /// Planar float copies of a sample's frames, what `transforms.ToTensor()` gives:
@@ -193,7 +197,21 @@ pub fn prepare_frame(
     height: u32,
     draw: &AugmentDraw,
 ) -> Result<(Rgb8Image, Rgb8Image)> {
+    let (plain, aug, _) = prepare_frame_sized(bytes, name, resizer, width, height, draw)?;
+    Ok((plain, aug))
+}
+
+/// [`prepare_frame`], also returning the decoded frame's `(width, height)`.
+fn prepare_frame_sized(
+    bytes: &[u8],
+    name: &Path,
+    resizer: &mut LanczosResizer,
+    width: u32,
+    height: u32,
+    draw: &AugmentDraw,
+) -> Result<(Rgb8Image, Rgb8Image, (u32, u32))> {
     let decoded = decode_rgb8(bytes, name)?;
+    let size = (decoded.width, decoded.height);
     let mut plain = resizer
         .resize(&decoded, width, height)
         .map_err(|e| match e {
@@ -207,7 +225,7 @@ pub fn prepare_frame(
         Some(params) => augment::apply_jitter(&plain, params),
         None => plain.clone(),
     };
-    Ok((plain, aug))
+    Ok((plain, aug, size))
 }
 
 /// Builds [`Sample`]s from a dataset. `load` takes `&self` and is safe to call from many
@@ -216,6 +234,7 @@ pub struct SnippetLoader {
     dataset: Arc<dyn Dataset>,
     options: SnippetOptions,
     augment_config: AugmentConfig,
+    labels: bool,
 }
 
 impl SnippetLoader {
@@ -231,7 +250,20 @@ impl SnippetLoader {
             dataset,
             options,
             augment_config: AugmentConfig::default(),
+            labels: false,
         })
+    }
+
+    /// Also loads the target frame's semantic labels (see [`crate::labels`]): a missing or
+    /// bad label file is then an error naming it.
+    pub fn with_labels(mut self, labels: bool) -> Self {
+        self.labels = labels;
+        self
+    }
+
+    /// Whether samples carry labels.
+    pub fn loads_labels(&self) -> bool {
+        self.labels
     }
 
     /// Replaces the augmentation ranges and probabilities.
@@ -285,10 +317,14 @@ impl SnippetLoader {
         let mut offsets = Vec::with_capacity(snippet.frames.len());
         let mut frames = Vec::with_capacity(snippet.frames.len());
         let mut frames_aug = Vec::with_capacity(snippet.frames.len());
+        let mut labels = None;
         for frame in &snippet.frames {
             let bytes = self.dataset.read(&frame.key)?;
-            let (plain, aug) =
-                prepare_frame(&bytes, Path::new(&frame.key), &mut resizer, w, h, &draw)?;
+            let (plain, aug, size) =
+                prepare_frame_sized(&bytes, Path::new(&frame.key), &mut resizer, w, h, &draw)?;
+            if self.labels && frame.offset == 0 {
+                labels = Some(self.load_labels(&frame.key, size, (w, h), draw.flip)?);
+            }
             offsets.push(frame.offset);
             frames.push(plain);
             frames_aug.push(aug);
@@ -302,6 +338,40 @@ impl SnippetLoader {
             k: scaled_k(&snippet.intrinsics, w, h, draw.flip),
             flipped: draw.flip,
             jitter: draw.jitter,
+            labels,
+        })
+    }
+
+    /// The labels of the frame at `frame_key` (decoded size `frame_size`), resized to
+    /// `size` and flipped when the sample is.
+    fn load_labels(
+        &self,
+        frame_key: &str,
+        frame_size: (u32, u32),
+        size: (u32, u32),
+        flip: bool,
+    ) -> Result<LabelMap> {
+        let key = label_key(frame_key).ok_or_else(|| {
+            DataError::Invalid(format!(
+                "semantic labels: `{frame_key}` is not a KITTI Raw frame key \
+                 (`<drive>/image_0X/data/<frame>`); labels are read for that layout only"
+            ))
+        })?;
+        let map = decode_label_png(&self.dataset.read(&key)?, Path::new(&key))?;
+        if (map.width, map.height) != frame_size {
+            return Err(DataError::image(
+                key,
+                format!(
+                    "label map is {}x{} but its frame {frame_key} is {}x{}",
+                    map.width, map.height, frame_size.0, frame_size.1
+                ),
+            ));
+        }
+        let map = map.resized_nearest(size.0, size.1);
+        Ok(if flip {
+            map.flipped_horizontally()
+        } else {
+            map
         })
     }
 }

@@ -80,6 +80,9 @@ pub struct DecodeConfig {
     /// bytes; the trainer converts while copying, with the same result).
     #[serde(default)]
     pub payload: Element,
+    /// Also send the target's semantic labels (`SnippetLoader::with_labels`).
+    #[serde(default)]
+    pub labels: bool,
 }
 
 fn default_offsets() -> Vec<i32> {
@@ -110,17 +113,19 @@ impl DecodeConfig {
             pyramid: true,
             checksum: false,
             payload: Element::F32,
+            labels: false,
         }
     }
 
     /// The configuration under which a decoder loads what
     /// `SnippetLoader::new(open_dataset(data, dataset), snippet)` loads in-process (every
     /// option carried over, so the two cannot drift apart), with the target pyramid and an
-    /// f32 payload.
+    /// f32 payload; `labels` as `SnippetLoader::with_labels`.
     pub fn from_options(
         data: impl Into<String>,
         dataset: &DatasetOptions,
         snippet: &SnippetOptions,
+        labels: bool,
     ) -> Self {
         DecodeConfig {
             data: data.into(),
@@ -146,6 +151,7 @@ impl DecodeConfig {
             pyramid: true,
             checksum: false,
             payload: Element::F32,
+            labels,
         }
     }
 
@@ -215,6 +221,7 @@ impl DecodeConfig {
             self.pyramid,
         )
         .with_element(self.payload)
+        .with_labels(self.labels)
     }
 
     /// Opens the dataset and builds the loader the trainer would build in-process.
@@ -222,7 +229,7 @@ impl DecodeConfig {
         self.check()?;
         let dataset: Arc<dyn Dataset> =
             Arc::from(open_dataset(&self.data, &self.dataset_options())?);
-        Ok(SnippetLoader::new(dataset, self.snippet_options())?)
+        Ok(SnippetLoader::new(dataset, self.snippet_options())?.with_labels(self.labels))
     }
 
     /// 64-bit FNV-1a of everything that changes a sample's bytes (not the data location or

@@ -346,7 +346,10 @@ pub fn fill_sample_fields(h: &mut SampleHeader, sample: &Sample) {
 /// What a plane is made of: f32 (`v as f32 / 255.0`, the arithmetic of
 /// `Rgb8Image::write_chw_f32`) or the u8 value itself.
 pub trait PlaneElement: Copy {
+    /// A pixel value: `v / 255` as f32, itself as u8.
     fn from_u8(v: u8) -> Self;
+    /// A class id: the number itself in either type.
+    fn from_label(v: u8) -> Self;
 }
 
 impl PlaneElement for f32 {
@@ -354,11 +357,17 @@ impl PlaneElement for f32 {
     fn from_u8(v: u8) -> Self {
         v as f32 / 255.0
     }
+    fn from_label(v: u8) -> Self {
+        v as f32
+    }
 }
 
 impl PlaneElement for u8 {
     #[inline(always)]
     fn from_u8(v: u8) -> Self {
+        v
+    }
+    fn from_label(v: u8) -> Self {
         v
     }
 }
@@ -404,6 +413,14 @@ pub fn write_planes<E: PlaneElement>(
             let (hs, ws) = layout.level_size(s);
             level = scipad_data::resize::resize_lanczos3(&level, ws as u32, hs as u32)?;
             chw(&level, &mut out[layout.level_range(s)]);
+        }
+    }
+    if layout.labels {
+        let map = sample.labels.as_ref().ok_or_else(|| {
+            DecodeError::Config(format!("snippet {} was loaded without labels", sample.id))
+        })?;
+        for (o, &v) in out[layout.label_range()].iter_mut().zip(&map.data) {
+            o.write(E::from_label(v));
         }
     }
     Ok(())

@@ -9,6 +9,7 @@
 //! frames      [n_frames, 3, H, W]   un-augmented (flipped if drawn): the loss's frames
 //! frames_aug  [n_frames, 3, H, W]   colour-jittered: the networks' input
 //! pyramid     [3, H/2, W/2] [3, H/4, W/4] [3, H/8, W/8]   (only with `pyramid`)
+//! labels      [1, H, W]             the target's class ids, as numbers (only with `labels`)
 //! ```
 //! Frame `f` is offset `offsets[f]` (target first). The pyramid is the un-augmented target
 //! Lanczos-resized level by level from u8, exactly as `scipad_train::batch::HostBatch::
@@ -51,6 +52,9 @@ pub struct Layout {
     pub width: usize,
     pub pyramid: bool,
     pub element: Element,
+    /// A plane of the target's semantic class ids at the end (the id itself in either
+    /// element type, not divided by 255).
+    pub labels: bool,
 }
 
 impl Layout {
@@ -62,7 +66,13 @@ impl Layout {
             width,
             pyramid,
             element: Element::F32,
+            labels: false,
         }
+    }
+
+    /// The same planes, with or without the labels plane.
+    pub fn with_labels(self, labels: bool) -> Self {
+        Layout { labels, ..self }
     }
 
     /// The same planes with elements of type `element`.
@@ -105,13 +115,28 @@ impl Layout {
         start..start + 3 * h * w
     }
 
+    /// Elements of the labels plane; empty without labels.
+    pub fn label_range(&self) -> std::ops::Range<usize> {
+        let start = self.images_len();
+        if self.labels {
+            start..start + self.height * self.width
+        } else {
+            start..start
+        }
+    }
+
+    /// Elements of the image planes (frames and pyramid).
+    fn images_len(&self) -> usize {
+        if self.pyramid {
+            self.level_range(PYRAMID_LEVELS).end
+        } else {
+            2 * self.n_frames * self.frame_len()
+        }
+    }
+
     /// Total elements.
     pub fn len(&self) -> usize {
-        let mut n = 2 * self.n_frames * self.frame_len();
-        if self.pyramid {
-            n = self.level_range(PYRAMID_LEVELS).end;
-        }
-        n
+        self.label_range().end
     }
 
     pub fn is_empty(&self) -> bool {

@@ -187,6 +187,12 @@ impl SharedSample {
         (self.layout.pyramid && (1..=PYRAMID_LEVELS).contains(&s))
             .then(|| self.planes().range(self.layout.level_range(s)))
     }
+    /// The target's semantic class ids, `[H, W]` (`None` without labels).
+    pub fn labels(&self) -> Option<Plane<'_>> {
+        self.layout
+            .labels
+            .then(|| self.planes().range(self.layout.label_range()))
+    }
     /// Decode time in the decoder.
     pub fn decode_time(&self) -> Duration {
         Duration::from_micros(self.header().decode_us)
@@ -232,6 +238,15 @@ impl<'a> Plane<'a> {
                 }
             }
         }
+    }
+
+    /// Class ids as f32 (the numbers themselves, whatever the element type).
+    pub fn labels_to_f32(&self) -> impl Iterator<Item = f32> + '_ {
+        let (f, u) = match self {
+            Plane::F32(v) => (Some(v.iter().copied()), None),
+            Plane::U8(v) => (None, Some(v.iter().map(|&x| x as f32))),
+        };
+        f.into_iter().flatten().chain(u.into_iter().flatten())
     }
 
     /// The elements as f32, in a new buffer.

@@ -3,7 +3,8 @@
 //!
 //! ```text
 //! cargo bench -p scipad-train --bench learning -- [--backend flex|cuda|...] \
-//!     [--pose scipad|baseline] [--unfrozen] [--size full|tiny] [--height 64] [--width 192] \
+//!     [--pose scipad|baseline] [--unfrozen] [--depth single|manydepth] [--size full|tiny] \
+//!     [--height 64] [--width 192] \
 //!     [--batch 8] [--steps 2000] [--lr 1e-4] [--eval-every 250] [--drives 4] [--frames 60] \
 //!     [--seed 0] [--precision f32|bf16|f16] [--texture rich|smooth] [--json FILE]
 //! ```
@@ -15,6 +16,12 @@
 //! - pose: for each test snippet the predicted 0 → +1 motion against the ground truth
 //!   (`poses_cam2.txt`): translation error after a per-snippet least-squares scale (metres)
 //!   and rotation error (degrees). This is not KITTI's odometry metric (issue 5 adds that).
+//!
+//! `--depth manydepth` trains SCIPaD's framework (ManyDepth's multi-frame student beside the
+//! single-frame teacher, `loss.preset = scipad_release`) and scores both networks at every
+//! evaluation (`abs_rel` etc. for the student, `teacher_abs_rel` etc. for the teacher, on
+//! the same test frames); `--depth single` trains the DepthNet alone with Monodepth2's
+//! objective. The test frames are those with a frame −1 and a frame +1.
 //!
 //! Every network starts from random weights (no ImageNet file here): never compare the
 //! numbers with the paper's.
@@ -35,7 +42,7 @@ use scipad_synth::{generate, SynthOptions, Texture};
 use scipad_train::backend::open_device;
 use scipad_train::batch::{invert_4x4, HostBatch};
 use scipad_train::config::BackendKind;
-use scipad_train::model::{PoseNet, ScipadModel};
+use scipad_train::model::{DepthBranch, PoseNet, ScipadModel};
 use scipad_train::probe::depth_errors;
 use scipad_train::sampler::epoch_batches;
 use scipad_train::trainer::{open_training_data, Trainer};
@@ -192,6 +199,12 @@ fn main() {
     let precision: String = arg("--precision", "f32".to_string());
     let unfrozen = flag("--unfrozen");
     let texture: Texture = arg("--texture", Texture::Rich);
+    let depth_kind: String = arg("--depth", "single".to_string());
+    let preset = match depth_kind.as_str() {
+        "single" => "monodepth2",
+        "manydepth" => "scipad_release",
+        other => panic!("--depth: `{other}` is not single or manydepth"),
+    };
 
     let dir = tempfile::tempdir().expect("temp dir");
     let root = dir.path();
@@ -215,6 +228,8 @@ fn main() {
         format!("run.backend={backend:?}"),
         format!("run.seed={seed}"),
         format!("run.precision={precision:?}"),
+        format!("model.depth={depth_kind:?}"),
+        format!("loss.preset={preset:?}"),
     ];
     let mut train_cfg = base;
     train_cfg.push(format!(
@@ -225,13 +240,14 @@ fn main() {
     ));
     let config = TrainConfig::load(None, &train_cfg).unwrap_or_else(|e| panic!("{e}"));
     let loader = open_training_data(&config).unwrap_or_else(|e| panic!("{e}"));
-    // The test split has every frame of the last drive (like Eigen's): evaluate frames 0
-    // and +1 (the pose error needs +1), dropping the drive's last frame, which has none.
+    // The test split has every frame of the last drive (like Eigen's): evaluate frames 0,
+    // +1 (the pose error needs it) and -1 (the student's lookup), dropping the drive's
+    // first and last frames.
     let test_dataset = open_dataset(
         &root.display().to_string(),
         &DatasetOptions {
             split: Some(root.join("splits/synth/test_files.txt")),
-            offsets: vec![0, 1],
+            offsets: vec![0, 1, -1],
             intrinsics: IntrinsicsChoice::Calibration,
             missing: MissingNeighbour::Skip,
             ..DatasetOptions::default()
@@ -254,7 +270,7 @@ fn main() {
     let device =
         open_device(BackendKind::parse(&backend).unwrap()).unwrap_or_else(|e| panic!("{e}"));
     let (mut trainer, _) = Trainer::new(config.clone(), &device).unwrap_or_else(|e| panic!("{e}"));
-    eprintln!("train {} snippets, test {} snippets, {pose} PoseNet (unfrozen flow backbone: {unfrozen}), {size}, {height}x{width}, batch {batch_size}, lr {lr}, {texture} textures", loader.len(), test.len());
+    eprintln!("train {} snippets, test {} snippets, {depth_kind} depth, {pose} PoseNet (unfrozen flow backbone: {unfrozen}), {size}, {height}x{width}, batch {batch_size}, lr {lr}, {texture} textures", loader.len(), test.len());
 
     let started = Instant::now();
     let mut rows = Vec::new();
@@ -265,10 +281,22 @@ fn main() {
     let (mut loss_sum, mut loss_n) = (0f64, 0u64);
     let evaluate = |trainer: &Trainer, step: u64, loss: f32, secs: f64| {
         let valid = trainer.model().valid();
-        let d = depth_errors(&valid, &test, root, &device).unwrap_or_else(|e| panic!("{e}"));
+        let errors = |branch| {
+            depth_errors(&valid, &test, root, &device, branch).unwrap_or_else(|e| panic!("{e}"))
+        };
+        let d = errors(DepthBranch::Student);
+        let teacher = if valid.multi.is_some() {
+            let e = errors(DepthBranch::Teacher);
+            format!(
+                ",\"teacher_abs_rel\":{:.4},\"teacher_sq_rel\":{:.4},\"teacher_rmse\":{:.3},\"teacher_a1\":{:.4}",
+                e.abs_rel, e.sq_rel, e.rmse, e.a1
+            )
+        } else {
+            String::new()
+        };
         let (t, r) = pose_errors(&valid, &test, root, &device);
         let row = format!(
-            "{{\"step\":{step},\"loss\":{loss:.5},\"abs_rel\":{:.4},\"sq_rel\":{:.4},\"rmse\":{:.3},\"a1\":{:.4},\"t_err_m\":{t:.4},\"r_err_deg\":{r:.4},\"seconds\":{secs:.0}}}",
+            "{{\"step\":{step},\"loss\":{loss:.5},\"abs_rel\":{:.4},\"sq_rel\":{:.4},\"rmse\":{:.3},\"a1\":{:.4}{teacher},\"t_err_m\":{t:.4},\"r_err_deg\":{r:.4},\"seconds\":{secs:.0}}}",
             d.abs_rel, d.sq_rel, d.rmse, d.a1
         );
         eprintln!("{row}");
@@ -303,7 +331,7 @@ fn main() {
         epoch += 1;
     }
     let summary = format!(
-        "{{\"pose\":\"{pose}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"texture\":\"{texture}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
+        "{{\"pose\":\"{pose}\",\"depth\":\"{depth_kind}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"texture\":\"{texture}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
         rows.join(",")
     );
     println!("{summary}");

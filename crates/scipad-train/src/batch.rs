@@ -36,6 +36,9 @@ pub struct HostBatch {
     pub k: Vec<f32>,
     /// Their inverses.
     pub inv_k: Vec<f32>,
+    /// The target's semantic class ids as f32, `[batch, 1, H, W]` flattened (TriDepth's
+    /// triplet loss); `None` when the samples carry none.
+    pub labels: Option<Vec<f32>>,
 }
 
 /// A batch on a device.
@@ -52,6 +55,8 @@ pub struct Batch {
     pub k: Tensor<3>,
     /// `[B, 4, 4]`
     pub inv_k: Tensor<3>,
+    /// `[B, 1, H, W]` class ids of the target (see [`HostBatch::labels`]).
+    pub labels: Option<Tensor<4>>,
 }
 
 impl HostBatch {
@@ -76,6 +81,7 @@ impl HostBatch {
             .collect();
         let mut k = Vec::with_capacity(16 * n);
         let mut inv_k = Vec::with_capacity(16 * n);
+        let mut labels = first.labels.as_ref().map(|_| Vec::with_capacity(n * h * w));
         for (b, s) in samples.iter().enumerate() {
             if s.offsets != offsets || s.size() != first.size() {
                 return Err(TrainError::Batch(format!(
@@ -103,6 +109,28 @@ impl HostBatch {
             })?;
             k.extend(s.k.iter().flatten());
             inv_k.extend(inv.iter().flatten());
+            match (&mut labels, &s.labels) {
+                (Some(out), Some(map)) if map.data.len() == h * w => {
+                    out.extend(map.data.iter().map(|&c| c as f32));
+                }
+                (None, None) => {}
+                _ => {
+                    return Err(TrainError::Batch(format!(
+                        "snippet {}: {} while the batch's first snippet {} {}",
+                        s.id,
+                        match &s.labels {
+                            Some(m) => format!("labels of {}x{}", m.width, m.height),
+                            None => "no labels".into(),
+                        },
+                        first.id,
+                        if first.labels.is_some() {
+                            format!("has labels of the training size {w}x{h}")
+                        } else {
+                            "has none".into()
+                        }
+                    )))
+                }
+            }
         }
         Ok(HostBatch {
             indices: samples.iter().map(|s| s.index).collect(),
@@ -113,6 +141,7 @@ impl HostBatch {
             target_pyramid,
             k,
             inv_k,
+            labels,
         })
     }
 
@@ -165,6 +194,9 @@ impl HostBatch {
             target_pyramid,
             k: Tensor::from_data(TensorData::new(self.k, [b, 4, 4]), device),
             inv_k: Tensor::from_data(TensorData::new(self.inv_k, [b, 4, 4]), device),
+            labels: self
+                .labels
+                .map(|v| Tensor::from_data(TensorData::new(v, [b, 1, h, w]), device)),
         }
     }
 }
@@ -227,6 +259,7 @@ impl SharedBatchBuilder {
                 target_pyramid,
                 k: Vec::with_capacity(16 * n),
                 inv_k: Vec::with_capacity(16 * n),
+                labels: layout.labels.then(|| Vec::with_capacity(n * h * w)),
             },
             layout,
             pushed: 0,
@@ -276,6 +309,10 @@ impl SharedBatchBuilder {
         })?;
         self.batch.k.extend(k.iter().flatten());
         self.batch.inv_k.extend(inv.iter().flatten());
+        if let Some(labels) = &mut self.batch.labels {
+            let plane = s.labels().expect("the layout has labels");
+            labels.extend(plane.labels_to_f32());
+        }
         self.batch.indices.push(s.index());
         self.pushed += 1;
         Ok(())
@@ -347,6 +384,7 @@ pub fn synthetic_batch(b: usize, h: usize, w: usize) -> HostBatch {
         inv_k: (0..b)
             .flat_map(|_| inv.iter().flatten().copied().collect::<Vec<_>>())
             .collect(),
+        labels: None,
     }
 }
 

@@ -226,7 +226,12 @@ pub fn decode_config(config: &TrainConfig) -> Result<DecodeConfig> {
         });
     }
     let (dataset, snippet) = crate::trainer::loader_options(config);
-    let mut c = DecodeConfig::from_options(config.data.path.clone(), &dataset, &snippet);
+    let mut c = DecodeConfig::from_options(
+        config.data.path.clone(),
+        &dataset,
+        &snippet,
+        config.data.semantic_labels,
+    );
     // A quarter of f32's bytes through shared memory; converted during the one copy.
     c.payload = Element::U8;
     Ok(c)

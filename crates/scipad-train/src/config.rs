@@ -58,6 +58,9 @@ pub struct DataConfig {
     /// Connect to `decoders` sidecars started under this pool name instead of starting
     /// them ("" = start our own).
     pub decoder_service: String,
+    /// Load each target frame's semantic labels (`scipad_data::labels`: KITTI Raw layout,
+    /// `<drive>/semantic/image_0X/<frame>.png`) for TriDepth's triplet loss.
+    pub semantic_labels: bool,
 }
 
 /// `[model]`: the networks.
@@ -523,6 +526,17 @@ impl TrainConfig {
                     "{} freezes the multi-frame framework's teacher; the single-frame \
                      DepthNet has none (set 0, or model.depth = manydepth)",
                     self.optim.freeze_teacher_epoch
+                ),
+            );
+        }
+        if self.data.semantic_labels && !(framework && self.loss.triplet_weight > 0.0) {
+            return bad(
+                "data.semantic_labels",
+                format!(
+                    "labels feed TriDepth's triplet loss, which needs a framework loss.preset \
+                     (scipad_release or tridepth) and loss.triplet_weight > 0 (got preset {:?}, \
+                     weight {})",
+                    self.loss.preset, self.loss.triplet_weight
                 ),
             );
         }

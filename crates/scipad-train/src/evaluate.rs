@@ -68,13 +68,11 @@ use scipad_eval::odometry::{
     OdometryError, OdometryReport, Pose, SnippetAte, MONODEPTH2_TRACK_LENGTH,
 };
 use scipad_eval::protocol::{evaluate_depth_predictions, DepthReport, Protocol};
-use scipad_geometry::pose::transformation_from_parameters;
-use scipad_model::pose_scipad::{ScipadPoseInput, SourceFrame};
 
 use crate::backend::open_device;
 use crate::batch::invert_4x4;
 use crate::config::{BackendKind, IntrinsicsConfig, PoseNetKind, TrainConfig};
-use crate::model::{PoseNet, ScipadModel};
+use crate::model::{DepthBranch, DepthQuery, PoseNet, ScipadModel};
 use crate::probe::load_checkpoint;
 use crate::TrainError;
 
@@ -406,6 +404,9 @@ pub struct CheckpointEvalOptions {
     /// Where `disp.npy` and the trajectories go.
     pub out: PathBuf,
     pub batch_size: usize,
+    /// Which network's depth is scored (the multi-frame student by default, when the
+    /// checkpoint has one; `--teacher` for the single-frame DepthNet).
+    pub depth_branch: DepthBranch,
 }
 
 /// One sequence's trajectory and its scores.
@@ -431,6 +432,9 @@ pub struct CheckpointReport {
     pub split: PathBuf,
     pub backend: String,
     pub pose_net: String,
+    /// The network whose depth was scored: `DepthNet`, `multi-frame student` or
+    /// `single-frame teacher`.
+    pub depth_network: String,
     pub height: u32,
     pub width: u32,
     /// Whether the data folder is the synthetic set (it has `poses_cam2.txt` files).
@@ -448,9 +452,10 @@ impl CheckpointReport {
     /// sequence.
     pub fn format_table(&self) -> String {
         let mut s = format!(
-            "checkpoint {} ({} PoseNet, {}x{}, backend {})\ndata {} split {}\n",
+            "checkpoint {} ({} PoseNet, depth from the {}, {}x{}, backend {})\ndata {} split {}\n",
             self.checkpoint.display(),
             self.pose_net,
+            self.depth_network,
             self.height,
             self.width,
             self.backend,
@@ -513,14 +518,63 @@ fn model_err(e: impl std::fmt::Display) -> EvalError {
     EvalError::Train(TrainError::Model(e.to_string()))
 }
 
-/// Monodepth2's scaled disparities (`disp_to_depth(disp)[0]`) of a batch, one map each.
+/// A [`DepthQuery`] for frames of one size: `frames0[i]`, its frame −1 (`None` at the start
+/// of a sequence) and its intrinsics at that size.
+///
+/// # Errors
+/// Singular intrinsics, lists of different lengths.
+pub(crate) fn depth_query(
+    frames0: &[&Rgb8Image],
+    previous: &[Option<&Rgb8Image>],
+    k: &[[[f32; 4]; 4]],
+    device: &Device,
+) -> Result<DepthQuery> {
+    if previous.len() != frames0.len() || k.len() != frames0.len() {
+        return Err(EvalError::Invalid(format!(
+            "internal: {} frames, {} previous frames, {} intrinsics",
+            frames0.len(),
+            previous.len(),
+            k.len()
+        )));
+    }
+    let b = frames0.len();
+    let matrices = |ms: &[[[f32; 4]; 4]]| {
+        let flat: Vec<f32> = ms.iter().flatten().flatten().copied().collect();
+        Tensor::<3>::from_data(TensorData::new(flat, [b, 4, 4]), device)
+    };
+    let inv = k
+        .iter()
+        .map(|m| {
+            invert_4x4(m).ok_or_else(|| EvalError::Invalid(format!("singular intrinsics {m:?}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let no_previous: Vec<bool> = previous.iter().map(Option::is_none).collect();
+    let previous = (!no_previous.iter().all(|&m| m)).then(|| {
+        let lookups: Vec<&Rgb8Image> = previous
+            .iter()
+            .zip(frames0)
+            .map(|(p, f)| p.unwrap_or(f))
+            .collect();
+        frames_tensor(&lookups, device)
+    });
+    Ok(DepthQuery {
+        frame0: frames_tensor(frames0, device),
+        previous,
+        no_previous,
+        k: matrices(k),
+        inv_k: matrices(&inv),
+    })
+}
+
+/// Monodepth2's scaled disparities (`disp_to_depth(disp)[0]`) of a batch from `branch`
+/// (see [`ScipadModel::predict_depth`]), one map each.
 pub(crate) fn scaled_disparities(
     model: &ScipadModel,
-    images: Tensor<4>,
+    query: DepthQuery,
+    branch: DepthBranch,
 ) -> Result<Vec<DepthImage>> {
-    let [b, _, h, w] = images.dims();
-    let disp = model.depth.forward(images).map_err(model_err)?.disp[0].clone();
-    let scaled = model.depth.depth(disp).scaled_disp; // [B, 1, H, W]
+    let [b, _, h, w] = query.frame0.dims();
+    let scaled = model.predict_depth(query, branch)?.scaled_disp; // [B, 1, H, W]
     let data: Vec<f32> = scaled.into_data().iter::<f32>().collect();
     Ok(data
         .chunks_exact(h * w)
@@ -541,33 +595,20 @@ pub(crate) fn relative_poses(
     k: &[[f32; 4]; 4],
 ) -> Result<Vec<Pose>> {
     let b = first.dims()[0];
-    let (pose, invert) = match &model.pose {
-        PoseNet::Baseline(net) => (net.forward_pair(first, second).map_err(model_err)?, false),
-        PoseNet::Scipad(net) => {
-            let device = first.device();
+    let device = first.device();
+    // The SCIPaD PoseNet back-projects frame k with its DepthNet depth.
+    let depth0 = match &model.pose {
+        PoseNet::Scipad(_) => {
             let disp = model.depth.forward(first.clone()).map_err(model_err)?.disp[0].clone();
-            let depth0 = model.depth.depth(disp).depth;
-            let inv = invert_4x4(k)
-                .ok_or_else(|| EvalError::Invalid(format!("singular intrinsics {k:?}")))?;
-            let flat: Vec<f32> = (0..b).flat_map(|_| inv.iter().flatten().copied()).collect();
-            let inv_k = Tensor::<3>::from_data(TensorData::new(flat, [b, 4, 4]), &device);
-            let out = net
-                .forward(ScipadPoseInput {
-                    frame0: first,
-                    source: second,
-                    source_frame: SourceFrame::Next,
-                    depth0,
-                    inv_k,
-                })
-                .map_err(model_err)?;
-            (out.pose, out.invert)
+            model.depth.depth(disp).depth
         }
+        PoseNet::Baseline(_) => first.zeros_like().slice([0..b, 0..1]),
     };
-    let t = transformation_from_parameters(
-        pose.axisangle.reshape([b, 3]),
-        pose.translation.reshape([b, 3]),
-        invert,
-    );
+    let inv =
+        invert_4x4(k).ok_or_else(|| EvalError::Invalid(format!("singular intrinsics {k:?}")))?;
+    let flat: Vec<f32> = (0..b).flat_map(|_| inv.iter().flatten().copied()).collect();
+    let inv_k = Tensor::<3>::from_data(TensorData::new(flat, [b, 4, 4]), &device);
+    let t = model.source_transform(first, second, 1, depth0, inv_k, None)?;
     let m: Vec<f32> = t.into_data().iter::<f32>().collect();
     Ok(m.chunks_exact(16)
         .map(|c| {
@@ -718,7 +759,10 @@ fn make3d_predictions(
             })
             .collect::<Result<Vec<Rgb8Image>>>()?;
         let refs: Vec<&Rgb8Image> = frames.iter().collect();
-        preds.extend(scaled_disparities(model, frames_tensor(&refs, device))?);
+        // Single pictures: the single-frame DepthNet (which reads no intrinsics).
+        let k = scaled_k(&NormalisedIntrinsics::MONODEPTH2, w, h, false);
+        let query = depth_query(&refs, &vec![None; refs.len()], &vec![k; refs.len()], device)?;
+        preds.extend(scaled_disparities(model, query, DepthBranch::Teacher)?);
     }
     Ok((preds, gt))
 }
@@ -774,6 +818,12 @@ pub fn evaluate_checkpoint(
             PoseNetKind::Scipad => "scipad".into(),
             PoseNetKind::Baseline => "baseline".into(),
         },
+        depth_network: match (model.multi.is_some(), model.uses_student(opts.depth_branch)) {
+            (false, _) => "DepthNet",
+            (true, true) => "multi-frame student",
+            (true, false) => "single-frame teacher",
+        }
+        .into(),
         height: h,
         width: w,
         synthetic: false,
@@ -806,6 +856,13 @@ pub fn evaluate_checkpoint(
              (Lanczos), depth resized to the 21x305 cropped ground truth (nearest), \
              0 < gt < 70 m, predictions capped at 70 m (Godard's script, monodepth2 issue #89)"
         ));
+        if model.multi.is_some() {
+            report.depth_network = "single-frame teacher".into();
+            report.notes.push(
+                "Make3D has single pictures, no frame -1: depth from the single-frame DepthNet"
+                    .into(),
+            );
+        }
     } else if opts.depth {
         let Some(Split::Raw(lines)) = &split else {
             return Err(EvalError::Invalid(format!(
@@ -818,18 +875,38 @@ pub fn evaluate_checkpoint(
         report.synthetic = lines
             .first()
             .is_some_and(|l| source.read(&format!("{}/poses_cam2.txt", l.folder)).is_ok());
-        let mut ds_opts = dataset_options(&config, DatasetKind::KittiRaw, &opts.split);
-        ds_opts.offsets = vec![0];
-        let dataset: Arc<dyn Dataset> = Arc::from(open_dataset(&opts.data, &ds_opts)?);
-        let loader = SnippetLoader::new(
-            dataset,
-            SnippetOptions {
-                height: h,
-                width: w,
-                augment: false,
-                seed: 0,
-            },
-        )?;
+        let student = model.uses_student(opts.depth_branch);
+        let open_loader = |offsets: Vec<i32>| -> Result<SnippetLoader> {
+            let mut ds_opts = dataset_options(&config, DatasetKind::KittiRaw, &opts.split);
+            ds_opts.offsets = offsets;
+            let dataset: Arc<dyn Dataset> = Arc::from(open_dataset(&opts.data, &ds_opts)?);
+            Ok(SnippetLoader::new(
+                dataset,
+                SnippetOptions {
+                    height: h,
+                    width: w,
+                    augment: false,
+                    seed: 0,
+                },
+            )?)
+        };
+        let loader = open_loader(vec![0])?;
+        // The student also reads frame −1 (same split, same line order; missing at the
+        // start of a drive, where the single-frame sample is used).
+        let with_previous = if student {
+            Some(open_loader(vec![0, -1])?)
+        } else {
+            None
+        };
+        let load = |i: usize| -> Result<scipad_data::snippet::Sample> {
+            if let Some(l) = &with_previous {
+                match l.load(i) {
+                    Err(DataError::MissingFrame { offset: -1, .. }) => {}
+                    other => return Ok(other?),
+                }
+            }
+            Ok(loader.load(i)?)
+        };
         let gt_kind = match opts.protocol {
             Protocol::Eigen => GroundTruth::Velodyne(opts.velo_depth),
             Protocol::Benchmark => GroundTruth::Improved,
@@ -842,12 +919,13 @@ pub fn evaluate_checkpoint(
             opts.split.display()
         ));
         let mut preds = Vec::with_capacity(loader.len());
+        let mut without_previous = 0usize;
         for start in (0..loader.len()).step_by(batch) {
             let idx: Vec<usize> = (start..(start + batch).min(loader.len())).collect();
             let samples = idx
                 .par_iter()
-                .map(|&i| loader.load(i))
-                .collect::<std::result::Result<Vec<_>, _>>()?;
+                .map(|&i| load(i))
+                .collect::<Result<Vec<_>>>()?;
             for (s, i) in samples.iter().zip(&idx) {
                 if s.id != lines[*i].to_line() {
                     return Err(EvalError::Invalid(format!(
@@ -859,7 +937,28 @@ pub fn evaluate_checkpoint(
                 }
             }
             let frames: Vec<&Rgb8Image> = samples.iter().map(|s| &s.frames[0]).collect();
-            preds.extend(scaled_disparities(&model, frames_tensor(&frames, &device))?);
+            let previous: Vec<Option<&Rgb8Image>> = samples
+                .iter()
+                .map(|s| {
+                    s.offsets
+                        .iter()
+                        .position(|&o| o == -1)
+                        .map(|j| &s.frames[j])
+                })
+                .collect();
+            without_previous += previous.iter().filter(|p| p.is_none()).count();
+            let k: Vec<[[f32; 4]; 4]> = samples.iter().map(|s| s.k).collect();
+            let query = depth_query(&frames, &previous, &k, &device)?;
+            preds.extend(scaled_disparities(&model, query, opts.depth_branch)?);
+        }
+        if student {
+            report.notes.push(format!(
+                "depth from the multi-frame student, matched against frame -1 with the \
+                 PoseNet's pose at the checkpoint's depth-bin range; {without_previous} of {} \
+                 frames have no frame -1 (first of a drive) and get the empty cost volume of \
+                 the zero-pose augmentation (`--teacher` scores the single-frame DepthNet)",
+                preds.len()
+            ));
         }
         let gt = export_ground_truth(source.as_ref(), lines, gt_kind)?;
         let depth = evaluate_depth_predictions(&preds, &gt, opts.protocol, opts.median_scaling)

@@ -40,11 +40,11 @@ use scipad_eval::resize::resize_linear;
 use crate::backend::open_device;
 use crate::config::{BackendKind, TrainConfig};
 use crate::evaluate::{
-    chain_relative_poses, export_ground_truth, frames_tensor, load_checkpoint_config,
+    chain_relative_poses, depth_query, export_ground_truth, frames_tensor, load_checkpoint_config,
     relative_poses, scaled_disparities, CheckpointEvalOptions, CheckpointReport, EvalError, Result,
     DEFAULT_EVAL_BATCH,
 };
-use crate::model::ScipadModel;
+use crate::model::{DepthBranch, ScipadModel};
 use crate::probe::load_checkpoint;
 
 /// A checkpoint loaded for inference.
@@ -114,16 +114,43 @@ impl Inference {
             .collect()
     }
 
-    /// DepthNet on each frame (any sizes), in batches of [`Self::batch_size`]; the maps come
-    /// back at each frame's size (see the module docs).
-    pub fn depth(&self, frames: &[&Rgb8Image]) -> Result<Vec<DepthPrediction>> {
+    /// Depth of each frame (any sizes), in batches of [`Self::batch_size`]; the maps come
+    /// back at each frame's size (see the module docs). `frames` are in temporal order: the
+    /// multi-frame student (unless `branch` is the teacher) matches each against the one
+    /// before it, the first against `before` (`None`: the start of the sequence, an empty
+    /// cost volume), with `intrinsics` (fractions of width/height).
+    pub fn depth(
+        &self,
+        frames: &[&Rgb8Image],
+        before: Option<&Rgb8Image>,
+        intrinsics: &NormalisedIntrinsics,
+        branch: DepthBranch,
+    ) -> Result<Vec<DepthPrediction>> {
+        let (h, w) = self.size();
+        let k = scaled_k(intrinsics, w, h, false);
+        let student = self.model.uses_student(branch);
+        let mut previous = match before {
+            Some(f) if student => Some(self.resized(&[f])?.remove(0)),
+            _ => None,
+        };
         let mut out = Vec::with_capacity(frames.len());
         for chunk in frames.chunks(self.batch_size.max(1)) {
             let small = self.resized(chunk)?;
             let refs: Vec<&Rgb8Image> = small.iter().collect();
-            let disps = scaled_disparities(&self.model, frames_tensor(&refs, &self.device))?;
+            let lookups: Vec<Option<&Rgb8Image>> = if student {
+                std::iter::once(previous.as_ref())
+                    .chain(refs[..refs.len() - 1].iter().map(|f| Some(*f)))
+                    .collect()
+            } else {
+                vec![None; refs.len()]
+            };
+            let query = depth_query(&refs, &lookups, &vec![k; refs.len()], &self.device)?;
+            let disps = scaled_disparities(&self.model, query, branch)?;
             for (d, f) in disps.into_iter().zip(chunk) {
                 out.push(native_prediction(d, f.height as usize, f.width as usize));
+            }
+            if student {
+                previous = small.last().cloned();
             }
         }
         Ok(out)
@@ -259,6 +286,8 @@ pub struct InferOptions {
     /// Run the PoseNet over the frames and write `trajectory.txt` (a folder only).
     pub trajectory: bool,
     pub batch_size: usize,
+    /// The multi-frame student (frames of a folder are a sequence) or the teacher.
+    pub depth_branch: DepthBranch,
 }
 
 /// One written frame.
@@ -307,8 +336,25 @@ pub fn run_infer(opts: &InferOptions, progress: &mut dyn FnMut(&str)) -> Result<
         inf.size().1,
         inf.backend.name()
     ));
+    // The camera: the folder's intrinsics.json, else Monodepth2's KITTI K (the student's
+    // cost volume and the SCIPaD PoseNet back-project with it).
+    let json = opts.input.join("intrinsics.json");
+    let (intrinsics, intrinsics_source) = if json.is_file() {
+        (
+            scipad_data::own_frames::read_intrinsics(&json)?,
+            json.display().to_string(),
+        )
+    } else {
+        (
+            NormalisedIntrinsics::MONODEPTH2,
+            "Monodepth2's KITTI K (fx 0.58, fy 1.92, cx = cy = 0.5 of the size); put an \
+             intrinsics.json in the folder for your camera's"
+                .to_string(),
+        )
+    };
     let mut written = Vec::with_capacity(files.len());
     let mut kept: Vec<Rgb8Image> = Vec::new();
+    let mut before: Option<Rgb8Image> = None;
     let mut names = std::collections::HashSet::new();
     for chunk in files.chunks(inf.batch_size) {
         let frames = chunk
@@ -316,7 +362,7 @@ pub fn run_infer(opts: &InferOptions, progress: &mut dyn FnMut(&str)) -> Result<
             .map(|p| Ok(decode_file(p)?))
             .collect::<Result<Vec<Rgb8Image>>>()?;
         let refs: Vec<&Rgb8Image> = frames.iter().collect();
-        let preds = inf.depth(&refs)?;
+        let preds = inf.depth(&refs, before.as_ref(), &intrinsics, opts.depth_branch)?;
         for ((path, frame), pred) in chunk.iter().zip(&frames).zip(&preds) {
             let stem = path
                 .file_stem()
@@ -350,6 +396,7 @@ pub fn run_infer(opts: &InferOptions, progress: &mut dyn FnMut(&str)) -> Result<
         if opts.trajectory {
             kept.extend(inf.resized(&refs)?);
         }
+        before = frames.last().cloned();
         progress(&format!("depth: {}/{} frames", written.len(), files.len()));
     }
     let mut summary = InferSummary {
@@ -359,27 +406,13 @@ pub fn run_infer(opts: &InferOptions, progress: &mut dyn FnMut(&str)) -> Result<
         intrinsics: None,
     };
     if opts.trajectory {
-        let json = opts.input.join("intrinsics.json");
-        let (intr, source) = if json.is_file() {
-            (
-                scipad_data::own_frames::read_intrinsics(&json)?,
-                json.display().to_string(),
-            )
-        } else {
-            (
-                NormalisedIntrinsics::MONODEPTH2,
-                "Monodepth2's KITTI K (fx 0.58, fy 1.92, cx = cy = 0.5 of the size); put an \
-                 intrinsics.json in the folder for your camera's"
-                    .to_string(),
-            )
-        };
         let refs: Vec<&Rgb8Image> = kept.iter().collect();
-        let poses = inf.trajectory(&refs, &intr)?;
+        let poses = inf.trajectory(&refs, &intrinsics)?;
         let path = opts.out.join("trajectory.txt");
         write_kitti_poses(&path, &poses)?;
         progress(&format!("trajectory: {} poses", poses.len()));
         summary.trajectory = Some(path);
-        summary.intrinsics = Some(source);
+        summary.intrinsics = Some(intrinsics_source);
     }
     Ok(summary)
 }

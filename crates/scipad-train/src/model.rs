@@ -4,11 +4,15 @@
 use std::path::Path;
 
 use burn::module::Module;
-use burn::tensor::Device;
-use scipad_model::depth_net::{DepthNet, DepthNetConfig};
-use scipad_model::manydepth::{ManyDepthNet, ManyDepthNetConfig};
+use burn::tensor::{Device, Tensor, TensorData};
+use scipad_geometry::pose::transformation_from_parameters;
+use scipad_model::depth_net::{DepthNet, DepthNetConfig, ScaledDisparity};
+use scipad_model::manydepth::{LookupFrame, ManyDepthInput, ManyDepthNet, ManyDepthNetConfig};
 use scipad_model::pose_baseline::{BaselinePoseNet, BaselinePoseNetConfig};
-use scipad_model::pose_scipad::{ScipadPoseNet, ScipadPoseNetConfig, TableVAblation};
+use scipad_model::pose_scipad::{
+    Frame0Features, ScipadPoseInput, ScipadPoseNet, ScipadPoseNetConfig, SourceFrame,
+    TableVAblation,
+};
 use scipad_model::pretrained::load_resnet_weights;
 use scipad_model::resnet::ModelSize;
 
@@ -34,6 +38,171 @@ pub struct ScipadModel {
     pub pose: PoseNet,
     /// ManyDepth's multi-frame student (`model.depth = manydepth`).
     pub multi: Option<ManyDepthNet>,
+}
+
+/// Which network predicts depth when a model is evaluated or run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DepthBranch {
+    /// The multi-frame student when the model has one (what SCIPaD, ManyDepth and TriDepth
+    /// report), else the single-frame DepthNet.
+    #[default]
+    Student,
+    /// The single-frame DepthNet (the teacher of the multi-frame framework).
+    Teacher,
+}
+
+/// What a depth prediction of frame 0 reads: the frame and, for the multi-frame student,
+/// the previous frame and the intrinsics at the frame's size.
+#[derive(Debug, Clone)]
+pub struct DepthQuery {
+    /// Frame 0, `[B, 3, H, W]` in [0, 1].
+    pub frame0: Tensor<4>,
+    /// Frame −1 per sample, `[B, 3, H, W]`; `None` when no sample has one.
+    pub previous: Option<Tensor<4>>,
+    /// The samples whose frame −1 does not exist (the first frame of a sequence); their
+    /// slot of `previous` may hold anything of the right size (frame 0, say). The student
+    /// sees the empty cost volume its zero-pose augmentation trains it for: a zero pose.
+    pub no_previous: Vec<bool>,
+    /// `[B, 4, 4]` at `H × W`.
+    pub k: Tensor<3>,
+    /// `[B, 4, 4]`.
+    pub inv_k: Tensor<3>,
+}
+
+fn model_err(e: &dyn std::fmt::Display) -> TrainError {
+    TrainError::Model(e.to_string())
+}
+
+impl ScipadModel {
+    /// Whether depth comes from the multi-frame student under `branch`.
+    pub fn uses_student(&self, branch: DepthBranch) -> bool {
+        self.multi.is_some() && branch == DepthBranch::Student
+    }
+
+    /// Frame 0 → `source` transform (`[B, 4, 4]`, the warp's `T`) from the PoseNet, for a
+    /// source at `offset` (negative: the pair is inverted, as Monodepth2 does). `depth0`
+    /// and `inv_k` feed the SCIPaD PoseNet; `frame0_features` are its frozen branch's
+    /// features of frame 0 when already computed.
+    ///
+    /// # Errors
+    /// A model error (shapes).
+    pub fn source_transform(
+        &self,
+        frame0: Tensor<4>,
+        source: Tensor<4>,
+        offset: i32,
+        depth0: Tensor<4>,
+        inv_k: Tensor<3>,
+        frame0_features: Option<&Frame0Features>,
+    ) -> Result<Tensor<3>> {
+        let b = frame0.dims()[0];
+        let (pose, invert) = match &self.pose {
+            PoseNet::Baseline(net) => {
+                let pose = if offset < 0 {
+                    net.forward_pair(source, frame0)
+                } else {
+                    net.forward_pair(frame0, source)
+                }
+                .map_err(|e| model_err(&e))?;
+                (pose, offset < 0)
+            }
+            PoseNet::Scipad(net) => {
+                let out = net
+                    .forward_with(
+                        ScipadPoseInput {
+                            frame0,
+                            source,
+                            source_frame: if offset < 0 {
+                                SourceFrame::Previous
+                            } else {
+                                SourceFrame::Next
+                            },
+                            depth0,
+                            inv_k,
+                        },
+                        frame0_features,
+                    )
+                    .map_err(|e| model_err(&e))?;
+                (out.pose, out.invert)
+            }
+        };
+        Ok(transformation_from_parameters(
+            pose.axisangle.reshape([b, 3]),
+            pose.translation.reshape([b, 3]),
+            invert,
+        ))
+    }
+
+    /// Frame 0's scale-0 depth from `branch`: the DepthNet alone, or (the student) the
+    /// DepthNet's depth → the PoseNet's pose of frame −1 → the cost volume over frame −1
+    /// at the checkpoint's adaptive depth range → the multi-frame network, as ManyDepth's
+    /// `evaluate_depth.py` runs it. Use a validation copy (`model.valid()`).
+    ///
+    /// # Errors
+    /// A model error (shapes, an invalid depth range).
+    pub fn predict_depth(&self, query: DepthQuery, branch: DepthBranch) -> Result<ScaledDisparity> {
+        let DepthQuery {
+            frame0,
+            previous,
+            no_previous,
+            k,
+            inv_k,
+        } = query;
+        let teacher = self
+            .depth
+            .forward(frame0.clone())
+            .map_err(|e| model_err(&e))?
+            .disp[0]
+            .clone();
+        let teacher = self.depth.depth(teacher);
+        let Some(multi) = self.multi.as_ref().filter(|_| self.uses_student(branch)) else {
+            return Ok(teacher);
+        };
+        let lookup = match previous {
+            Some(previous) => {
+                let pose = self.source_transform(
+                    frame0.clone(),
+                    previous.clone(),
+                    -1,
+                    teacher.depth,
+                    inv_k.clone(),
+                    None,
+                )?;
+                let pose = if no_previous.iter().any(|&m| m) {
+                    let keep: Vec<f32> = no_previous
+                        .iter()
+                        .map(|&m| if m { 0.0 } else { 1.0 })
+                        .collect();
+                    let b = keep.len();
+                    let keep =
+                        Tensor::<3>::from_data(TensorData::new(keep, [b, 1, 1]), &k.device());
+                    pose * keep
+                } else {
+                    pose
+                };
+                LookupFrame {
+                    image: previous,
+                    pose,
+                }
+            }
+            None => LookupFrame {
+                image: frame0.clone(),
+                pose: k.zeros_like(),
+            },
+        };
+        let range = multi.depth_bin_tracker();
+        let out = multi
+            .forward(ManyDepthInput {
+                image: frame0,
+                lookups: vec![lookup],
+                k,
+                inv_k,
+                min_depth_bin: range.min_depth,
+                max_depth_bin: range.max_depth,
+            })
+            .map_err(|e| model_err(&e))?;
+        Ok(multi.depth(out.disp[0].clone()))
+    }
 }
 
 impl ModelConfig {

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::store::ModuleRecord;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::Device;
 use scipad_data::depth_png::read_depth_png;
 use scipad_data::snippet::Sample;
 use scipad_eval::depth::{evaluate_depth_map, mean_errors, DepthErrors};
@@ -17,32 +17,40 @@ use scipad_eval::depth::{evaluate_depth_map, mean_errors, DepthErrors};
 use crate::checkpoint::{read_store_checkpoint, StepChoice, CONFIG_PART, MODEL_PART};
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
-use crate::model::{build_model, ScipadModel};
+use crate::evaluate::depth_query;
+use crate::model::{build_model, DepthBranch, DepthQuery, ScipadModel};
 
 /// Depth in metres of frame 0 of each sample, `[H · W]` per sample, from the un-augmented
-/// frames. `model` should be a validation copy (`model.valid()`).
+/// frames and `branch`: the multi-frame student, when the model has one, matches frame 0
+/// against the sample's frame −1 (an empty cost volume when it has none). `model` should be
+/// a validation copy (`model.valid()`).
 pub fn predict_depth(
     model: &ScipadModel,
     samples: &[Sample],
     device: &Device,
+    branch: DepthBranch,
 ) -> Result<Vec<Vec<f32>>> {
     let mut out = Vec::with_capacity(samples.len());
     for s in samples {
-        let t = s.offsets.iter().position(|&o| o == 0).unwrap_or(0);
-        let (h, w) = s.size();
-        let image = Tensor::<4>::from_data(
-            TensorData::new(s.frames[t].to_chw_f32(), [1, 3, h as usize, w as usize]),
-            device,
-        );
-        let disp = model
-            .depth
-            .forward(image)
-            .map_err(|e| TrainError::Model(e.to_string()))?
-            .disp;
-        let depth = model.depth.depth(disp[0].clone()).depth;
+        let depth = model.predict_depth(sample_query(s, device)?, branch)?.depth;
         out.push(depth.into_data().iter::<f32>().collect());
     }
     Ok(out)
+}
+
+/// A one-sample [`DepthQuery`] from a sample's un-augmented frames 0 and −1 (if present).
+///
+/// # Errors
+/// Singular intrinsics.
+pub fn sample_query(s: &Sample, device: &Device) -> Result<DepthQuery> {
+    let at = |offset: i32| s.offsets.iter().position(|&o| o == offset);
+    depth_query(
+        &[&s.frames[at(0).unwrap_or(0)]],
+        &[at(-1).map(|i| &s.frames[i])],
+        &[s.k],
+        device,
+    )
+    .map_err(|e| TrainError::Batch(format!("{}: {e}", s.id)))
 }
 
 /// The ground-truth PNG of a snippet id `"<date>/<drive> <frame> <l|r>"` under `root`.
@@ -63,7 +71,7 @@ pub fn ground_truth_path(root: &Path, id: &str) -> Option<PathBuf> {
     )
 }
 
-/// Median-scaled depth errors (Monodepth2's protocol, no crop) of `model` on un-augmented,
+/// Median-scaled depth errors (Monodepth2's protocol, no crop) of `model`'s `branch` on un-augmented,
 /// un-flipped `samples`, against the ground truth under `root`. The ground truth must have
 /// the training size.
 ///
@@ -74,8 +82,9 @@ pub fn depth_errors(
     samples: &[Sample],
     root: &Path,
     device: &Device,
+    branch: DepthBranch,
 ) -> Result<DepthErrors> {
-    let preds = predict_depth(model, samples, device)?;
+    let preds = predict_depth(model, samples, device, branch)?;
     let mut per_image = Vec::new();
     for (s, pred) in samples.iter().zip(&preds) {
         let path = ground_truth_path(root, &s.id).ok_or_else(|| {

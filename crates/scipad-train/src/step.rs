@@ -18,9 +18,7 @@
 
 use burn::optim::GradientsParams;
 use burn::tensor::{Distribution, Tensor, TensorData};
-use scipad_geometry::pose::transformation_from_parameters;
 use scipad_model::manydepth::{LookupFrame, ManyDepthInput};
-use scipad_model::pose_scipad::{ScipadPoseInput, SourceFrame};
 use scipad_objective::framework::{
     BranchInputs, FrameworkLossConfig, FrameworkLossInputs, FrameworkLossOutput,
 };
@@ -184,7 +182,6 @@ impl TrainStep {
         target: usize,
         depth0: Tensor<4>,
     ) -> Result<Poses> {
-        let b = batch.k.dims()[0];
         let mut poses = Poses {
             offsets: Vec::new(),
             sources: Vec::new(),
@@ -201,43 +198,14 @@ impl TrainStep {
             if offset == 0 {
                 continue;
             }
-            let frame0 = batch.frames_aug[target].clone();
-            let source = batch.frames_aug[i].clone();
-            let (pose, invert) = match &model.pose {
-                PoseNet::Baseline(net) => {
-                    let pose = if offset < 0 {
-                        net.forward_pair(source, frame0)
-                    } else {
-                        net.forward_pair(frame0, source)
-                    }
-                    .map_err(|e| model_err(&e))?;
-                    (pose, offset < 0)
-                }
-                PoseNet::Scipad(net) => {
-                    let out = net
-                        .forward_with(
-                            ScipadPoseInput {
-                                frame0,
-                                source,
-                                source_frame: if offset < 0 {
-                                    SourceFrame::Previous
-                                } else {
-                                    SourceFrame::Next
-                                },
-                                depth0: depth0.clone(),
-                                inv_k: batch.inv_k.clone(),
-                            },
-                            frame0_features.as_ref(),
-                        )
-                        .map_err(|e| model_err(&e))?;
-                    (out.pose, out.invert)
-                }
-            };
-            poses.transforms.push(transformation_from_parameters(
-                pose.axisangle.reshape([b, 3]),
-                pose.translation.reshape([b, 3]),
-                invert,
-            ));
+            poses.transforms.push(model.source_transform(
+                batch.frames_aug[target].clone(),
+                batch.frames_aug[i].clone(),
+                offset,
+                depth0.clone(),
+                batch.inv_k.clone(),
+                frame0_features.as_ref(),
+            )?);
             poses.sources.push(batch.frames[i].clone());
             poses.offsets.push(offset);
         }
@@ -416,8 +384,8 @@ impl TrainStep {
         step: u64,
     ) -> Result<(GradientsParams, StepMetrics)> {
         if self.framework.is_some() {
-            // The framework without labels (batches carry none yet): no triplet loss.
-            return self.gradients_with_labels(model, batch, None, step);
+            // The batch's labels (if any) turn TriDepth's triplet loss on.
+            return self.gradients_with_labels(model, batch, batch.labels.clone(), step);
         }
         let out = self.forward(model, batch)?;
         let metrics = read_metrics(&out);
@@ -581,6 +549,7 @@ mod tests {
             target_pyramid: None,
             k: Tensor::from_data(TensorData::new(k, [b, 4, 4]), device),
             inv_k: Tensor::from_data(TensorData::new(inv_k, [b, 4, 4]), device),
+            labels: None,
         }
     }
 

@@ -459,7 +459,7 @@ pub fn open_training_data(config: &TrainConfig) -> Result<Arc<SnippetLoader>> {
     }
     let (options, snippet) = loader_options(config);
     let dataset: Arc<dyn Dataset> = Arc::from(open_dataset(&d.path, &options)?);
-    let loader = SnippetLoader::new(dataset, snippet)?;
+    let loader = SnippetLoader::new(dataset, snippet)?.with_labels(d.semantic_labels);
     Ok(Arc::new(loader))
 }
 

@@ -65,6 +65,8 @@ pub struct WatchOptions {
     pub velo_depth: VeloDepth,
     pub align: Alignment,
     pub batch_size: usize,
+    /// The student or the teacher of multi-frame checkpoints.
+    pub depth_branch: crate::model::DepthBranch,
     /// Also render report.html + report.md with this many depth samples.
     pub report_samples: Option<usize>,
     /// Time between polls.
@@ -333,6 +335,7 @@ fn run_evaluation(
         align: options.align,
         out: out.to_path_buf(),
         batch_size: options.batch_size,
+        depth_branch: options.depth_branch,
     };
     let evaluating = std::time::Instant::now();
     let report = evaluate_checkpoint(&opts, &mut |m| tracing::debug!("{m}"))?;

@@ -362,6 +362,7 @@ mod overfit {
     use scipad_train::backend::open_device;
     use scipad_train::batch::HostBatch;
     use scipad_train::config::{BackendKind, PoseNetKind};
+    use scipad_train::model::DepthBranch;
     use scipad_train::probe::depth_errors;
     use scipad_train::trainer::Trainer;
     use scipad_train::TrainConfig;
@@ -411,7 +412,14 @@ mod overfit {
         let device = open_device(BackendKind::Flex).unwrap();
         let (mut trainer, _) = Trainer::new(config, &device).unwrap();
         use burn::module::Module;
-        let before = depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
+        let before = depth_errors(
+            &trainer.model().valid(),
+            &samples,
+            dir.path(),
+            &device,
+            DepthBranch::Student,
+        )
+        .unwrap();
         let mut photometric = Vec::new();
         let every: usize = std::env::var("SCIPAD_OVERFIT_PROBE_EVERY")
             .ok()
@@ -420,10 +428,22 @@ mod overfit {
         for i in 0..steps {
             photometric.push(trainer.train_step(&batch, lr).unwrap().photometric);
             if every > 0 && (i + 1) % every == 0 {
-                let eval =
-                    depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
-                let train_bn =
-                    depth_errors(trainer.model(), &samples, dir.path(), trainer.device()).unwrap();
+                let eval = depth_errors(
+                    &trainer.model().valid(),
+                    &samples,
+                    dir.path(),
+                    &device,
+                    DepthBranch::Student,
+                )
+                .unwrap();
+                let train_bn = depth_errors(
+                    trainer.model(),
+                    &samples,
+                    dir.path(),
+                    trainer.device(),
+                    DepthBranch::Student,
+                )
+                .unwrap();
                 eprintln!(
                     "step {}: photometric {:.4} abs rel eval-BN {:.4} train-BN {:.4}",
                     i + 1,
@@ -433,7 +453,14 @@ mod overfit {
                 );
             }
         }
-        let after = depth_errors(&trainer.model().valid(), &samples, dir.path(), &device).unwrap();
+        let after = depth_errors(
+            &trainer.model().valid(),
+            &samples,
+            dir.path(),
+            &device,
+            DepthBranch::Student,
+        )
+        .unwrap();
         eprintln!(
             "{pose_net}: photometric {photometric:?}\nabs rel {:.4} -> {:.4}, a1 {:.3} -> {:.3}",
             before.abs_rel, after.abs_rel, before.a1, after.a1

@@ -94,6 +94,10 @@ struct InferArgs {
     /// Frames per forward pass.
     #[arg(long, default_value_t = scipad_train::evaluate::DEFAULT_EVAL_BATCH)]
     batch_size: usize,
+    /// Depth from the single-frame DepthNet (the teacher) of a multi-frame checkpoint; by
+    /// default its multi-frame student matches each frame against the one before it.
+    #[arg(long)]
+    teacher: bool,
 }
 
 #[derive(clap::Args)]
@@ -220,6 +224,11 @@ fn infer(args: InferArgs) -> Result<()> {
         backend,
         trajectory: args.trajectory,
         batch_size: args.batch_size,
+        depth_branch: if args.teacher {
+            scipad_train::model::DepthBranch::Teacher
+        } else {
+            scipad_train::model::DepthBranch::Student
+        },
     };
     let summary = scipad_train::infer::run_infer(&opts, &mut |m| eprintln!("{m}"))?;
     for f in &summary.frames {

@@ -188,18 +188,16 @@ fn decoder_children(pid: u32) -> Vec<u32> {
     out
 }
 
-fn sample_config(data: &Path) -> TrainConfig {
-    let mut c = TrainConfig::load(
-        None,
-        &[
-            format!("data.path=\"{}\"", data.display()),
-            "data.height=64".into(),
-            "data.width=160".into(),
-            "data.intrinsics=\"calibration\"".into(),
-            "run.seed=7".into(),
-        ],
-    )
-    .unwrap();
+fn sample_config(data: &Path, extra: &[&str]) -> TrainConfig {
+    let mut args = vec![
+        format!("data.path=\"{}\"", data.display()),
+        "data.height=64".into(),
+        "data.width=160".into(),
+        "data.intrinsics=\"calibration\"".into(),
+        "run.seed=7".into(),
+    ];
+    args.extend(extra.iter().map(|a| a.to_string()));
+    let mut c = TrainConfig::load(None, &args).unwrap();
     c.data.loader_threads = 1;
     c
 }
@@ -224,6 +222,11 @@ fn assert_same_batch(a: &HostBatch, b: &HostBatch) {
     }
     assert_eq!(bits(&a.k), bits(&b.k));
     assert_eq!(bits(&a.inv_k), bits(&b.inv_k));
+    assert!(
+        a.labels.as_deref().map(bits) == b.labels.as_deref().map(bits),
+        "labels of {:?}",
+        a.indices
+    );
 }
 
 /// Every batch of a source over `groups`, with its tag; the error that ends it, if any.
@@ -246,7 +249,14 @@ fn drain(
 fn decoded_batches_are_the_in_process_batches_bit_for_bit() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth(dir.path());
-    let config = sample_config(&data);
+    // With the synthetic set's semantic labels, which travel as a plane of class ids.
+    let config = sample_config(
+        &data,
+        &[
+            "loss.preset=\"scipad_release\"",
+            "data.semantic_labels=true",
+        ],
+    );
     let loader = scipad_train::trainer::open_training_data(&config).unwrap();
     assert_eq!(loader.len(), 6);
     // Overlapping groups in no particular order, a repeated snippet, then an error from the
@@ -281,6 +291,12 @@ fn decoded_batches_are_the_in_process_batches_bit_for_bit() {
     };
     let (decoded, decoded_err) = drain(shared, groups());
     assert_eq!(local.len(), 4);
+    let labels = local[0].1.labels.as_ref().expect("labels were asked for");
+    assert_eq!(labels.len(), 2 * 64 * 160);
+    assert!(
+        labels.iter().any(|&c| c != labels[0]),
+        "more than one class"
+    );
     assert_eq!(
         decoded.iter().map(|(t, _)| *t).collect::<Vec<_>>(),
         vec![0, 1, 2, 3]

@@ -635,6 +635,100 @@ fn checkpoint_evaluates_depth_and_odometry_on_the_synthetic_set() {
     );
 }
 
+/// SCIPaD's framework trained with the synthetic set's semantic labels (the triplet loss on),
+/// then scored with its multi-frame student (frame -1 through the PoseNet and the cost
+/// volume) and, with --teacher, its single-frame DepthNet.
+#[test]
+fn a_multi_frame_checkpoint_is_scored_with_its_student_or_on_request_its_teacher() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    synth(d);
+    let train = |labels: &str, name: &str| {
+        Command::new(env!("CARGO_BIN_EXE_scipad-worker"))
+            .args([
+                "--data",
+                "synth",
+                "--max-steps",
+                "1",
+                "--store",
+                "store",
+                "--batch-size",
+                "2",
+                "--name",
+                name,
+                "--no-progress",
+                "--log-format",
+                "json",
+                "--set",
+                "loss.preset=scipad_release",
+                "--set",
+                "model.size=tiny",
+                "--set",
+                "data.height=64",
+                "--set",
+                "data.width=192",
+                "--set",
+                &format!("data.semantic_labels={labels}"),
+            ])
+            .current_dir(d)
+            .env("RUST_LOG", "info")
+            .output()
+            .unwrap()
+    };
+    let log = ok(&train("true", "mf"));
+    // The step's triplet term is in the step's log line; without labels it is 0.
+    let triplet = |log: &str| -> f64 {
+        log.lines()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .find_map(|v| v["fields"]["triplet"].as_f64().or(v["triplet"].as_f64()))
+            .unwrap_or_else(|| panic!("no triplet in the log:\n{log}"))
+    };
+    assert!(triplet(&log) > 0.0, "{log}");
+    assert_eq!(triplet(&ok(&train("false", "mf0"))), 0.0);
+
+    let ck = "store/runs/mf/checkpoints/0000000001";
+    let score = |extra: &[&str], out: &str| {
+        let mut args = vec![
+            "checkpoint",
+            "--ckpt",
+            ck,
+            "--data",
+            "synth",
+            "--split",
+            "synth",
+            "--kind",
+            "depth",
+            "--protocol",
+            "benchmark",
+            "--batch-size",
+            "4",
+            "--out",
+            out,
+        ];
+        args.extend_from_slice(extra);
+        ok(&eval(&args, d))
+    };
+    let t = score(&[], "student");
+    assert!(t.contains("depth from the multi-frame student"), "{t}");
+    // Frame 0 of the drive has no frame -1.
+    assert!(t.contains("1 of 6 frames have no frame -1"), "{t}");
+    let t = score(&["--teacher"], "teacher");
+    assert!(t.contains("depth from the single-frame teacher"), "{t}");
+    let student = read_npy_images(d.join("student/disp.npy")).unwrap();
+    let teacher = read_npy_images(d.join("teacher/disp.npy")).unwrap();
+    assert_eq!((student.len(), teacher.len()), (6, 6));
+    assert!(
+        student.iter().zip(&teacher).all(|(a, b)| a.data != b.data),
+        "the student and the teacher are different networks"
+    );
+
+    // A missing label file stops training with its name.
+    let label = "2000_01_01/2000_01_01_drive_0001_sync/semantic/image_02/0000000002.png";
+    std::fs::remove_file(d.join("synth").join(label)).unwrap();
+    let o = train("true", "mf2");
+    fails_naming(&o, "semantic/image_02/0000000002.png");
+}
+
 fn rot_z(a: f64) -> [[f64; 3]; 3] {
     let (s, c) = a.sin_cos();
     [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]

@@ -28,6 +28,7 @@ use scipad_train::evaluate::{
     DEFAULT_EVAL_BATCH,
 };
 use scipad_train::infer::checkpoint_report_inputs;
+use scipad_train::model::DepthBranch;
 
 /// Evaluate depth and odometry on KITTI (and the synthetic set) as the reference scripts do.
 #[derive(Parser, Debug)]
@@ -143,6 +144,10 @@ enum Command {
         /// Frames per forward pass.
         #[arg(long, default_value_t = DEFAULT_EVAL_BATCH)]
         batch_size: usize,
+        /// Score the single-frame DepthNet (the teacher) of a multi-frame checkpoint instead
+        /// of its multi-frame student.
+        #[arg(long)]
+        teacher: bool,
         #[arg(long)]
         json: Option<PathBuf>,
         /// Also write report.html + report.md (tables, depth samples beside their input and
@@ -187,6 +192,9 @@ enum Command {
         align: Alignment,
         #[arg(long, default_value_t = DEFAULT_EVAL_BATCH)]
         batch_size: usize,
+        /// Score the single-frame teacher of multi-frame checkpoints, not the student.
+        #[arg(long)]
+        teacher: bool,
         /// Seconds between listings of the store.
         #[arg(long, default_value_t = 30.0)]
         poll_interval: f64,
@@ -316,6 +324,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             align,
             out,
             batch_size,
+            teacher,
             json,
             report: with_report,
             report_samples,
@@ -371,6 +380,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 velo_depth,
                 align,
                 batch_size,
+                depth_branch: depth_branch(teacher),
             };
             let report = evaluate_checkpoint(&opts, &mut |m| eprintln!("{m}"))?;
             print!("{}", report.format_table());
@@ -395,6 +405,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             velo_depth,
             align,
             batch_size,
+            teacher,
             poll_interval,
             once,
             report,
@@ -445,6 +456,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 velo_depth,
                 align,
                 batch_size,
+                depth_branch: depth_branch(teacher),
                 report_samples: report.then_some(report_samples),
                 poll_interval: std::time::Duration::from_secs_f64(poll_interval),
                 once,
@@ -502,5 +514,14 @@ fn main() -> std::process::ExitCode {
             eprintln!("scipad-eval: error: {}", message(&e));
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// `--teacher`: the single-frame DepthNet of a multi-frame checkpoint.
+fn depth_branch(teacher: bool) -> DepthBranch {
+    if teacher {
+        DepthBranch::Teacher
+    } else {
+        DepthBranch::Student
     }
 }

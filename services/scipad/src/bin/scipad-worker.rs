@@ -263,6 +263,10 @@ impl TrainObserver for Progress {
                 photometric = r.metrics.photometric,
                 smoothness = r.metrics.smoothness,
                 automask = r.metrics.automask_fraction,
+                // The multi-frame framework's terms (0 in Monodepth2's objective).
+                consistency = r.metrics.consistency,
+                triplet = r.metrics.triplet,
+                multi_frame = r.metrics.multi_frame_fraction,
                 images_per_second = format!("{:.2}", r.images_per_second),
                 data_wait_ms = format!("{:.1}", r.data_wait_seconds * 1e3),
                 "step"

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Packs the GPU benchmark binaries built as benches/gpu.sh's header says into the git-ignored
+# folders the device tool carries (64 MiB per call): .device-bin-fast (train_step,
+# step_profile), .device-bin-learn (learning), .device-bin-agree (backend_agreement,
+# shm_transport, scipad-decode). Newest build of each wins.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+target=${CARGO_TARGET_DIR:-$HOME/.cache/scipad/target-cuda}
+pack() { # FOLDER NAME...
+  local folder=$1
+  shift
+  mkdir -p "$folder"
+  for name in "$@"; do
+    local bin
+    if [ "$name" = scipad-decode ]; then
+      bin=$target/release/scipad-decode
+    else
+      bin=$(ls -t "$target"/release/deps/"$name"-* 2>/dev/null | grep -v '\.d$' | head -1)
+    fi
+    [ -x "$bin" ] || { echo "no $name binary under $target" >&2; exit 1; }
+    strip -o "/tmp/$name" "$bin"
+    xz -T2 -6 -c "/tmp/$name" > "$folder/$name.xz"
+    rm -f "/tmp/$name"
+    echo "$folder/$name.xz $(du -h "$folder/$name.xz" | cut -f1)"
+  done
+}
+pack .device-bin-fast train_step step_profile
+pack .device-bin-learn learning
+pack .device-bin-agree backend_agreement shm_transport scipad-decode
