@@ -722,11 +722,20 @@ fn a_multi_frame_checkpoint_is_scored_with_its_student_or_on_request_its_teacher
         "the student and the teacher are different networks"
     );
 
-    // A missing label file stops training with its name.
-    let label = "2000_01_01/2000_01_01_drive_0001_sync/semantic/image_02/0000000002.png";
-    std::fs::remove_file(d.join("synth").join(label)).unwrap();
+    // Missing label files stop training with the name of the first one read.
+    for drive in ["0001", "0002"] {
+        std::fs::remove_dir_all(
+            d.join(format!("synth/2000_01_01/2000_01_01_drive_{drive}_sync/semantic")),
+        )
+        .unwrap();
+    }
     let o = train("true", "mf2");
-    fails_naming(&o, "semantic/image_02/0000000002.png");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        err.contains("_sync/semantic/image_0") && err.contains(".png") && !err.contains("panicked"),
+        "{err}"
+    );
 }
 
 fn rot_z(a: f64) -> [[f64; 3]; 3] {
