@@ -18,7 +18,8 @@
 //!   and rotation error (degrees). This is not KITTI's odometry metric (issue 5 adds that).
 //!
 //! `--depth manydepth` trains SCIPaD's framework (ManyDepth's multi-frame student beside the
-//! single-frame teacher, `loss.preset = scipad_release`) and scores both networks at every
+//! single-frame teacher, `loss.preset = scipad_release`, the triplet loss on the synthetic
+//! set's semantic labels) and scores both networks at every
 //! evaluation (`abs_rel` etc. for the student, `teacher_abs_rel` etc. for the teacher, on
 //! the same test frames); `--depth single` trains the DepthNet alone with Monodepth2's
 //! objective. The test frames are those with a frame −1 and a frame +1.
@@ -230,6 +231,9 @@ fn main() {
         format!("run.precision={precision:?}"),
         format!("model.depth={depth_kind:?}"),
         format!("loss.preset={preset:?}"),
+        // The synthetic set's class ids feed the framework's triplet loss (SCIPaD's release
+        // trains with it); Monodepth2's objective has none.
+        format!("data.semantic_labels={}", depth_kind == "manydepth"),
     ];
     let mut train_cfg = base;
     train_cfg.push(format!(
@@ -295,8 +299,14 @@ fn main() {
             String::new()
         };
         let (t, r) = pose_errors(&valid, &test, root, &device);
+        // JSON has no NaN: the first row (before any step) has no loss.
+        let loss = if loss.is_finite() {
+            format!("{loss:.5}")
+        } else {
+            "null".into()
+        };
         let row = format!(
-            "{{\"step\":{step},\"loss\":{loss:.5},\"abs_rel\":{:.4},\"sq_rel\":{:.4},\"rmse\":{:.3},\"a1\":{:.4}{teacher},\"t_err_m\":{t:.4},\"r_err_deg\":{r:.4},\"seconds\":{secs:.0}}}",
+            "{{\"step\":{step},\"loss\":{loss},\"abs_rel\":{:.4},\"sq_rel\":{:.4},\"rmse\":{:.3},\"a1\":{:.4}{teacher},\"t_err_m\":{t:.4},\"r_err_deg\":{r:.4},\"seconds\":{secs:.0}}}",
             d.abs_rel, d.sq_rel, d.rmse, d.a1
         );
         eprintln!("{row}");

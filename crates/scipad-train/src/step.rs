@@ -553,6 +553,50 @@ mod tests {
         }
     }
 
+    /// `ScipadModel::predict_depth`: the student matches against frame −1; a sample without
+    /// one gets the zero pose (whatever its lookup slot holds), exactly the empty cost
+    /// volume of a query without any frame −1; the teacher is the DepthNet alone.
+    #[test]
+    fn the_student_predicts_from_frame_minus_one_and_a_missing_one_is_the_zero_pose() {
+        use crate::model::{DepthBranch, DepthQuery};
+        use burn::module::Module;
+        let device = Device::flex();
+        device.seed(5);
+        let (model, _) = build_model(&config(&[]).model, &device).unwrap();
+        let model = model.valid();
+        let batch = batch(&device);
+        let predict = |previous: Option<Tensor<4>>, no_previous: Vec<bool>, branch| {
+            let q = DepthQuery {
+                frame0: batch.frames[0].clone(),
+                previous,
+                no_previous,
+                k: batch.k.clone(),
+                inv_k: batch.inv_k.clone(),
+            };
+            let d = model.predict_depth(q, branch).unwrap().depth;
+            d.into_data().iter::<f32>().collect::<Vec<f32>>()
+        };
+        let previous = || Some(batch.frames[1].clone());
+        let student = predict(previous(), vec![false, false], DepthBranch::Student);
+        let teacher = predict(previous(), vec![false, false], DepthBranch::Teacher);
+        let empty = predict(None, vec![true, true], DepthBranch::Student);
+        let mixed = predict(previous(), vec![false, true], DepthBranch::Student);
+        let direct: Vec<f32> = {
+            let disp = model.depth.forward(batch.frames[0].clone()).unwrap().disp[0].clone();
+            model.depth.depth(disp).depth.into_data().iter::<f32>().collect()
+        };
+        assert_eq!(teacher, direct, "the teacher is the DepthNet");
+        let n = student.len() / 2;
+        let max_diff = |a: &[f32], b: &[f32]| {
+            a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
+        };
+        // At initialisation the student responds weakly to its cost volume (measured 4e-5 m).
+        assert!(max_diff(&student, &empty) > 1e-6, "frame -1 changes the student's depth");
+        assert!(max_diff(&student, &teacher) > 1e-4, "the student is its own network");
+        assert!(max_diff(&mixed[..n], &student[..n]) < 1e-5, "sample 0 keeps its frame -1");
+        assert!(max_diff(&mixed[n..], &empty[n..]) < 1e-5, "sample 1 has none");
+    }
+
     #[test]
     fn the_release_preset_sets_its_values_under_the_users() {
         let c = config(&[]);
