@@ -583,18 +583,39 @@ mod tests {
         let mixed = predict(previous(), vec![false, true], DepthBranch::Student);
         let direct: Vec<f32> = {
             let disp = model.depth.forward(batch.frames[0].clone()).unwrap().disp[0].clone();
-            model.depth.depth(disp).depth.into_data().iter::<f32>().collect()
+            model
+                .depth
+                .depth(disp)
+                .depth
+                .into_data()
+                .iter::<f32>()
+                .collect()
         };
         assert_eq!(teacher, direct, "the teacher is the DepthNet");
         let n = student.len() / 2;
         let max_diff = |a: &[f32], b: &[f32]| {
-            a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max)
         };
         // At initialisation the student responds weakly to its cost volume (measured 4e-5 m).
-        assert!(max_diff(&student, &empty) > 1e-6, "frame -1 changes the student's depth");
-        assert!(max_diff(&student, &teacher) > 1e-4, "the student is its own network");
-        assert!(max_diff(&mixed[..n], &student[..n]) < 1e-5, "sample 0 keeps its frame -1");
-        assert!(max_diff(&mixed[n..], &empty[n..]) < 1e-5, "sample 1 has none");
+        assert!(
+            max_diff(&student, &empty) > 1e-6,
+            "frame -1 changes the student's depth"
+        );
+        assert!(
+            max_diff(&student, &teacher) > 1e-4,
+            "the student is its own network"
+        );
+        assert!(
+            max_diff(&mixed[..n], &student[..n]) < 1e-5,
+            "sample 0 keeps its frame -1"
+        );
+        assert!(
+            max_diff(&mixed[n..], &empty[n..]) < 1e-5,
+            "sample 1 has none"
+        );
     }
 
     #[test]

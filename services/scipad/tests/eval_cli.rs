@@ -722,11 +722,45 @@ fn a_multi_frame_checkpoint_is_scored_with_its_student_or_on_request_its_teacher
         "the student and the teacher are different networks"
     );
 
+    // `scipad infer` on the drive's frames as a sequence: the student by default, the
+    // teacher on request, and the teacher's maps are the evaluation's (same network).
+    let frames = "synth/2000_01_01/2000_01_01_drive_0002_sync/image_02/data";
+    let infer = |extra: &[&str], out: &str| {
+        let mut args = vec![
+            "infer", "--ckpt", ck, "--input", frames, "--out", out, "--npy",
+        ];
+        args.extend_from_slice(extra);
+        ok(&Command::new(env!("CARGO_BIN_EXE_scipad"))
+            .args(&args)
+            .current_dir(d)
+            .output()
+            .unwrap())
+    };
+    infer(&[], "inf-student");
+    infer(&["--teacher"], "inf-teacher");
+    let map = |dir: &str, frame: u32| {
+        read_npy_images(d.join(format!("{dir}/{frame:010}_disp.npy"))).unwrap()[0].clone()
+    };
+    for frame in 0..6 {
+        assert_ne!(
+            map("inf-student", frame).data,
+            map("inf-teacher", frame).data
+        );
+        let e = &teacher[frame as usize].data;
+        let max = map("inf-teacher", frame)
+            .data
+            .iter()
+            .zip(e)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(max < 1e-5, "frame {frame}: infer and eval differ by {max}");
+    }
+
     // Missing label files stop training with the name of the first one read.
     for drive in ["0001", "0002"] {
-        std::fs::remove_dir_all(
-            d.join(format!("synth/2000_01_01/2000_01_01_drive_{drive}_sync/semantic")),
-        )
+        std::fs::remove_dir_all(d.join(format!(
+            "synth/2000_01_01/2000_01_01_drive_{drive}_sync/semantic"
+        )))
         .unwrap();
     }
     let o = train("true", "mf2");
