@@ -240,13 +240,17 @@ impl<'a> Plane<'a> {
         }
     }
 
-    /// Class ids as f32 (the numbers themselves, whatever the element type).
-    pub fn labels_to_f32(&self) -> impl Iterator<Item = f32> + '_ {
-        let (f, u) = match self {
-            Plane::F32(v) => (Some(v.iter().copied()), None),
-            Plane::U8(v) => (None, Some(v.iter().map(|&x| x as f32))),
-        };
-        f.into_iter().flatten().chain(u.into_iter().flatten())
+    /// Class ids as f32 (the numbers themselves, not divided by 255), into `out`.
+    pub fn copy_labels_to_f32(&self, out: &mut [f32]) {
+        assert_eq!(out.len(), self.len(), "copy_labels_to_f32: lengths differ");
+        match self {
+            Plane::F32(v) => out.copy_from_slice(v),
+            Plane::U8(v) => {
+                for (o, &x) in out.iter_mut().zip(v.iter()) {
+                    *o = x as f32;
+                }
+            }
+        }
     }
 
     /// The elements as f32, in a new buffer.

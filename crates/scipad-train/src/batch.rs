@@ -259,7 +259,7 @@ impl SharedBatchBuilder {
                 target_pyramid,
                 k: Vec::with_capacity(16 * n),
                 inv_k: Vec::with_capacity(16 * n),
-                labels: layout.labels.then(|| Vec::with_capacity(n * h * w)),
+                labels: layout.labels.then(|| vec![0f32; n * h * w]),
             },
             layout,
             pushed: 0,
@@ -311,7 +311,8 @@ impl SharedBatchBuilder {
         self.batch.inv_k.extend(inv.iter().flatten());
         if let Some(labels) = &mut self.batch.labels {
             let plane = s.labels().expect("the layout has labels");
-            labels.extend(plane.labels_to_f32());
+            let len = plane.len();
+            plane.copy_labels_to_f32(&mut labels[b * len..(b + 1) * len]);
         }
         self.batch.indices.push(s.index());
         self.pushed += 1;

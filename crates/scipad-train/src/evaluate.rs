@@ -602,7 +602,8 @@ pub(crate) fn relative_poses(
             let disp = model.depth.forward(first.clone()).map_err(model_err)?.disp[0].clone();
             model.depth.depth(disp).depth
         }
-        PoseNet::Baseline(_) => first.zeros_like().slice([0..b, 0..1]),
+        // Read only by the SCIPaD PoseNet: any [B, 1, H, W] view will do.
+        PoseNet::Baseline(_) => first.clone().slice([0..b, 0..1]),
     };
     let inv =
         invert_4x4(k).ok_or_else(|| EvalError::Invalid(format!("singular intrinsics {k:?}")))?;
