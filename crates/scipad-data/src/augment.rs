@@ -275,11 +275,26 @@ pub fn adjust_contrast(img: &mut Rgb8Image, factor: f32) {
 }
 
 /// `ImageEnhance.Color(img).enhance(factor)`: blend each pixel with its own L grey.
+/// Through a table of every (grey, value) pair when the image has more bytes than the table,
+/// since the blend is a function of those two bytes.
 pub fn adjust_saturation(img: &mut Rgb8Image, factor: f32) {
+    if img.data.len() <= 1 << 16 {
+        for p in img.data.chunks_exact_mut(3) {
+            let l = rgb_to_l(p[0], p[1], p[2]);
+            for c in p.iter_mut() {
+                *c = blend_u8(l, *c, factor);
+            }
+        }
+        return;
+    }
+    let mut table = vec![0u8; 1 << 16];
+    for (l, row) in table.chunks_exact_mut(256).enumerate() {
+        row.copy_from_slice(&blend_table(l as u8, factor));
+    }
     for p in img.data.chunks_exact_mut(3) {
-        let l = rgb_to_l(p[0], p[1], p[2]);
+        let row = &table[(rgb_to_l(p[0], p[1], p[2]) as usize) << 8..][..256];
         for c in p.iter_mut() {
-            *c = blend_u8(l, *c, factor);
+            *c = row[*c as usize];
         }
     }
 }
@@ -335,20 +350,34 @@ pub fn rgb_to_hsv(r: u8, g: u8, b: u8) -> [u8; 3] {
     [uh, us, maxc]
 }
 
+/// C's `round` (half away from zero) of a non-negative `x` below 2^31, as the integer. The
+/// baseline x86-64 target has no rounding instruction (SSE4.1), so `f64::round` is a libm
+/// call; the truncating conversion and the exact fractional part `x - trunc(x)` give the
+/// same result without it.
+#[inline]
+fn round_non_negative(x: f64) -> i32 {
+    let t = x as i32;
+    t + (x - t as f64 >= 0.5) as i32
+}
+
 /// Pillow's `hsv2rgb` (Convert.c), with its C types (`round` = half away from zero).
 pub fn hsv_to_rgb(h: u8, s: u8, v: u8) -> [u8; 3] {
     if s == 0 {
         return [v, v, v];
     }
     let h6 = h as f32 as f64 * 6.0 / 255.0;
-    let i = h6.floor() as i32;
+    // `floor`: h6 is in [0, 6], so truncation is the same.
+    let i = h6 as i32;
     let f = (h6 - i as f32 as f64) as f32;
     let fs = (s as f32 as f64 / 255.0) as f32;
     let vf = v as f32 as f64;
-    let p = clip8((vf * (1.0 - fs as f64)).round() as i32);
+    // Every product below is in [0, 255]: fs and f lie in [0, 1].
+    let p = clip8(round_non_negative(vf * (1.0 - fs as f64)));
     // `fs * f` is float * float in C (an f32 product); `1.0 - f` is a double.
-    let q = clip8((vf * (1.0 - (fs * f) as f64)).round() as i32);
-    let t = clip8((vf * (1.0 - fs as f64 * (1.0 - f as f64))).round() as i32);
+    let q = clip8(round_non_negative(vf * (1.0 - (fs * f) as f64)));
+    let t = clip8(round_non_negative(
+        vf * (1.0 - fs as f64 * (1.0 - f as f64)),
+    ));
     match i % 6 {
         0 => [v, t, p],
         1 => [q, v, p],
@@ -356,5 +385,94 @@ pub fn hsv_to_rgb(h: u8, s: u8, v: u8) -> [u8; 3] {
         3 => [p, q, v],
         4 => [t, p, v],
         _ => [v, p, q],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The formula as first written, with libm's `round` and `floor`.
+    fn hsv_to_rgb_libm(h: u8, s: u8, v: u8) -> [u8; 3] {
+        if s == 0 {
+            return [v, v, v];
+        }
+        let h6 = h as f32 as f64 * 6.0 / 255.0;
+        let i = h6.floor() as i32;
+        let f = (h6 - i as f32 as f64) as f32;
+        let fs = (s as f32 as f64 / 255.0) as f32;
+        let vf = v as f32 as f64;
+        let p = clip8((vf * (1.0 - fs as f64)).round() as i32);
+        let q = clip8((vf * (1.0 - (fs * f) as f64)).round() as i32);
+        let t = clip8((vf * (1.0 - fs as f64 * (1.0 - f as f64))).round() as i32);
+        match i % 6 {
+            0 => [v, t, p],
+            1 => [q, v, p],
+            2 => [p, v, t],
+            3 => [p, q, v],
+            4 => [t, p, v],
+            _ => [v, p, q],
+        }
+    }
+
+    #[test]
+    fn hsv_to_rgb_without_libm_matches_it_on_every_input() {
+        for h in 0..=255u8 {
+            for s in 0..=255u8 {
+                for v in 0..=255u8 {
+                    assert_eq!(
+                        hsv_to_rgb(h, s, v),
+                        hsv_to_rgb_libm(h, s, v),
+                        "h {h} s {s} v {v}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn saturation_through_the_table_is_the_per_pixel_blend() {
+        // 200x120 pixels: more bytes than the table, so the table path runs.
+        let (width, height) = (200usize, 120usize);
+        let mut state = 12345u32;
+        let data: Vec<u8> = (0..width * height * 3)
+            .map(|_| {
+                state = state.wrapping_mul(1664525).wrapping_add(1013904223);
+                (state >> 24) as u8
+            })
+            .collect();
+        let img = Rgb8Image {
+            width: width as u32,
+            height: height as u32,
+            data,
+        };
+        for factor in [0.0, 0.8, 1.0, 1.17, 2.5] {
+            let mut fast = img.clone();
+            adjust_saturation(&mut fast, factor);
+            let mut want = img.data.clone();
+            for p in want.chunks_exact_mut(3) {
+                let l = rgb_to_l(p[0], p[1], p[2]);
+                for c in p.iter_mut() {
+                    *c = blend_u8(l, *c, factor);
+                }
+            }
+            assert!(fast.data == want, "saturation {factor}");
+        }
+    }
+
+    #[test]
+    fn round_non_negative_is_half_away_from_zero() {
+        for x in [
+            0.0,
+            0.25,
+            0.5,
+            0.49999999999999994,
+            1.5,
+            2.5,
+            254.49999999999997,
+            254.5,
+        ] {
+            assert_eq!(round_non_negative(x), (x as f64).round() as i32, "{x}");
+        }
     }
 }

@@ -27,7 +27,7 @@ use scipad_train::model::build_model;
 use scipad_train::sampler::{epoch_batches, steps_per_epoch};
 use scipad_train::schedule::learning_rate_at;
 use scipad_train::trainer::open_training_data;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tokio::sync::Notify;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic::{Request, Response, Status};
@@ -37,6 +37,7 @@ use scipad_telemetry::metrics;
 use scipad_telemetry::status::{CurvePoint, StatusSnapshot, WorkerRow};
 
 use crate::error::{DistError, Result};
+use crate::ledger::{by_epoch, nan_if_null, LedgerFile, LedgerStep, LEDGER_FILE};
 use crate::{config_digest, CODE_VERSION};
 
 /// How the coordinator runs.
@@ -62,13 +63,16 @@ pub struct CoordinatorOptions {
 }
 
 /// One committed step, as the coordinator aggregated it.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StepRecord {
     pub step: u64,
     pub epoch: u32,
-    /// Means over the ranks.
+    /// Means over the ranks (NaN, written `null`, when a rank sent no metrics).
+    #[serde(deserialize_with = "nan_if_null")]
     pub loss: f64,
+    #[serde(deserialize_with = "nan_if_null")]
     pub photometric: f64,
+    #[serde(deserialize_with = "nan_if_null")]
     pub smoothness: f64,
     /// Sum over the ranks.
     pub images_per_second: f64,
@@ -83,8 +87,12 @@ pub struct ReformRecord {
     pub generation: u64,
     /// The last committed step when it formed: the survivors go on from the next one.
     pub committed_step: u64,
-    /// Why: the workers lost (or the failure a survivor reported).
+    /// Why: the workers lost (or the failure a survivor reported, or the replacements
+    /// waiting to join).
     pub lost: Vec<String>,
+    /// Replacement workers that joined in this generation (host at address), growing the
+    /// world back.
+    pub joined: Vec<String>,
     /// Workers in the new generation.
     pub workers: usize,
     /// The data ranks of each worker of the new generation, by its rank.
@@ -107,9 +115,12 @@ pub struct RunReport {
     pub steps_per_epoch: u64,
     pub total_steps: u64,
     pub committed_steps: u64,
-    /// The checkpoint step the run resumed from (0: a fresh run). Leases before it were
-    /// served by an earlier coordinator and are not in `ledger` or `steps`.
+    /// The checkpoint step the run resumed from (0: a fresh run).
     pub resumed_from: u64,
+    /// The last step *not* in `ledger` and `steps`: 0 when they cover the whole run (an
+    /// earlier coordinator's steps are read back from the store's `ledger.json`); the resume
+    /// step when that file was missing or could not continue the run (a warning says why).
+    pub ledger_since: u64,
     /// Per epoch, the snippet indices of committed steps in commit order (rank order within a step).
     pub ledger: Vec<Vec<u64>>,
     pub steps: Vec<StepRecord>,
@@ -161,10 +172,33 @@ struct State {
     /// Leases by (step, data rank).
     leases: HashMap<(u64, u32), Vec<u64>>,
     batches: HashMap<(u32, u32), Vec<Vec<usize>>>,
-    ledger: Vec<Vec<u64>>,
+    /// Committed steps' snippets, from step `ledger_since + 1`.
+    ledger: Vec<LedgerStep>,
+    /// See [`RunReport::ledger_since`].
+    ledger_since: u64,
+    /// Replacement workers waiting to join a shrunk world, by arrival: (id, member). They
+    /// join at the next checkpoint step (docs/FAULT_TOLERANCE.md, rule 4).
+    joiners: Vec<(u64, Member)>,
+    next_joiner: u64,
+    /// Replies to admitted replacements, by id.
+    admitted: HashMap<u64, JoinReply>,
+    /// A re-form that grows the world, under way.
+    grow: Option<Grow>,
+    /// What the replacements of generation `.0` receive from InitialWeights: the checkpoint
+    /// they start from (weights, then optimiser state of length `.2`).
+    joiner_weights: Option<(u64, Bytes, usize)>,
     steps: Vec<StepRecord>,
     failure: Option<String>,
     finished: bool,
+}
+
+/// A re-form that takes replacement workers in: it starts at the commit of checkpoint step
+/// `step`; once every survivor has rejoined (rank 0 has then finished that checkpoint's
+/// upload), the watchdog reads the checkpoint, which the replacements start from.
+struct Grow {
+    step: u64,
+    loading: bool,
+    weights: Option<std::result::Result<(Bytes, usize), String>>,
 }
 
 pub(crate) struct Shared {
@@ -180,6 +214,8 @@ pub(crate) struct Shared {
     weights: Bytes,
     optimizer_len: usize,
     resume_step: u64,
+    /// Where checkpoints, `ledger.json` and `coordinator.json` go.
+    sink: CheckpointSink,
     snippets: usize,
     per_epoch: u64,
     total_steps: u64,
@@ -271,7 +307,44 @@ impl Shared {
             m.rejoined = false;
         }
         s.reforms_since_commit += 1;
+        s.joiner_weights = None;
         metrics::coordinator().error("reform");
+    }
+
+    /// Grows the world back at checkpoint step `step` if replacements are waiting: a re-form
+    /// whose survivors roll back to `step` (the step after it is void) and whose replacements
+    /// load `step`'s checkpoint.
+    fn maybe_grow(&self, s: &mut State, step: u64) {
+        if s.joiners.is_empty() || s.reforming.is_some() || step >= self.total_steps {
+            return;
+        }
+        let why = format!(
+            "growing back: {} replacement worker(s) join from the checkpoint of step {step}",
+            s.joiners.len()
+        );
+        self.start_reform(s, why);
+        s.grow = Some(Grow {
+            step,
+            loading: false,
+            weights: None,
+        });
+    }
+
+    /// The checkpoint of `step` as InitialWeights streams it: the weights, then the
+    /// optimiser state (and the latter's length).
+    fn checkpoint_weights(&self, step: u64) -> std::result::Result<(Bytes, usize), String> {
+        use scipad_train::checkpoint::{MODEL_PART, OPTIMIZER_PART};
+        let ck = self
+            .sink
+            .store()
+            .read_checkpoint(&self.run, step)
+            .map_err(|e| e.to_string())?;
+        let model = ck.part(MODEL_PART).map_err(|e| e.to_string())?;
+        let optimizer = ck.part(OPTIMIZER_PART).map_err(|e| e.to_string())?;
+        let mut all = Vec::with_capacity(model.len() + optimizer.len());
+        all.extend_from_slice(model);
+        all.extend_from_slice(optimizer);
+        Ok((Bytes::from(all), optimizer.len()))
     }
 
     /// Forms the new generation once every survivor has rejoined: survivors keep their data
@@ -306,6 +379,10 @@ impl Shared {
         {
             return Ok(());
         }
+        if s.grow.as_ref().is_some_and(|g| g.weights.is_none()) {
+            return Ok(()); // the watchdog is reading the checkpoint the replacements start from
+        }
+        let grow = s.grow.take();
         let old: Vec<(u32, Member)> = alive
             .iter()
             .map(|&r| (r as u32, s.members[r].take().unwrap()))
@@ -321,6 +398,49 @@ impl Shared {
         }
         for m in &mut members {
             m.data_ranks.sort_unstable();
+        }
+        // Replacements take data ranks back from the busiest workers (ties: the later rank,
+        // its highest data rank), while that leaves the busiest with more than them.
+        let mut admitted: Vec<u64> = Vec::new();
+        let mut joined: Vec<String> = Vec::new();
+        let mut start = None;
+        match grow.map(|g| (g.step, g.weights)) {
+            Some((step, Some(Ok(weights)))) if step == s.committed => {
+                let room = self.world.saturating_sub(members.len());
+                let take = room.min(s.joiners.len());
+                for (id, mut m) in s.joiners.drain(..take).collect::<Vec<_>>() {
+                    loop {
+                        let busiest = (0..members.len())
+                            .max_by_key(|&i| (members[i].data_ranks.len(), i))
+                            .expect("a survivor");
+                        if members[busiest].data_ranks.len() <= m.data_ranks.len() + 1 {
+                            break;
+                        }
+                        let d = members[busiest].data_ranks.pop().expect("data ranks");
+                        m.data_ranks.insert(0, d);
+                    }
+                    m.data_ranks.sort_unstable();
+                    joined.push(format!("{} at {}", m.hostname, m.address));
+                    admitted.push(id);
+                    members.push(m);
+                }
+                start = Some(weights);
+            }
+            Some((step, weights)) => {
+                let why = match weights {
+                    Some(Err(e)) => e,
+                    _ => format!("step {} was committed since", s.committed),
+                };
+                tracing::warn!(
+                    step,
+                    error = %why,
+                    "the replacement workers cannot start from this checkpoint; they wait for \
+                     the next checkpoint step"
+                );
+            }
+            None => {}
+        }
+        for m in &mut members {
             m.last_heartbeat = Instant::now();
         }
         let peers: Vec<String> = members.iter().map(|m| m.address.clone()).collect();
@@ -333,10 +453,23 @@ impl Shared {
             s.rejoined.insert((from, *old_rank), reply);
             s.successors.insert((from, *old_rank), new_rank as u32);
         }
+        if let Some((weights, optimizer_len)) = start {
+            for (k, id) in admitted.iter().enumerate() {
+                let new_rank = old.len() + k;
+                let mut reply = self.join_reply(new_rank, members.len(), s.generation, &peers);
+                reply.data_ranks = members[new_rank].data_ranks.clone();
+                reply.resume_step = s.committed;
+                reply.weights_bytes = (weights.len() - optimizer_len) as u64;
+                reply.optimizer_bytes = optimizer_len as u64;
+                s.admitted.insert(*id, reply);
+            }
+            s.joiner_weights = Some((s.generation, weights, optimizer_len));
+        }
         let record = ReformRecord {
             generation: s.generation,
             committed_step: s.committed,
             lost: std::mem::take(&mut s.lost),
+            joined,
             workers: members.len(),
             data_ranks: members.iter().map(|m| m.data_ranks.clone()).collect(),
         };
@@ -346,6 +479,7 @@ impl Shared {
             workers = record.workers,
             data_ranks = ?record.data_ranks,
             lost = %record.lost.join("; "),
+            joined = %record.joined.join("; "),
             "world re-formed; the run goes on from the next step"
         );
         s.reforms.push(record);
@@ -398,6 +532,38 @@ impl Shared {
 
     fn epoch_of(&self, step: u64) -> u32 {
         ((step - 1) / self.per_epoch) as u32
+    }
+
+    /// Rank 0 checkpoints after this step: every `run.checkpoint_every`, at each epoch's end
+    /// and at the last step.
+    fn checkpoint_due(&self, step: u64) -> bool {
+        let every = self.config.run.checkpoint_every;
+        (every > 0 && step % every == 0) || step % self.per_epoch == 0 || step == self.total_steps
+    }
+
+    /// Writes the ledger and step records so far to the store (`ledger.json`). Called with the
+    /// state locked, before the commit of a checkpoint step is answered, so a checkpoint is
+    /// never in the store without a ledger that reaches it. A failure is logged: the run goes
+    /// on, and a coordinator resumed from that checkpoint reports a ledger from there.
+    fn persist_ledger(&self, s: &State) {
+        if s.ledger_since > 0 {
+            return; // the steps before it are gone: the file could not continue the run.
+        }
+        let file = LedgerFile::new(
+            self.world,
+            self.per_epoch,
+            s.ledger.clone(),
+            s.steps.clone(),
+        );
+        let bytes = serde_json::to_vec(&file).expect("ledger serialises");
+        match self.sink.put_run_file(LEDGER_FILE, bytes) {
+            Ok(at) => tracing::debug!(step = s.committed, %at, "ledger written"),
+            Err(e) => {
+                metrics::coordinator().error("ledger_write");
+                tracing::error!(step = s.committed, error = %e, "the ledger could not be written; \
+                    a coordinator resumed from this step's checkpoint will report the run from there");
+            }
+        }
     }
 
     /// A rank's health: its label, whether it counts as up, and its heartbeat's age.
@@ -564,6 +730,20 @@ impl Drop for FreeRankOnDrop {
     }
 }
 
+/// Takes a replacement whose Join was cancelled out of the queue.
+struct LeaveQueueOnDrop {
+    shared: Arc<Shared>,
+    id: u64,
+}
+
+impl Drop for LeaveQueueOnDrop {
+    fn drop(&mut self) {
+        let mut s = self.shared.state.lock().unwrap();
+        s.joiners.retain(|(id, _)| *id != self.id);
+        s.admitted.remove(&self.id);
+    }
+}
+
 /// The stream of `InitialWeights`.
 type WeightsStream = tokio_stream::Iter<std::vec::IntoIter<std::result::Result<Chunk, Status>>>;
 
@@ -596,14 +776,15 @@ impl Service {
         if r.rejoin_generation > 0 {
             return self.rejoin(r).await;
         }
+        let under_way = {
+            let s = sh.state.lock().unwrap();
+            s.complete || s.reforming.is_some() || s.generation > sh.first_generation
+        };
+        if under_way {
+            return self.join_running(r).await;
+        }
         let rank = {
             let mut s = sh.state.lock().unwrap();
-            if s.complete || s.reforming.is_some() || s.generation > sh.first_generation {
-                return Err(Status::failed_precondition(format!(
-                    "the world of {} workers is complete; this run takes no more",
-                    sh.world
-                )));
-            }
             let rank = if r.requested_rank >= 0 {
                 let want = r.requested_rank as usize;
                 if want >= sh.world {
@@ -682,6 +863,79 @@ impl Service {
         )))
     }
 
+    /// A worker joining a run under way: a replacement while the world is smaller than the
+    /// run's data ranks (workers were lost), admitted at the next checkpoint step, when it
+    /// loads that checkpoint and takes data ranks back from the busiest workers (rule 4 of
+    /// docs/FAULT_TOLERANCE.md). Refused when the world is whole. A requested rank is not
+    /// kept: ranks are renumbered at every re-form.
+    async fn join_running(
+        &self,
+        r: JoinRequest,
+    ) -> std::result::Result<Response<JoinReply>, Status> {
+        let sh = &self.0;
+        let id = {
+            let mut s = sh.state.lock().unwrap();
+            if let Some(f) = &s.failure {
+                return Err(Status::aborted(f.clone()));
+            }
+            if s.finished {
+                return Err(Status::failed_precondition("the run has finished"));
+            }
+            let alive = s.members.iter().filter(|m| m.is_some()).count();
+            if alive + s.joiners.len() >= sh.world {
+                return Err(Status::failed_precondition(format!(
+                    "the world of {} workers is complete; this run takes no more",
+                    sh.world
+                )));
+            }
+            let id = s.next_joiner;
+            s.next_joiner += 1;
+            tracing::info!(
+                host = %r.hostname,
+                address = %r.collective_address,
+                backend = %r.backend,
+                workers = alive,
+                "a replacement worker waits to join at the next checkpoint step"
+            );
+            s.joiners.push((
+                id,
+                Member {
+                    address: r.collective_address.clone(),
+                    hostname: r.hostname.clone(),
+                    backend: r.backend.clone(),
+                    last_heartbeat: Instant::now(),
+                    last_step: 0,
+                    images_per_second: f64::NAN,
+                    data_wait_seconds: f64::NAN,
+                    allreduce_seconds: f64::NAN,
+                    data_ranks: Vec::new(),
+                    rejoined: true,
+                },
+            ));
+            id
+        };
+        // A replacement that goes away while waiting (its Join is cancelled) leaves the queue.
+        let guard = LeaveQueueOnDrop {
+            shared: sh.clone(),
+            id,
+        };
+        let reply = sh
+            .wait_for(None, |s| {
+                if let Some(reply) = s.admitted.remove(&id) {
+                    return Some(Ok(reply));
+                }
+                s.finished.then(|| {
+                    Err(Status::failed_precondition(
+                        "the run finished before a checkpoint step let this worker join",
+                    ))
+                })
+            })
+            .await??;
+        std::mem::forget(guard);
+        tracing::info!(rank = reply.rank, generation = reply.generation, data_ranks = ?reply.data_ranks, from_step = reply.resume_step + 1, "replacement worker joined");
+        Ok(Response::new(reply))
+    }
+
     /// A survivor of generation `rejoin_generation` asks for its place in the next one. The
     /// first such call (a failed all-reduce seen before the coordinator noticed the loss)
     /// starts the re-form; the reply comes once every survivor has rejoined.
@@ -734,7 +988,12 @@ impl Service {
     ) -> std::result::Result<Response<WeightsStream>, Status> {
         let r = request.into_inner();
         self.0.check_member(r.generation, r.rank)?;
-        let w = &self.0.weights;
+        // Replacements start from the checkpoint their generation grew at; everyone else
+        // from the run's initial (or resumed) weights.
+        let w = match &self.0.state.lock().unwrap().joiner_weights {
+            Some((generation, weights, _)) if *generation == r.generation => weights.clone(),
+            _ => self.0.weights.clone(),
+        };
         let chunks: Vec<_> = (0..w.len())
             .step_by(4 << 20)
             .map(|lo| {
@@ -798,10 +1057,7 @@ impl Service {
         let snippets: Vec<u64> = batches[index].iter().map(|&i| i as u64).collect();
         s.leases.insert((r.step, data_rank), snippets.clone());
         let c = &sh.config;
-        let every = c.run.checkpoint_every;
-        let checkpoint = (every > 0 && r.step % every == 0)
-            || r.step % sh.per_epoch == 0
-            || r.step == sh.total_steps;
+        let checkpoint = sh.checkpoint_due(r.step);
         Ok(Response::new(LeaseReply {
             step: r.step,
             epoch,
@@ -1043,13 +1299,14 @@ fn complete_step(
         ));
     }
     let epoch = sh.epoch_of(step);
-    if s.ledger.len() <= epoch as usize {
-        s.ledger.resize(epoch as usize + 1, Vec::new());
-    }
-    for data_rank in 0..sh.world as u32 {
-        let lease = s.leases.remove(&(step, data_rank)).unwrap_or_default();
-        s.ledger[epoch as usize].extend(lease);
-    }
+    let snippets: Vec<u64> = (0..sh.world as u32)
+        .flat_map(|d| s.leases.remove(&(step, d)).unwrap_or_default())
+        .collect();
+    s.ledger.push(LedgerStep {
+        step,
+        epoch,
+        snippets,
+    });
     s.reforms_since_commit = 0;
     // Each worker reports the mean over its data ranks: weigh it by their number, so the
     // means are over data ranks whether or not the world was re-formed.
@@ -1133,6 +1390,10 @@ fn complete_step(
     }
     s.steps.push(record);
     s.committed = step;
+    if sh.checkpoint_due(step) {
+        sh.persist_ledger(s);
+        sh.maybe_grow(s, step);
+    }
     if step >= sh.total_steps {
         s.finished = true;
         m.run_finished.set(1.0);
@@ -1174,15 +1435,21 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             address: options.listen.to_string(),
             message: e.to_string(),
         })?;
+    let http_access = options.security.http_access();
     let http = match options.metrics {
-        Some(a) => Some(
-            scipad_telemetry::http::bind(a)
-                .await
-                .map_err(|e| DistError::Listen {
-                    address: a.to_string(),
-                    message: e.to_string(),
-                })?,
-        ),
+        Some(a) => {
+            http_access
+                .check_bind(a)
+                .map_err(|e| DistError::Security(e.to_string()))?;
+            Some(
+                scipad_telemetry::http::bind(a)
+                    .await
+                    .map_err(|e| DistError::Listen {
+                        address: a.to_string(),
+                        message: e.to_string(),
+                    })?,
+            )
+        }
         None => None,
     };
     let m = metrics::coordinator();
@@ -1246,6 +1513,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             (Bytes::from(all), r.optimizer.len(), s.step)
         }
     };
+    let (ledger, steps, ledger_since) = earlier_ledger(&sink, resume_step, world, per_epoch)?;
     let config_toml = config.to_toml();
     m.total_steps.set(total_steps as f64);
     m.committed_step.set(resume_step as f64);
@@ -1280,6 +1548,9 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             committed: resume_step,
             generation: first_generation,
             first_generation,
+            ledger,
+            steps,
+            ledger_since,
             ..Default::default()
         }),
         changed: Notify::new(),
@@ -1288,6 +1559,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         run: sink.run().to_string(),
         store_url: sink.store().store().url().to_string(),
         eval_store,
+        sink,
     });
 
     let address = listener
@@ -1305,7 +1577,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
                 .map_err(|e| DistError::Io(e.to_string()))?;
             tracing::info!(address = %at, "status page and metrics listening");
             println!("scipad-coord: status page on http://{at}/ (metrics on http://{at}/metrics)");
-            let router = crate::status::router(shared.clone());
+            let router = http_access.guard(crate::status::router(shared.clone()));
             Some(tokio::spawn(scipad_telemetry::http::serve(
                 listener,
                 router,
@@ -1341,6 +1613,32 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
                             )
                         })
                     } else {
+                        // A growing re-form whose survivors have all rejoined: read the
+                        // checkpoint the replacements start from (off the lock).
+                        let ready = s.members.iter().flatten().all(|m| m.rejoined);
+                        if let Some(g) = s.grow.as_mut().filter(|g| !g.loading && ready) {
+                            g.loading = true;
+                            let (sh, step) = (sh.clone(), g.step);
+                            tokio::spawn(async move {
+                                let reader = sh.clone();
+                                let read = tokio::task::spawn_blocking(move || {
+                                    reader.checkpoint_weights(step)
+                                })
+                                .await
+                                .unwrap_or_else(|e| Err(e.to_string()));
+                                let fatal = {
+                                    let mut s = sh.state.lock().unwrap();
+                                    if let Some(g) = s.grow.as_mut() {
+                                        g.weights = Some(read);
+                                    }
+                                    sh.try_complete_reform(&mut s).err()
+                                };
+                                sh.changed.notify_waiters();
+                                if let Some(message) = fatal {
+                                    sh.fail("worker_lost", message);
+                                }
+                            });
+                        }
                         let lost: Vec<usize> = (0..s.members.len())
                             .filter(|&r| {
                                 s.members[r]
@@ -1399,7 +1697,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     let failure = shared.state.lock().unwrap().failure.clone();
     let result = match failure {
         Some(f) => Err(DistError::RunFailed(f)),
-        None => write_report(&shared, &sink, batch, resume_step),
+        None => write_report(&shared, batch, resume_step),
     };
     if let Some(task) = http_task {
         if !options.linger.is_zero() {
@@ -1422,13 +1720,44 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
     result
 }
 
-/// `<run>/coordinator.json`, once the last step is committed.
-fn write_report(
-    shared: &Shared,
+/// The ledger and step records of steps `1..=resume_step`, from the store's `ledger.json`,
+/// and the report's `ledger_since` (0: from step 1). A missing or unusable file is a warning
+/// (the report then starts after the checkpoint), not an error: training does not need it.
+///
+/// # Errors
+/// The store could not be read (anything but "not found").
+fn earlier_ledger(
     sink: &CheckpointSink,
-    batch: usize,
     resume_step: u64,
-) -> Result<RunReport> {
+    world: usize,
+    per_epoch: u64,
+) -> Result<(Vec<LedgerStep>, Vec<StepRecord>, u64)> {
+    if resume_step == 0 {
+        return Ok((Vec::new(), Vec::new(), 0));
+    }
+    let location = sink.run_file_location(LEDGER_FILE);
+    let why = match sink.get_run_file(LEDGER_FILE)? {
+        None => format!("{location} does not exist"),
+        Some(bytes) => match serde_json::from_slice::<LedgerFile>(&bytes) {
+            Err(e) => format!("{location} is not a ledger: {e}"),
+            Ok(file) => match file.until(resume_step, world, per_epoch, &location) {
+                Ok((ledger, steps)) => {
+                    tracing::info!(%location, steps = ledger.len(), "the earlier steps' ledger read back");
+                    return Ok((ledger, steps, 0));
+                }
+                Err(why) => why,
+            },
+        },
+    };
+    tracing::warn!(
+        resume_step,
+        "{why}: this coordinator's ledger and report start after step {resume_step}"
+    );
+    Ok((Vec::new(), Vec::new(), resume_step))
+}
+
+/// `<run>/coordinator.json`, once the last step is committed.
+fn write_report(shared: &Shared, batch: usize, resume_step: u64) -> Result<RunReport> {
     let world = shared.world;
     let (snippets, per_epoch, total_steps) =
         (shared.snippets, shared.per_epoch, shared.total_steps);
@@ -1444,12 +1773,13 @@ fn write_report(
         total_steps,
         committed_steps: s.committed,
         resumed_from: resume_step,
-        ledger: s.ledger.clone(),
+        ledger_since: s.ledger_since,
+        ledger: by_epoch(&s.ledger),
         steps: s.steps.clone(),
         seconds: shared.started.elapsed().as_secs_f64(),
     };
     drop(s);
-    let path = sink.put_run_file(
+    let path = shared.sink.put_run_file(
         "coordinator.json",
         serde_json::to_vec_pretty(&report).expect("report serialises"),
     )?;

@@ -2,6 +2,7 @@
 //!
 //! - [`coordinator`]: `scipad-coord`'s service: rendezvous, leases, commits, heartbeats.
 //! - [`worker`]: a worker's loop under the coordinator.
+//! - [`ledger`]: which snippets each committed step used, kept in the store across restarts.
 //! - [`ring`]: the bandwidth-optimal ring all-reduce between workers over gRPC streams.
 //! - [`status`]: the coordinator's status page, `/metrics` and report files over HTTP.
 //! - [`flat`]: the model's gradients and BatchNorm buffers as one flat buffer, and back.
@@ -12,6 +13,7 @@ pub mod coordinator;
 pub mod env;
 pub mod error;
 pub mod flat;
+pub mod ledger;
 /// Fault injection for the reliability tests (`SCIPAD_FAULT_KILL`, `SCIPAD_FAULT_STOP`).
 pub use scipad_store::fault;
 pub mod ring;

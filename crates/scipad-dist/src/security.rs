@@ -48,6 +48,11 @@ pub struct SecurityArgs {
     /// binds a loopback address (127.0.0.1, ::1).
     #[arg(long)]
     pub insecure: bool,
+    /// Serve the HTTP status page and /metrics (--metrics) without the token; allowed only on
+    /// a loopback address. Without this, a run with a token needs it on every HTTP route but
+    /// /healthz (`Authorization: Bearer TOKEN`, or as the password of HTTP Basic).
+    #[arg(long)]
+    pub metrics_open: bool,
 }
 
 /// The run's shared secret. `Debug` prints no part of it.
@@ -129,9 +134,19 @@ impl AuthToken {
 
     /// Whether an `authorization` header value carries this token.
     fn accepts(&self, value: &[u8]) -> bool {
-        let given = value.strip_prefix(b"Bearer ").unwrap_or(b"");
+        self.accepts_secret(value.strip_prefix(b"Bearer ").unwrap_or(b""))
+    }
+
+    /// Whether `given` is this token.
+    pub fn accepts_secret(&self, given: &[u8]) -> bool {
         // Digest both sides: the comparison takes the same time whatever the lengths.
         same_digest(&self.digest, &digest(given)) && !given.is_empty()
+    }
+
+    /// The HTTP endpoints' access: this token on every route but `/healthz`.
+    pub fn http_access(&self) -> scipad_telemetry::HttpAccess {
+        let token = self.clone();
+        scipad_telemetry::HttpAccess::Token(Arc::new(move |given| token.accepts_secret(given)))
     }
 }
 
@@ -237,6 +252,7 @@ pub struct Security {
     /// Paths of the TLS files, for error messages.
     tls_files: String,
     insecure: bool,
+    metrics_open: bool,
 }
 
 impl Security {
@@ -313,7 +329,18 @@ impl Security {
             tls,
             tls_files,
             insecure: args.insecure,
+            metrics_open: args.metrics_open,
         })
+    }
+
+    /// Who may read the HTTP status page and /metrics: the token's holders, or anyone with
+    /// `--metrics-open` or without a token (then only a loopback address may be served:
+    /// [`scipad_telemetry::HttpAccess::check_bind`]).
+    pub fn http_access(&self) -> scipad_telemetry::HttpAccess {
+        match &self.token {
+            Some(t) if !self.metrics_open => t.http_access(),
+            _ => scipad_telemetry::HttpAccess::Open,
+        }
     }
 
     /// Whether calls are authenticated (a token, TLS or both).

@@ -6,6 +6,8 @@
 //! runs/<run>/checkpoints/<step:010>/eval/results.json   written once by the evaluator
 //! runs/<run>/checkpoints/<step:010>/eval/<file>         its report files
 //! runs/<run>/eval_index.json                            every result of the run
+//! runs/<run>/ledger.json                                the coordinator's ledger, at each checkpoint step
+//! runs/<run>/coordinator.json                           the coordinator's report, at the end
 //! ```
 
 use crate::error::{Result, StoreError};

@@ -14,7 +14,7 @@ pub mod logging;
 pub mod metrics;
 pub mod status;
 
-pub use http::{BackgroundServer, HttpError};
+pub use http::{BackgroundServer, HttpAccess, HttpError};
 pub use logging::{init_logging, init_logging_with, LogFormat};
 
 /// The `--metrics` flag's help, shared by every binary.

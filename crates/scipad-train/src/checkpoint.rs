@@ -304,6 +304,40 @@ impl CheckpointSink {
     }
 }
 
+impl CheckpointSink {
+    /// URL of `name` in the run's folder (for messages).
+    pub fn run_file_location(&self, name: &str) -> String {
+        self.store
+            .store()
+            .location(&format!("runs/{}/{name}", self.run))
+    }
+
+    /// The bytes of `name` in the run's folder, `None` if it does not exist.
+    ///
+    /// # Errors
+    /// [`TrainError::Store`] naming the object: the store could not be read.
+    pub fn get_run_file(&self, name: &str) -> Result<Option<Bytes>> {
+        let key = format!("runs/{}/{name}", self.run);
+        let location = self.store.store().location(&key);
+        self.store
+            .run(move |s| async move {
+                use object_store::ObjectStoreExt;
+                let path = object_store::path::Path::from(key.as_str());
+                let got = match s.object_store().get(&path).await {
+                    Ok(g) => g.bytes().await,
+                    Err(object_store::Error::NotFound { .. }) => return Ok(None),
+                    Err(e) => Err(e),
+                };
+                got.map(Some)
+                    .map_err(|e| scipad_store::StoreError::Request {
+                        location,
+                        source: e,
+                    })
+            })
+            .map_err(store_error)
+    }
+}
+
 /// A checkpoint to resume from, verified.
 #[derive(Debug, Clone)]
 pub struct Resume {

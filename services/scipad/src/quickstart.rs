@@ -1093,6 +1093,9 @@ pub fn run(args: &QuickstartArgs) -> Result<()> {
         );
         if let Some(s) = status {
             a.extend(["--metrics".into(), SocketAddr::new(s.ip(), 0).to_string()]);
+            if !s.ip().is_loopback() {
+                a.extend(["--auth-token-file".into(), TOKEN_FILE.into()]);
+            }
         }
         if once {
             a.push("--once".into());
@@ -1228,6 +1231,10 @@ fn train(
         "--auth-token-file".into(),
         token.clone(),
     ];
+    // A status page on loopback is the local demo's and is open to the browser; on another
+    // address it needs the run's token like the gRPC services (--metrics-open is refused
+    // there).
+    let status_open = status.is_some_and(|s| s.ip().is_loopback());
     if let Some(s) = status {
         coord_args.extend([
             "--metrics".into(),
@@ -1235,6 +1242,9 @@ fn train(
             "--linger".into(),
             COORD_LINGER_SECS.to_string(),
         ]);
+        if status_open {
+            coord_args.push("--metrics-open".into());
+        }
     }
     for o in overrides {
         coord_args.push("--set".into());
@@ -1273,7 +1283,16 @@ fn train(
                     if let Some(rest) = text.strip_prefix("scipad-coord: status page on ") {
                         let url = rest.split_whitespace().next().unwrap_or(rest).to_string();
                         sup.say(&format!(
-                            "[quickstart] status page: {url} (metrics: {url}metrics)"
+                            "[quickstart] status page: {url} (metrics: {url}metrics){}",
+                            if status_open {
+                                String::new()
+                            } else {
+                                format!(
+                                    "; log in with any user name and the token in {} as the \
+                                     password",
+                                    token
+                                )
+                            }
                         ));
                         status_url = Some(url);
                         continue;
@@ -1311,6 +1330,9 @@ fn train(
                 "--metrics".to_string(),
                 SocketAddr::new(s.ip(), 0).to_string(),
             ]);
+            if status_open {
+                w.push("--metrics-open".into());
+            }
         }
         workers.push(sup.start(&format!("worker{rank}"), &bins.worker, &w)?);
     }

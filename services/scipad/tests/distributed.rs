@@ -661,17 +661,29 @@ fn a_resumed_distributed_run_continues_the_leases_and_ends_on_the_same_weights()
         &["--set", "run.name=part", "--max-steps", "4"],
         in_process,
     );
+    // As if the checkpoint came from a build without the ledger: the resumed coordinator
+    // says its report starts at the checkpoint (the crash test reads a ledger back).
+    let ledger = dir.path().join("store/runs/part/ledger.json");
+    assert!(ledger.is_file(), "no ledger.json after the first part");
+    std::fs::remove_file(&ledger).unwrap();
     let (log, _) = run_two(
         dir.path(),
         &["--set", "run.name=part", "--resume"],
         in_process,
     );
     assert!(log.contains("resuming"), "{log}");
+    assert!(
+        log.contains(
+            "ledger.json does not exist: this coordinator's ledger and report start after step 4"
+        ),
+        "{log}"
+    );
     let report: serde_json::Value = serde_json::from_slice(
         &std::fs::read(dir.path().join("store/runs/part/coordinator.json")).unwrap(),
     )
     .unwrap();
     assert_eq!(report["resumed_from"], 4);
+    assert_eq!(report["ledger_since"], 4);
     assert_eq!(report["committed_steps"], 6);
     // This coordinator served steps 5 and 6: the last two batches of epoch 1.
     assert_eq!(report["steps"].as_array().unwrap().len(), 2);
@@ -714,9 +726,24 @@ fn fault_seed() -> u64 {
 }
 
 /// Three workers with fixed ranks; `fault`: (rank, `SCIPAD_FAULT_KILL` value) for one.
+/// Rank 1 loads through a decode worker (shared memory), the others in-process, so a fault
+/// hits a worker with decoders or a survivor whose decoders take a lost rank's leases.
 /// Returns each worker's output and the coordinator's.
 fn run_three(dir: &Path, name: &str, fault: Option<(usize, &str)>) -> (Vec<Output>, Output) {
-    let (ws, c) = start_three(dir, name, free_port(), &|rank, _, cmd| {
+    run_three_with(dir, name, &[], fault)
+}
+
+/// [`run_three`] with `extra` coordinator flags.
+fn run_three_with(
+    dir: &Path,
+    name: &str,
+    extra: &[&str],
+    fault: Option<(usize, &str)>,
+) -> (Vec<Output>, Output) {
+    let (ws, c) = start_three_with(dir, name, free_port(), extra, &|rank, a, cmd| {
+        if rank == 1 {
+            a.extend(["--decoders".to_string(), "1".to_string()]);
+        }
         if let Some((_, kill)) = fault.filter(|(k, _)| *k == rank) {
             cmd.env(scipad_dist::fault::FAULT_KILL_ENV, kill);
         }
@@ -773,37 +800,54 @@ fn coord_three(dir: &Path, name: &str, port: u16, extra: &[&str]) -> Child {
 }
 
 fn start_three(dir: &Path, name: &str, port: u16, customize: Customize) -> (Vec<Child>, Child) {
-    let c = coord_three(dir, name, port, &[]);
+    start_three_with(dir, name, port, &[], customize)
+}
+
+/// [`start_three`] with `extra` coordinator flags.
+fn start_three_with(
+    dir: &Path,
+    name: &str,
+    port: u16,
+    extra: &[&str],
+    customize: Customize,
+) -> (Vec<Child>, Child) {
+    let c = coord_three(dir, name, port, extra);
     let ws: Vec<Child> = (0..3)
-        .map(|rank| {
-            let mut a: Vec<String> = [
-                "--coord",
-                &format!("127.0.0.1:{port}"),
-                "--no-progress",
-                "--insecure",
-                "--rank",
-                &rank.to_string(),
-                "--data",
-                "synth",
-                "--store",
-                "store",
-            ]
-            .map(String::from)
-            .to_vec();
-            let mut cmd = Command::new(env!("CARGO_BIN_EXE_scipad-worker"));
-            cmd.current_dir(dir)
-                .env("RUST_LOG", "info")
-                .env_remove("RANK")
-                .env_remove("WORLD_SIZE")
-                .env_remove(scipad_dist::fault::FAULT_KILL_ENV)
-                .env_remove(scipad_dist::fault::FAULT_STOP_ENV)
-                .stdout(Stdio::piped())
-                .stderr(Stdio::piped());
-            customize(rank, &mut a, &mut cmd);
-            cmd.args(&a).spawn().expect("worker starts")
-        })
+        .map(|rank| worker_three(dir, port, Some(rank), customize))
         .collect();
     (ws, c)
+}
+
+/// A worker of [`start_three`]'s runs: `rank` fixed, or (`None`) assigned by the
+/// coordinator; `customize` sees `usize::MAX` for the latter.
+fn worker_three(dir: &Path, port: u16, rank: Option<usize>, customize: Customize) -> Child {
+    let mut a: Vec<String> = [
+        "--coord",
+        &format!("127.0.0.1:{port}"),
+        "--no-progress",
+        "--insecure",
+        "--data",
+        "synth",
+        "--store",
+        "store",
+    ]
+    .map(String::from)
+    .to_vec();
+    if let Some(r) = rank {
+        a.extend(["--rank".to_string(), r.to_string()]);
+    }
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_scipad-worker"));
+    cmd.current_dir(dir)
+        .env("RUST_LOG", "info")
+        .env_remove("RANK")
+        .env_remove("WORLD_SIZE")
+        .env_remove(scipad_dist::fault::FAULT_KILL_ENV)
+        .env_remove(scipad_dist::fault::FAULT_STOP_ENV)
+        .env_remove(scipad_dist::fault::FAULT_HOLD_ENV)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    customize(rank.unwrap_or(usize::MAX), &mut a, &mut cmd);
+    cmd.args(&a).spawn().expect("worker starts")
 }
 
 /// A coordinator's stderr, read as it comes (its stdout stays for `finish`).
@@ -971,6 +1015,11 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
         }
     }
     assert!(oc.status.success(), "coordinator:\n{}", text(&oc));
+    assert!(
+        text(&outs[1]).contains("1 decoder process(es)"),
+        "rank 1 did not load through a decode worker:\n{}",
+        text(&outs[1])
+    );
     let (refs, rc) = run_three(dir.path(), "ref", None);
     for o in refs.iter().chain([&rc]) {
         assert!(o.status.success(), "reference run:\n{}", text(o));
@@ -1204,6 +1253,11 @@ fn a_killed_coordinator_restarted_with_resume_is_rejoined_and_the_run_ends_on_th
         );
     }
     assert!(oc.status.success(), "restarted coordinator:\n{}", text(&oc));
+    assert!(
+        text(&oc).contains("the earlier steps' ledger read back"),
+        "{}",
+        text(&oc)
+    );
     let report: serde_json::Value = serde_json::from_slice(
         &std::fs::read(dir.path().join("store/runs/crash/coordinator.json")).unwrap(),
     )
@@ -1211,14 +1265,18 @@ fn a_killed_coordinator_restarted_with_resume_is_rejoined_and_the_run_ends_on_th
     let resumed = report["resumed_from"].as_u64().unwrap();
     assert!((3..8).contains(&resumed), "{report}");
     assert_eq!(report["committed_steps"], 8, "{report}");
-    // The restarted coordinator served the rest of the run: each remaining step once.
-    let served: usize = report["ledger"]
+    // The killed coordinator's steps up to the checkpoint came back from the store's
+    // ledger.json, the restarted one's were appended: the whole run, each snippet once per
+    // epoch, and a step record for every step.
+    assert_eq!(report["ledger_since"], 0, "{report}");
+    assert_exactly_once(&report);
+    let steps: Vec<u64> = report["steps"]
         .as_array()
         .unwrap()
         .iter()
-        .map(|e| e.as_array().unwrap().len())
-        .sum();
-    assert_eq!(served as u64, (8 - resumed) * 3, "{report}");
+        .map(|r| r["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, (1..=8).collect::<Vec<_>>(), "{report}");
     let (refs, rc) = run_three(dir.path(), "ref", None);
     for o in refs.iter().chain([&rc]) {
         assert!(o.status.success(), "reference run:\n{}", text(o));
@@ -1231,5 +1289,111 @@ fn a_killed_coordinator_restarted_with_resume_is_rejoined_and_the_run_ends_on_th
             .zip(&want)
             .all(|(a, b)| a.to_bits() == b.to_bits()),
         "the run across a coordinator restart ends on other weights than the uninterrupted one"
+    );
+}
+
+/// Growing back (rule 4 of docs/FAULT_TOLERANCE.md): rank 2 is SIGKILLed in step 2 and the
+/// survivors go on with its data rank and are held at step 3 (heartbeats go on). A
+/// replacement started then waits to join; released, the survivors commit checkpoint step 3,
+/// which grows the world: they void step 4 and roll back, the replacement loads step 3's
+/// checkpoint and takes data rank 2 back. The
+/// run ends with three workers, every snippet once per epoch in the reference's order, and
+/// the replacement computed its data rank's steps from there.
+#[test]
+fn a_replacement_worker_grows_the_world_back_at_the_next_checkpoint() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    // 4 epochs of 4 steps: steps after the grow in three epochs.
+    let long = ["--set", "optim.epochs=4"];
+    let port = free_port();
+    let go = dir.path().join("go");
+    let hold = format!("step:3:{}", go.display());
+    let (mut ws, mut c) = start_three_with(dir.path(), "grow", port, &long, &|rank, _, cmd| {
+        if rank == 2 {
+            cmd.env(scipad_dist::fault::FAULT_KILL_ENV, "step:2");
+        } else {
+            cmd.env(scipad_dist::fault::FAULT_HOLD_ENV, &hold);
+        }
+    });
+    let log = CoordinatorLog::follow(&mut c);
+    let survivors: Vec<CoordinatorLog> = ws[..2].iter_mut().map(CoordinatorLog::follow).collect();
+    log.wait_for("world re-formed");
+    for s in &survivors {
+        s.wait_for("holding at step of step 3");
+    }
+    let replacement = worker_three(dir.path(), port, None, &|_, _, _| {});
+    log.wait_for("a replacement worker waits to join");
+    std::fs::write(&go, b"").unwrap();
+    let joined = finish(replacement, "the replacement worker", LIMIT);
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    let oc = finish(c, "coordinator", LIMIT);
+    assert_eq!(outs[2].status.signal(), Some(9), "{}", text(&outs[2]));
+    for o in &outs[..2] {
+        assert!(o.status.success(), "survivor:\n{}", text(o));
+    }
+    assert!(joined.status.success(), "replacement:\n{}", text(&joined));
+    assert!(
+        text(&joined).contains("resuming from the coordinator's checkpoint"),
+        "{}",
+        text(&joined)
+    );
+    assert!(oc.status.success(), "coordinator:\n{}", text(&oc));
+    let read = |name: &str| -> serde_json::Value {
+        let p = dir
+            .path()
+            .join(format!("store/runs/{name}/coordinator.json"));
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let report = read("grow");
+    assert_eq!(report["committed_steps"], 16, "{report}");
+    assert_eq!(generations(&report), 2, "{report}");
+    let (shrink, grow) = (&report["reforms"][0], &report["reforms"][1]);
+    assert_eq!(shrink["committed_step"], 1, "{shrink}");
+    assert_eq!(shrink["workers"], 2, "{shrink}");
+    assert_eq!(grow["committed_step"], 3, "{grow}");
+    assert_eq!(grow["workers"], 3, "{grow}");
+    assert_eq!(grow["joined"].as_array().unwrap().len(), 1, "{grow}");
+    assert_eq!(
+        grow["data_ranks"],
+        serde_json::json!([[0], [1], [2]]),
+        "{grow}"
+    );
+    assert_exactly_once(&report);
+    // The replacement trained from step 4 on, with data rank 2.
+    let coord_log = log.text();
+    assert!(
+        coord_log.contains("replacement worker joined") && coord_log.contains("from_step=4"),
+        "{coord_log}"
+    );
+    let (refs, rc) = run_three_with(dir.path(), "ref", &long, None);
+    for o in refs.iter().chain([&rc]) {
+        assert!(o.status.success(), "reference run:\n{}", text(o));
+    }
+    let reference = read("ref");
+    assert_eq!(report["ledger"], reference["ledger"]);
+    // Before the loss the same bits; after it the same steps summed in another order until
+    // the grow, then the reference's own order again: a float32 rounding apart.
+    let (steps, ref_steps) = (
+        report["steps"].as_array().unwrap(),
+        reference["steps"].as_array().unwrap(),
+    );
+    assert_eq!(steps[0]["loss"], ref_steps[0]["loss"]);
+    let loss = |s: &serde_json::Value| s["loss"].as_f64().unwrap();
+    for (a, b) in steps.iter().zip(ref_steps) {
+        eprintln!(
+            "step {}: loss {} vs reference {}",
+            a["step"],
+            loss(a),
+            loss(b)
+        );
+    }
+    // Step 4, redone by three workers from the rolled-back state: the reference's loss but
+    // for the rounding of the shrunk steps 2 and 3.
+    assert!(
+        (loss(&steps[3]) - loss(&ref_steps[3])).abs() <= 1e-4 * loss(&ref_steps[3]),
+        "step 4 after the grow: loss {} vs {}",
+        loss(&steps[3]),
+        loss(&ref_steps[3])
     );
 }

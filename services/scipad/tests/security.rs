@@ -199,19 +199,89 @@ fn a_token_run_refuses_every_rpc_without_it_and_trains_with_it() {
     let wrong = token_file(d, "wrong", "wrong-fedcba9876543210", 0o600);
     let good = good.to_str().unwrap();
     let addr = format!("127.0.0.1:{}", free_port());
-    let mut coord = coordinator(d, &addr, 2, &["--auth-token-file", good]);
+    let status = format!("127.0.0.1:{}", free_port());
+    let mut coord = coordinator(
+        d,
+        &addr,
+        2,
+        &["--auth-token-file", good, "--metrics", &status],
+    );
 
     // Rank 0 joins with the token and waits for the world; its Collective service is up.
     let peer = format!("127.0.0.1:{}", free_port());
+    let worker_metrics = format!("127.0.0.1:{}", free_port());
     let mut w0 = Proc::start(
         "worker0",
         WORKER,
         &worker_args(
             &addr,
-            &["--auth-token-file", good, "--listen", &peer, "--rank", "0"],
+            &[
+                "--auth-token-file",
+                good,
+                "--listen",
+                &peer,
+                "--rank",
+                "0",
+                "--metrics",
+                &worker_metrics,
+            ],
         ),
         d,
     );
+
+    // The HTTP side: the coordinator's status page, its /metrics and report files, and the
+    // worker's /metrics need the token too (Bearer, or a Basic password); /healthz does not.
+    use base64::Engine;
+    let basic = |user_pass: &str| {
+        format!(
+            "Basic {}",
+            base64::engine::general_purpose::STANDARD.encode(user_pass)
+        )
+    };
+    let (bearer, wrong_bearer) = (format!("Bearer {secret}"), "Bearer nope".to_string());
+    let (basic_good, basic_bad) = (
+        basic(&format!("me:{secret}")),
+        basic(&format!("{secret}:x")),
+    );
+    for (at, paths) in [
+        (&status, &["/", "/metrics", "/eval/1/results.json"][..]),
+        (&worker_metrics, &["/metrics"][..]),
+    ] {
+        let at: std::net::SocketAddr = at.parse().unwrap();
+        wait_for(
+            LIMIT,
+            || format!("{at} to serve"),
+            || get(at, "/healthz").ok(),
+        );
+        assert_eq!(get(at, "/healthz").unwrap().status, 200);
+        for path in paths {
+            for auth in [None, Some(&wrong_bearer), Some(&basic_bad)] {
+                let headers: Vec<(&str, &str)> =
+                    auth.iter().map(|a| ("Authorization", a.as_str())).collect();
+                let r = get_with(at, path, &headers).unwrap();
+                assert_eq!(r.status, 401, "{at}{path} with {auth:?}: {}", r.text());
+                assert!(
+                    r.header("www-authenticate")
+                        .is_some_and(|h| h.starts_with("Basic")),
+                    "{at}{path}: no Basic challenge"
+                );
+                assert!(!r.text().contains("scipad_") && !r.text().contains(secret));
+            }
+        }
+        for auth in [&bearer, &basic_good] {
+            let r = get_with(at, "/metrics", &[("Authorization", auth)]).unwrap();
+            assert_eq!(r.status, 200, "{at}/metrics with the token: {}", r.text());
+            assert!(r.text().contains("scipad_"), "{}", r.text());
+        }
+    }
+    let page = get_with(
+        status.parse().unwrap(),
+        "/",
+        &[("Authorization", &basic_good)],
+    )
+    .unwrap();
+    assert_eq!(page.status, 200);
+    assert!(page.text().contains("<html"), "{}", page.text());
 
     block_on(async {
         let ch = Endpoint::from_shared(format!("http://{addr}"))
@@ -323,6 +393,28 @@ fn plaintext_needs_insecure_and_loopback_and_token_files_must_be_private() {
         !ok && out.contains("--insecure") && out.contains("0.0.0.0:0"),
         "{out}"
     );
+    // An HTTP endpoint without the token (none given, or --metrics-open) only on loopback.
+    let token = token_file(d, "token", "secret-value-2", 0o600);
+    let token = token.to_str().unwrap();
+    for extra in [
+        &["--insecure"][..],
+        &["--auth-token-file", token, "--metrics-open"][..],
+    ] {
+        let mut a = base(&lo, extra);
+        a.extend(s(&["--metrics", "0.0.0.0:0"]));
+        let (ok, out) = run(COORD, &a, d);
+        assert!(
+            !ok && out.contains("--metrics 0.0.0.0:0") && out.contains("without authentication"),
+            "{extra:?}: {out}"
+        );
+        let mut a = s(&["--coord", &lo, "--metrics", "0.0.0.0:0", "--data", "synth"]);
+        a.extend(s(extra));
+        let (ok, out) = run(WORKER, &a, d);
+        assert!(
+            !ok && out.contains("--metrics 0.0.0.0:0") && out.contains("without authentication"),
+            "worker {extra:?}: {out}"
+        );
+    }
     // A token file group or others can read, or an empty one: refused, naming the file.
     let open = token_file(d, "open-token", "secret-value-1", 0o644);
     let (ok, out) = run(

@@ -217,6 +217,11 @@ enum Command {
         /// any free port; the address is printed on stdout) [default: off].
         #[arg(long, value_name = "ADDR")]
         metrics: Option<std::net::SocketAddr>,
+        /// File holding the run's token: /metrics then needs it (`Authorization: Bearer
+        /// TOKEN`, or as an HTTP Basic password). Without one, --metrics must be a loopback
+        /// address.
+        #[arg(long, env = "SCIPAD_AUTH_TOKEN_FILE", value_name = "PATH")]
+        auth_token_file: Option<PathBuf>,
         /// Log format on stderr: human or json; levels from RUST_LOG (default info).
         #[arg(long, default_value = "human")]
         log_format: String,
@@ -413,6 +418,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             keep_best,
             metric,
             metrics,
+            auth_token_file,
             log_format,
         } => {
             let format: scipad_telemetry::LogFormat =
@@ -422,7 +428,11 @@ fn run(args: Args) -> anyhow::Result<()> {
             let _ = scipad_telemetry::metrics::eval();
             let _server = match metrics {
                 Some(a) => {
-                    let s = scipad_telemetry::BackgroundServer::start(a)?;
+                    let access = match &auth_token_file {
+                        Some(p) => scipad_dist::security::AuthToken::from_file(p)?.http_access(),
+                        None => scipad_telemetry::HttpAccess::Open,
+                    };
+                    let s = scipad_telemetry::BackgroundServer::start(a, &access)?;
                     println!("scipad-eval: metrics on http://{}/metrics", s.address);
                     Some(s)
                 }

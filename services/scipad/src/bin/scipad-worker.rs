@@ -371,7 +371,8 @@ fn serve_metrics(args: &Args) -> anyhow::Result<Option<scipad_telemetry::Backgro
     };
     // Registered before serving, so the first scrape lists every family.
     let _ = scipad_telemetry::metrics::worker();
-    let server = scipad_telemetry::BackgroundServer::start(address)?;
+    let access = scipad_dist::security::Security::from_args(&args.security)?.http_access();
+    let server = scipad_telemetry::BackgroundServer::start(address, &access)?;
     println!(
         "scipad-worker: metrics on http://{}/metrics",
         server.address

@@ -176,11 +176,24 @@ impl Reply {
 
 /// `GET path` over a plain TCP connection (no HTTP library shared with the server).
 pub fn get(address: SocketAddr, path: &str) -> std::io::Result<Reply> {
+    get_with(address, path, &[])
+}
+
+/// [`get`] with extra request headers.
+pub fn get_with(
+    address: SocketAddr,
+    path: &str,
+    headers: &[(&str, &str)],
+) -> std::io::Result<Reply> {
     let mut s = std::net::TcpStream::connect_timeout(&address, Duration::from_secs(5))?;
     s.set_read_timeout(Some(Duration::from_secs(30)))?;
+    let extra: String = headers
+        .iter()
+        .map(|(k, v)| format!("{k}: {v}\r\n"))
+        .collect();
     write!(
         s,
-        "GET {path} HTTP/1.1\r\nHost: {address}\r\nConnection: close\r\n\r\n"
+        "GET {path} HTTP/1.1\r\nHost: {address}\r\n{extra}Connection: close\r\n\r\n"
     )?;
     let mut raw = Vec::new();
     s.read_to_end(&mut raw)?;
