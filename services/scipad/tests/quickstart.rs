@@ -80,7 +80,9 @@ fn quickstart_trains_evaluates_resumes_and_reprints() {
         .iter()
         .map(|s| s["step"].as_u64().unwrap())
         .collect();
-    assert_eq!(steps, [4, 5], "{report}");
+    // The first run's steps came back from the store's ledger.json: the whole run.
+    assert_eq!(steps, [1, 2, 3, 4, 5], "{report}");
+    assert_eq!(report["ledger_since"], 0, "{report}");
     check_table(&second, &out, 5);
 
     // The same steps again: nothing to train, the same table.
