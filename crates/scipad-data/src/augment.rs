@@ -306,13 +306,141 @@ pub fn hue_shift_u8(hue_factor: f32) -> u8 {
     t.rem_euclid(256) as u8
 }
 
-/// torchvision's PIL `adjust_hue`: RGB -> HSV, H += shift (wrapping), HSV -> RGB.
+/// torchvision's PIL `adjust_hue`: RGB -> HSV, H += shift (wrapping), HSV -> RGB, through
+/// [`HsvTables`] (the same bytes as [`rgb_to_hsv`] and [`hsv_to_rgb`], without their seven
+/// divisions per pixel).
 pub fn adjust_hue(img: &mut Rgb8Image, hue_factor: f32) {
     let shift = hue_shift_u8(hue_factor);
+    let t = HsvTables::get();
     for p in img.data.chunks_exact_mut(3) {
-        let [h, s, v] = rgb_to_hsv(p[0], p[1], p[2]);
-        let rgb = hsv_to_rgb(h.wrapping_add(shift), s, v);
+        let [h, s, v] = t.rgb_to_hsv(p[0], p[1], p[2]);
+        let rgb = t.hsv_to_rgb(h.wrapping_add(shift), s, v);
         p.copy_from_slice(&rgb);
+    }
+}
+
+/// Pillow's HSV conversions as table lookups, built once per process from the formulas
+/// ([`rgb_to_hsv`], [`hsv_to_rgb`]), so every byte is theirs.
+///
+/// RGB -> HSV: S depends on (max, max - min) only; H on which channel is the largest (ties:
+/// R, then G, as Pillow checks), which of the other two is the smallest, the other one's
+/// distance below the maximum, and max - min: every term of Pillow's formula is such a
+/// difference. HSV -> RGB: the divisions depend on H alone (`h * 6 / 255`) or on S alone
+/// (`s / 255`).
+pub struct HsvTables {
+    /// `[max][max - min]`.
+    saturation: Box<[u8]>,
+    /// `[case][max - min][distance]`, case = 2 × largest channel + (smallest is the later of
+    /// the other two).
+    hue: Box<[u8]>,
+    /// Per H: the sector `floor(h * 6 / 255)` and its fraction, as Pillow computes them.
+    sector: [(i32, f32); 256],
+    /// Per S: `s / 255` as a C float.
+    fs: [f32; 256],
+}
+
+impl HsvTables {
+    /// The process's tables.
+    pub fn get() -> &'static HsvTables {
+        static TABLES: std::sync::OnceLock<HsvTables> = std::sync::OnceLock::new();
+        TABLES.get_or_init(HsvTables::build)
+    }
+
+    fn build() -> HsvTables {
+        let mut saturation = vec![0u8; 1 << 16].into_boxed_slice();
+        for max in 1..=255usize {
+            for cr in 1..=max {
+                saturation[max << 8 | cr] =
+                    rgb_to_hsv(max as u8, (max - cr) as u8, (max - cr) as u8)[1];
+            }
+        }
+        // One pixel per entry with min 0 and max cr (the hue only sees differences).
+        let mut hue = vec![0u8; 6 << 16].into_boxed_slice();
+        for cr in 1..=255u8 {
+            for d in 0..=cr {
+                let o = cr - d;
+                let pixels = [
+                    [cr, o, 0], // R largest, B smallest
+                    [cr, 0, o], // R largest, G smallest
+                    [o, cr, 0], // G largest, B smallest
+                    [0, cr, o], // G largest, R smallest
+                    [o, 0, cr], // B largest, G smallest
+                    [0, o, cr], // B largest, R smallest
+                ];
+                for (case, [r, g, b]) in pixels.into_iter().enumerate() {
+                    hue[case << 16 | (cr as usize) << 8 | d as usize] = rgb_to_hsv(r, g, b)[0];
+                }
+            }
+        }
+        let mut sector = [(0, 0.0); 256];
+        let mut fs = [0.0; 256];
+        for v in 0..256 {
+            let h6 = v as f32 as f64 * 6.0 / 255.0;
+            let i = h6 as i32;
+            sector[v] = (i, (h6 - i as f32 as f64) as f32);
+            fs[v] = (v as f32 as f64 / 255.0) as f32;
+        }
+        HsvTables {
+            saturation,
+            hue,
+            sector,
+            fs,
+        }
+    }
+
+    /// [`rgb_to_hsv`] by lookup.
+    #[inline]
+    pub fn rgb_to_hsv(&self, r: u8, g: u8, b: u8) -> [u8; 3] {
+        let max = r.max(g).max(b);
+        let min = r.min(g).min(b);
+        if max == min {
+            return [0, 0, max];
+        }
+        let cr = max - min;
+        // (case, the other channel's distance below the maximum); Pillow picks R, then G.
+        let (case, d) = if r == max {
+            if b == min {
+                (0, max - g)
+            } else {
+                (1, max - b)
+            }
+        } else if g == max {
+            if b == min {
+                (2, max - r)
+            } else {
+                (3, max - b)
+            }
+        } else if g == min {
+            (4, max - r)
+        } else {
+            (5, max - g)
+        };
+        let h = self.hue[case << 16 | (cr as usize) << 8 | d as usize];
+        [h, self.saturation[(max as usize) << 8 | cr as usize], max]
+    }
+
+    /// [`hsv_to_rgb`] without its divisions.
+    #[inline]
+    pub fn hsv_to_rgb(&self, h: u8, s: u8, v: u8) -> [u8; 3] {
+        if s == 0 {
+            return [v, v, v];
+        }
+        let (i, f) = self.sector[h as usize];
+        let fs = self.fs[s as usize];
+        let vf = v as f32 as f64;
+        let p = clip8(round_non_negative(vf * (1.0 - fs as f64)));
+        let q = clip8(round_non_negative(vf * (1.0 - (fs * f) as f64)));
+        let t = clip8(round_non_negative(
+            vf * (1.0 - fs as f64 * (1.0 - f as f64)),
+        ));
+        match i % 6 {
+            0 => [v, t, p],
+            1 => [q, v, p],
+            2 => [p, v, t],
+            3 => [p, q, v],
+            4 => [t, p, v],
+            _ => [v, p, q],
+        }
     }
 }
 
@@ -457,6 +585,27 @@ mod tests {
                 }
             }
             assert!(fast.data == want, "saturation {factor}");
+        }
+    }
+
+    #[test]
+    fn the_hsv_tables_give_the_formulas_bytes_on_every_input() {
+        let t = HsvTables::get();
+        for a in 0..=255u8 {
+            for b in 0..=255u8 {
+                for c in 0..=255u8 {
+                    assert_eq!(
+                        t.rgb_to_hsv(a, b, c),
+                        rgb_to_hsv(a, b, c),
+                        "rgb {a} {b} {c}"
+                    );
+                    assert_eq!(
+                        t.hsv_to_rgb(a, b, c),
+                        hsv_to_rgb(a, b, c),
+                        "hsv {a} {b} {c}"
+                    );
+                }
+            }
         }
     }
 
