@@ -9,7 +9,7 @@ use burn::tensor::Device;
 use scipad_synth::{generate, SynthOptions};
 
 mod proxy;
-use proxy::FaultProxy;
+use proxy::{FaultProxy, Impairment};
 
 /// The run shared by the tests: the tiny model at 64×192 on the synthetic set.
 const TINY: [&str; 10] = [
@@ -1180,6 +1180,75 @@ fn a_ring_connection_reset_mid_all_reduce_reforms_the_same_world_and_ends_on_the
             .zip(&want)
             .all(|(a, b)| a.to_bits() == b.to_bits()),
         "the re-formed run's weights differ from the uninterrupted run's"
+    );
+}
+
+/// A slow, lossy network (a proxy on rank 1's ring link and on rank 2's coordinator link:
+/// 20 ms latency each way, 5 % of reads retransmitted 200 ms late, holding back everything
+/// behind them, every write split at a random point) slows the run but changes nothing: no
+/// re-form, the same ledger and the same bits as on loopback. The impairment's draws come
+/// from the logged seed.
+#[test]
+fn a_slow_lossy_network_changes_nothing_but_the_time() {
+    let seed = fault_seed();
+    eprintln!("impairment seed {seed} (replay: SCIPAD_FAULT_SEED={seed})");
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    let (listen, port) = (free_port(), free_port());
+    let ring = FaultProxy::start(format!("127.0.0.1:{listen}"));
+    let link = FaultProxy::start(format!("127.0.0.1:{port}"));
+    for (i, proxy) in [&ring, &link].into_iter().enumerate() {
+        proxy.impair(Impairment {
+            latency: Duration::from_millis(20),
+            loss: 0.05,
+            retransmit: Duration::from_millis(200),
+            seed: seed.wrapping_add(i as u64),
+        });
+    }
+    let (ring_via, link_via) = (ring.address(), link.address());
+    let (ws, c) = start_three(dir.path(), "lossy", port, &|rank, a, _| {
+        if rank == 1 {
+            a.extend(["--listen".into(), format!("127.0.0.1:{listen}")]);
+            a.extend(["--advertise".into(), ring_via.clone()]);
+        }
+        if rank == 2 {
+            a[1] = link_via.clone();
+        }
+    });
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    let oc = finish(c, "coordinator", LIMIT);
+    for o in outs.iter().chain([&oc]) {
+        assert!(o.status.success(), "seed {seed}:\n{}", text(o));
+    }
+    for (name, proxy) in [("ring", &ring), ("coordinator", &link)] {
+        let (chunks, lost) = proxy.tally();
+        eprintln!("{name} link: {chunks} reads forwarded, {lost} retransmitted late");
+        assert!(
+            lost > 0,
+            "the {name} link lost nothing in {chunks} reads (seed {seed})"
+        );
+    }
+    let (refs, rc) = run_three(dir.path(), "ref", None);
+    for o in refs.iter().chain([&rc]) {
+        assert!(o.status.success(), "reference run:\n{}", text(o));
+    }
+    let read = |name: &str| -> serde_json::Value {
+        let p = dir
+            .path()
+            .join(format!("store/runs/{name}/coordinator.json"));
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let (report, reference) = (read("lossy"), read("ref"));
+    assert_eq!(generations(&report), 0, "seed {seed}: {report}");
+    assert_eq!(report["ledger"], reference["ledger"]);
+    let store = dir.path().join("store");
+    let (after, want) = (parameters(&store, "lossy", 8), parameters(&store, "ref", 8));
+    assert!(
+        after
+            .iter()
+            .zip(&want)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "seed {seed}: the run over the lossy links ended on other weights than the reference"
     );
 }
 
