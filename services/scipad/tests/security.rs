@@ -22,6 +22,7 @@ use tonic::Code;
 const LIMIT: Duration = Duration::from_secs(300);
 const COORD: &str = env!("CARGO_BIN_EXE_scipad-coord");
 const WORKER: &str = env!("CARGO_BIN_EXE_scipad-worker");
+const EVAL: &str = env!("CARGO_BIN_EXE_scipad-eval");
 
 fn s(v: &[&str]) -> Vec<String> {
     v.iter().map(|x| x.to_string()).collect()
@@ -229,8 +230,32 @@ fn a_token_run_refuses_every_rpc_without_it_and_trains_with_it() {
         d,
     );
 
-    // The HTTP side: the coordinator's status page, its /metrics and report files, and the
-    // worker's /metrics need the token too (Bearer, or a Basic password); /healthz does not.
+    // The evaluation service watching the run's store, its /metrics behind the same token.
+    let eval_metrics = format!("127.0.0.1:{}", free_port());
+    let _eval = Proc::start(
+        "eval",
+        EVAL,
+        &s(&[
+            "watch",
+            "--store",
+            "store",
+            "--data",
+            "synth",
+            "--split",
+            "synth",
+            "--kind",
+            "depth",
+            "--metrics",
+            &eval_metrics,
+            "--auth-token-file",
+            good,
+        ]),
+        d,
+    );
+
+    // The HTTP side: the coordinator's status page, its /metrics and report files, the
+    // worker's and the evaluation service's /metrics need the token too (Bearer, or a Basic
+    // password); /healthz does not.
     use base64::Engine;
     let basic = |user_pass: &str| {
         format!(
@@ -246,6 +271,7 @@ fn a_token_run_refuses_every_rpc_without_it_and_trains_with_it() {
     for (at, paths) in [
         (&status, &["/", "/metrics", "/eval/1/results.json"][..]),
         (&worker_metrics, &["/metrics"][..]),
+        (&eval_metrics, &["/metrics"][..]),
     ] {
         let at: std::net::SocketAddr = at.parse().unwrap();
         wait_for(
@@ -415,6 +441,24 @@ fn plaintext_needs_insecure_and_loopback_and_token_files_must_be_private() {
             "worker {extra:?}: {out}"
         );
     }
+    let (ok, out) = run(
+        EVAL,
+        &s(&[
+            "watch",
+            "--store",
+            "store",
+            "--data",
+            "synth",
+            "--once",
+            "--metrics",
+            "0.0.0.0:0",
+        ]),
+        d,
+    );
+    assert!(
+        !ok && out.contains("--metrics 0.0.0.0:0") && out.contains("without authentication"),
+        "scipad-eval: {out}"
+    );
     // A token file group or others can read, or an empty one: refused, naming the file.
     let open = token_file(d, "open-token", "secret-value-1", 0o644);
     let (ok, out) = run(
