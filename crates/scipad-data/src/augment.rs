@@ -426,21 +426,7 @@ impl HsvTables {
             return [v, v, v];
         }
         let (i, f) = self.sector[h as usize];
-        let fs = self.fs[s as usize];
-        let vf = v as f32 as f64;
-        let p = clip8(round_non_negative(vf * (1.0 - fs as f64)));
-        let q = clip8(round_non_negative(vf * (1.0 - (fs * f) as f64)));
-        let t = clip8(round_non_negative(
-            vf * (1.0 - fs as f64 * (1.0 - f as f64)),
-        ));
-        match i % 6 {
-            0 => [v, t, p],
-            1 => [q, v, p],
-            2 => [p, v, t],
-            3 => [p, q, v],
-            4 => [t, p, v],
-            _ => [v, p, q],
-        }
+        rgb_from_sector(i, f, self.fs[s as usize], v)
     }
 }
 
@@ -498,6 +484,13 @@ pub fn hsv_to_rgb(h: u8, s: u8, v: u8) -> [u8; 3] {
     let i = h6 as i32;
     let f = (h6 - i as f32 as f64) as f32;
     let fs = (s as f32 as f64 / 255.0) as f32;
+    rgb_from_sector(i, f, fs, v)
+}
+
+/// The end of Pillow's `hsv2rgb`: the colour of hue sector `i` at fraction `f` of it, with
+/// saturation `fs` in [0, 1] and value `v`.
+#[inline]
+fn rgb_from_sector(i: i32, f: f32, fs: f32, v: u8) -> [u8; 3] {
     let vf = v as f32 as f64;
     // Every product below is in [0, 255]: fs and f lie in [0, 1].
     let p = clip8(round_non_negative(vf * (1.0 - fs as f64)));

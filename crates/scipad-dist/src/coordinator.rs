@@ -37,7 +37,7 @@ use scipad_telemetry::metrics;
 use scipad_telemetry::status::{CurvePoint, StatusSnapshot, WorkerRow};
 
 use crate::error::{DistError, Result};
-use crate::ledger::{by_epoch, nan_if_null, LedgerFile, LedgerStep, LEDGER_FILE};
+use crate::ledger::{self, by_epoch, nan_if_null, LedgerFile, LedgerStep, LEDGER_FILE};
 use crate::{config_digest, CODE_VERSION};
 
 /// How the coordinator runs.
@@ -142,6 +142,24 @@ struct Member {
     data_ranks: Vec<u32>,
     /// During a re-form: it has asked for its place in the next generation.
     rejoined: bool,
+}
+
+impl Member {
+    /// A worker as its Join describes it, heard from now, with no step done yet.
+    fn joining(r: &JoinRequest, data_ranks: Vec<u32>, rejoined: bool) -> Member {
+        Member {
+            address: r.collective_address.clone(),
+            hostname: r.hostname.clone(),
+            backend: r.backend.clone(),
+            last_heartbeat: Instant::now(),
+            last_step: 0,
+            images_per_second: f64::NAN,
+            data_wait_seconds: f64::NAN,
+            allreduce_seconds: f64::NAN,
+            data_ranks,
+            rejoined,
+        }
+    }
 }
 
 #[derive(Default)]
@@ -549,13 +567,7 @@ impl Shared {
         if s.ledger_since > 0 {
             return; // the steps before it are gone: the file could not continue the run.
         }
-        let file = LedgerFile::new(
-            self.world,
-            self.per_epoch,
-            s.ledger.clone(),
-            s.steps.clone(),
-        );
-        let bytes = serde_json::to_vec(&file).expect("ledger serialises");
+        let bytes = ledger::to_json(self.world, self.per_epoch, &s.ledger, &s.steps);
         match self.sink.put_run_file(LEDGER_FILE, bytes) {
             Ok(at) => tracing::debug!(step = s.committed, %at, "ledger written"),
             Err(e) => {
@@ -807,18 +819,7 @@ impl Service {
                     .expect("a free rank")
             };
             tracing::info!(rank, host = %r.hostname, address = %r.collective_address, backend = %r.backend, "worker joined");
-            s.members[rank] = Some(Member {
-                address: r.collective_address.clone(),
-                hostname: r.hostname.clone(),
-                backend: r.backend.clone(),
-                last_heartbeat: Instant::now(),
-                last_step: 0,
-                images_per_second: f64::NAN,
-                data_wait_seconds: f64::NAN,
-                allreduce_seconds: f64::NAN,
-                data_ranks: vec![rank as u32],
-                rejoined: false,
-            });
+            s.members[rank] = Some(Member::joining(&r, vec![rank as u32], false));
             metrics::coordinator()
                 .workers_joined
                 .set(s.members.iter().filter(|m| m.is_some()).count() as f64);
@@ -897,21 +898,7 @@ impl Service {
                 workers = alive,
                 "a replacement worker waits to join at the next checkpoint step"
             );
-            s.joiners.push((
-                id,
-                Member {
-                    address: r.collective_address.clone(),
-                    hostname: r.hostname.clone(),
-                    backend: r.backend.clone(),
-                    last_heartbeat: Instant::now(),
-                    last_step: 0,
-                    images_per_second: f64::NAN,
-                    data_wait_seconds: f64::NAN,
-                    allreduce_seconds: f64::NAN,
-                    data_ranks: Vec::new(),
-                    rejoined: true,
-                },
-            ));
+            s.joiners.push((id, Member::joining(&r, Vec::new(), true)));
             id
         };
         // A replacement that goes away while waiting (its Join is cancelled) leaves the queue.

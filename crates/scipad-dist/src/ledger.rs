@@ -26,7 +26,7 @@ pub struct LedgerStep {
 }
 
 /// `ledger.json`.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 pub struct LedgerFile {
     pub format: u32,
     pub world_size: usize,
@@ -36,22 +36,33 @@ pub struct LedgerFile {
     pub steps: Vec<StepRecord>,
 }
 
-impl LedgerFile {
-    pub fn new(
+/// `ledger.json`'s bytes for these steps. Serialised from borrowed slices: the coordinator
+/// writes it with its state locked, at every checkpoint step, so it copies nothing.
+pub fn to_json(
+    world_size: usize,
+    steps_per_epoch: u64,
+    ledger: &[LedgerStep],
+    steps: &[StepRecord],
+) -> Vec<u8> {
+    #[derive(Serialize)]
+    struct Out<'a> {
+        format: u32,
         world_size: usize,
         steps_per_epoch: u64,
-        ledger: Vec<LedgerStep>,
-        steps: Vec<StepRecord>,
-    ) -> Self {
-        LedgerFile {
-            format: FORMAT,
-            world_size,
-            steps_per_epoch,
-            ledger,
-            steps,
-        }
+        ledger: &'a [LedgerStep],
+        steps: &'a [StepRecord],
     }
+    serde_json::to_vec(&Out {
+        format: FORMAT,
+        world_size,
+        steps_per_epoch,
+        ledger,
+        steps,
+    })
+    .expect("ledger serialises")
+}
 
+impl LedgerFile {
     /// The file's steps `1..=step`, for a run of `world_size` data ranks and `steps_per_epoch`
     /// resumed from the checkpoint of `step`.
     ///
@@ -146,16 +157,21 @@ mod tests {
         }
     }
 
+    /// A file as the coordinator writes it, read back.
+    fn file(world: usize, per_epoch: u64, l: &[LedgerStep], s: &[StepRecord]) -> LedgerFile {
+        serde_json::from_slice(&to_json(world, per_epoch, l, s)).unwrap()
+    }
+
+    /// [`file`] of 2 data ranks and 2 steps per epoch, without step records.
+    fn file_of(l: &[LedgerStep]) -> LedgerFile {
+        file(2, 2, l, &[])
+    }
+
     #[test]
     fn a_file_read_back_is_cut_at_the_checkpoint_step_and_nan_survives() {
-        let file = LedgerFile::new(
-            2,
-            2,
-            (1..=5).map(step).collect(),
-            (1..=5).map(record).collect(),
-        );
-        let bytes = serde_json::to_vec(&file).unwrap();
-        let back: LedgerFile = serde_json::from_slice(&bytes).unwrap();
+        let ledger: Vec<_> = (1..=5).map(step).collect();
+        let steps: Vec<_> = (1..=5).map(record).collect();
+        let back = file(2, 2, &ledger, &steps);
         let (ledger, steps) = back.until(4, 2, 2, "ledger.json").unwrap();
         assert_eq!(ledger, (1..=4).map(step).collect::<Vec<_>>());
         assert_eq!(steps.len(), 4);
@@ -168,7 +184,7 @@ mod tests {
 
     #[test]
     fn a_file_that_cannot_continue_the_run_says_why() {
-        let file = LedgerFile::new(2, 2, vec![step(1), step(3)], vec![]);
+        let file = file_of(&[step(1), step(3)]);
         let e = file.clone().until(3, 2, 2, "L").unwrap_err();
         assert!(e.contains("entry 1 is step 3, expected step 2"), "{e}");
         let e = file.clone().until(1, 3, 2, "L").unwrap_err();
@@ -176,9 +192,7 @@ mod tests {
             e.contains("2 data ranks and 2 steps per epoch, this run has 3 and 2"),
             "{e}"
         );
-        let e = LedgerFile::new(2, 2, vec![step(1)], vec![])
-            .until(2, 2, 2, "L")
-            .unwrap_err();
+        let e = file_of(&[step(1)]).until(2, 2, 2, "L").unwrap_err();
         assert!(e.contains("reaches step 1, the checkpoint step 2"), "{e}");
     }
 }
