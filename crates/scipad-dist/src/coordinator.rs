@@ -333,12 +333,13 @@ impl Shared {
     /// whose survivors roll back to `step` (the step after it is void) and whose replacements
     /// load `step`'s checkpoint.
     fn maybe_grow(&self, s: &mut State, step: u64) {
-        if s.joiners.is_empty() || s.reforming.is_some() || step >= self.total_steps {
-            return;
+        let alive = s.members.iter().filter(|m| m.is_some()).count();
+        let room = self.world.saturating_sub(alive).min(s.joiners.len());
+        if room == 0 || s.reforming.is_some() || step >= self.total_steps {
+            return; // no one waits, or only standbys for a whole world
         }
         let why = format!(
-            "growing back: {} replacement worker(s) join from the checkpoint of step {step}",
-            s.joiners.len()
+            "growing back: {room} replacement worker(s) join from the checkpoint of step {step}"
         );
         self.start_reform(s, why);
         s.grow = Some(Grow {
@@ -867,8 +868,10 @@ impl Service {
     /// A worker joining a run under way: a replacement while the world is smaller than the
     /// run's data ranks (workers were lost), admitted at the next checkpoint step, when it
     /// loads that checkpoint and takes data ranks back from the busiest workers (rule 4 of
-    /// docs/FAULT_TOLERANCE.md). Refused when the world is whole. A requested rank is not
-    /// kept: ranks are renumbered at every re-form.
+    /// docs/FAULT_TOLERANCE.md). While the world is whole it waits as a standby until a loss
+    /// leaves room (a restarted pod often asks before its predecessor's loss is declared);
+    /// at most as many standbys as the run has data ranks. A requested rank is not kept:
+    /// ranks are renumbered at every re-form.
     async fn join_running(
         &self,
         r: JoinRequest,
@@ -883,21 +886,33 @@ impl Service {
                 return Err(Status::failed_precondition("the run has finished"));
             }
             let alive = s.members.iter().filter(|m| m.is_some()).count();
-            if alive + s.joiners.len() >= sh.world {
-                return Err(Status::failed_precondition(format!(
-                    "the world of {} workers is complete; this run takes no more",
+            if s.joiners.len() >= sh.world {
+                return Err(Status::resource_exhausted(format!(
+                    "{} workers already wait to join this run of {}; it takes no more",
+                    s.joiners.len(),
                     sh.world
                 )));
             }
             let id = s.next_joiner;
             s.next_joiner += 1;
-            tracing::info!(
-                host = %r.hostname,
-                address = %r.collective_address,
-                backend = %r.backend,
-                workers = alive,
-                "a replacement worker waits to join at the next checkpoint step"
-            );
+            if alive + s.joiners.len() < sh.world {
+                tracing::info!(
+                    host = %r.hostname,
+                    address = %r.collective_address,
+                    backend = %r.backend,
+                    workers = alive,
+                    "a replacement worker waits to join at the next checkpoint step"
+                );
+            } else {
+                tracing::info!(
+                    host = %r.hostname,
+                    address = %r.collective_address,
+                    backend = %r.backend,
+                    workers = alive,
+                    "the world is whole: a standby worker waits for a loss, then the next \
+                     checkpoint step"
+                );
+            }
             s.joiners.push((id, Member::joining(&r, Vec::new(), true)));
             id
         };

@@ -1467,3 +1467,61 @@ fn a_replacement_worker_grows_the_world_back_at_the_next_checkpoint() {
         loss(&ref_steps[3])
     );
 }
+
+/// A standby: a worker that joins while the world is whole (a restarted pod asking before
+/// its predecessor's loss is declared, or a spare) waits. Rank 2 is held in step 2 until
+/// the standby queues, then SIGKILLed; the survivors shrink, commit step 2, and that
+/// checkpoint step lets the standby in with data rank 2. The run ends with three workers
+/// and the reference's ledger, every snippet once per epoch.
+#[test]
+fn a_standby_worker_takes_over_the_first_loss() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    let port = free_port();
+    let go = dir.path().join("go");
+    let hold = format!("step:2:{}", go.display());
+    let (mut ws, mut c) = start_three(dir.path(), "standby", port, &|rank, _, cmd| {
+        if rank == 2 {
+            cmd.env(scipad_dist::fault::FAULT_HOLD_ENV, &hold);
+            cmd.env(scipad_dist::fault::FAULT_KILL_ENV, "step:2");
+        }
+    });
+    let log = CoordinatorLog::follow(&mut c);
+    let doomed = CoordinatorLog::follow(&mut ws[2]);
+    doomed.wait_for("holding at step of step 2");
+    let standby = worker_three(dir.path(), port, None, &|_, _, _| {});
+    log.wait_for("a standby worker waits for a loss");
+    std::fs::write(&go, b"").unwrap();
+    let joined = finish(standby, "the standby worker", LIMIT);
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    let oc = finish(c, "coordinator", LIMIT);
+    assert_eq!(outs[2].status.signal(), Some(9), "{}", text(&outs[2]));
+    for o in outs[..2].iter().chain([&joined, &oc]) {
+        assert!(o.status.success(), "{}", text(o));
+    }
+    let read = |name: &str| -> serde_json::Value {
+        let p = dir
+            .path()
+            .join(format!("store/runs/{name}/coordinator.json"));
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let report = read("standby");
+    assert_eq!(generations(&report), 2, "{report}");
+    let (shrink, grow) = (&report["reforms"][0], &report["reforms"][1]);
+    assert_eq!(shrink["workers"], 2, "{shrink}");
+    assert_eq!(grow["committed_step"], 2, "{grow}");
+    assert_eq!(grow["workers"], 3, "{grow}");
+    assert_eq!(grow["joined"].as_array().unwrap().len(), 1, "{grow}");
+    assert_eq!(
+        grow["data_ranks"],
+        serde_json::json!([[0], [1], [2]]),
+        "{grow}"
+    );
+    assert_exactly_once(&report);
+    let (refs, rc) = run_three(dir.path(), "ref", None);
+    for o in refs.iter().chain([&rc]) {
+        assert!(o.status.success(), "reference run:\n{}", text(o));
+    }
+    assert_eq!(report["ledger"], read("ref")["ledger"]);
+}
