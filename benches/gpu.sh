@@ -9,7 +9,7 @@
 #   the bench binaries of target-cuda/release/deps and xz's them into .device-bin-*/ (git-ignored).
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
-#   benches/gpu.sh check|fast|agree|more|learn|learn16 OUT_DIR
+#   benches/gpu.sh check|fast|agree|more|learn|learn16|warm OUT_DIR
 #
 # check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
 #        the PyTorch reference at the same settings (eager, TF32 on and off).
@@ -18,6 +18,12 @@
 # learn: the learning benchmark at 192x640, f32: SCIPaD PoseNet + DepthNet, SCIPaD PoseNet in
 #        SCIPaD's multi-frame framework (student and teacher scored), baseline PoseNet.
 # learn16: SCIPaD PoseNet + DepthNet in bf16, and with the unfrozen flow backbone.
+# warm:  only the headline step (SCIPaD, 192x640 b8 f32), given the whole budget: CubeCL's
+#        first step JIT-compiles and autotunes every kernel of the model (minutes).
+#        CUBECL_AUTOTUNE_LEVEL=minimal|balanced|extensive picks the tuning effort.
+# CubeCL's on-disk cache (autotune results, compiled kernels; the `persistence` feature) is
+# written to OUT_DIR/cubecl-env.tgz; carry it back as .cubecl-env/cubecl-env.tgz and the next
+# run starts warm.
 # Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
 set -u
 mode=${1:?check|fast|agree|more|learn|learn16}
@@ -38,6 +44,9 @@ if ls .gl/*.deb >/dev/null 2>&1; then
   ldconfig
 fi
 export VK_DRIVER_FILES=${VK_DRIVER_FILES:-/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json}
+# CubeCL's cache under the repo's target/environment, and its autotune log in the results.
+[ -f .cubecl-env/cubecl-env.tgz ] && mkdir -p target && tar xzf .cubecl-env/cubecl-env.tgz -C target
+[ -f cubecl.toml ] || printf '[autotune.logger]\nlevel = "minimal"\nfile = "%s/autotune.log"\n' "$work" > cubecl.toml
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$work/gpu.txt"
 summary=$work/summary.txt
 
@@ -61,8 +70,8 @@ run() {
   [ $rc = 0 ] || tail -5 "$work/$name.log" | sed 's/^/    /' | tee -a "$summary"
 }
 step() { # NAME POSE H W B PRECISION [backend]
-  run "step-$1" 150 $bin/train_step --backend "${7:-cuda}" --pose "$2" --height "$3" --width "$4" \
-    --batch "$5" --precision "$6" --warmup 3 --steps 10
+  run "step-$1" ${STEP_LIMIT:-150} $bin/train_step --backend "${7:-cuda}" --pose "$2" --height "$3" --width "$4" \
+    --batch "$5" --precision "$6" --warmup ${WARMUP:-3} --steps ${STEPS:-10}
 }
 torch() { # NAME ARGS...
   local name=$1
@@ -120,6 +129,9 @@ case $mode in
     torch baseline-192x640-b8-compile-default --pose baseline --height 192 --width 640 --batch 8 --tf32 on \
       --compile default --warmup 5 --steps 10
     ;;
+  warm)
+    STEP_LIMIT=$budget WARMUP=${WARMUP:-2} step scipad-192x640-b8-f32 scipad 192 640 8 f32
+    ;;
   learn)
     steps=${LEARN_STEPS:-600}
     common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every 100 --drives 4 --frames 60"
@@ -137,4 +149,5 @@ case $mode in
     ;;
 esac
 tar czf "$out/results.tgz" -C "$work" .
+[ -d target/environment ] && tar czf "$out/cubecl-env.tgz" -C target environment
 cp "$summary" "$out/summary.txt"
