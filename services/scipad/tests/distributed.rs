@@ -151,10 +151,7 @@ fn two_workers_train_two_epochs_using_every_snippet_once_per_epoch() {
     assert!(o1.status.success(), "worker:\n{}", text(&o1));
     assert!(oc.status.success(), "coordinator:\n{}", text(&oc));
 
-    let report: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(dir.path().join("store/runs/dp/coordinator.json")).unwrap(),
-    )
-    .unwrap();
+    let report = run_report(dir.path(), "dp");
     assert_eq!(report["world_size"], 2);
     let snippets = report["snippets"].as_u64().unwrap();
     assert_eq!(snippets, 6);
@@ -532,43 +529,7 @@ fn bad_joins_are_refused_with_clear_errors() {
 
 #[test]
 fn one_step_on_ndarray() {
-    let dir = tempfile::tempdir().unwrap();
-    synth(dir.path(), 6);
-    let port = free_port();
-    let c = coord(
-        &args(&[
-            "--workers",
-            "2",
-            "--data",
-            "synth",
-            "--store",
-            "store",
-            "--max-steps",
-            "1",
-            "--set",
-            "optim.batch_size=1",
-        ]),
-        port,
-        dir.path(),
-    );
-    let ws = [
-        worker(
-            &["--data", "synth", "--backend", "ndarray"],
-            port,
-            dir.path(),
-        ),
-        worker(
-            &["--data", "synth", "--backend", "ndarray"],
-            port,
-            dir.path(),
-        ),
-    ];
-    for w in ws {
-        let o = finish(w, "worker", LIMIT);
-        assert!(o.status.success(), "{}", text(&o));
-    }
-    let o = finish(c, "coordinator", LIMIT);
-    assert!(o.status.success(), "{}", text(&o));
+    one_step_on("ndarray");
 }
 
 /// burn's wgpu backend segfaults in the first compute pipeline of Debian 12's lavapipe
@@ -578,6 +539,11 @@ fn one_step_on_ndarray() {
 #[test]
 #[ignore = "known failure: burn-wgpu crashes in Debian 12's lavapipe; needs a Vulkan GPU and --features wgpu"]
 fn one_step_on_wgpu() {
+    one_step_on("wgpu");
+}
+
+/// A coordinator and two workers on `backend` through one step.
+fn one_step_on(backend: &str) {
     let dir = tempfile::tempdir().unwrap();
     synth(dir.path(), 6);
     let port = free_port();
@@ -597,15 +563,17 @@ fn one_step_on_wgpu() {
         port,
         dir.path(),
     );
+    let flags = ["--data", "synth", "--backend", backend];
     let ws = [
-        worker(&["--data", "synth", "--backend", "wgpu"], port, dir.path()),
-        worker(&["--data", "synth", "--backend", "wgpu"], port, dir.path()),
+        worker(&flags, port, dir.path()),
+        worker(&flags, port, dir.path()),
     ];
     for w in ws {
         let o = finish(w, "worker", LIMIT);
         assert!(o.status.success(), "{}", text(&o));
     }
-    assert!(finish(c, "coordinator", LIMIT).status.success());
+    let o = finish(c, "coordinator", LIMIT);
+    assert!(o.status.success(), "{}", text(&o));
 }
 
 /// Runs a coordinator and two workers (`workers[r]`: extra flags of worker r) to the end;
@@ -678,10 +646,7 @@ fn a_resumed_distributed_run_continues_the_leases_and_ends_on_the_same_weights()
         ),
         "{log}"
     );
-    let report: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(dir.path().join("store/runs/part/coordinator.json")).unwrap(),
-    )
-    .unwrap();
+    let report = run_report(dir.path(), "part");
     assert_eq!(report["resumed_from"], 4);
     assert_eq!(report["ledger_since"], 4);
     assert_eq!(report["committed_steps"], 6);
@@ -699,13 +664,8 @@ fn a_resumed_distributed_run_continues_the_leases_and_ends_on_the_same_weights()
             "a worker did not use its decoders:\n{log}"
         );
     }
-    let store = dir.path().join("store");
-    let (part, full) = (parameters(&store, "part", 6), parameters(&store, "full", 6));
-    assert_eq!(part.len(), full.len());
     assert!(
-        part.iter()
-            .zip(&full)
-            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        same_bits(dir.path(), "part", "full", 6),
         "the resumed run's weights (in-process loading) differ from the uninterrupted run's \
          (decode workers)"
     );
@@ -898,6 +858,30 @@ fn wait_for_checkpoint(dir: &Path, name: &str, step: u64) {
     }
 }
 
+/// A run's `coordinator.json`.
+fn run_report(dir: &Path, name: &str) -> serde_json::Value {
+    let p = dir.join(format!("store/runs/{name}/coordinator.json"));
+    let bytes = std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_slice(&bytes).unwrap()
+}
+
+/// The uninterrupted three-worker run `ref` (`extra` coordinator flags) a fault test compares
+/// with; its report.
+fn reference_run(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    let (refs, rc) = run_three_with(dir, "ref", extra, None);
+    for o in refs.iter().chain([&rc]) {
+        assert!(o.status.success(), "reference run:\n{}", text(o));
+    }
+    run_report(dir, "ref")
+}
+
+/// Whether runs `a` and `b` hold bit-identical parameters after `step`.
+fn same_bits(dir: &Path, a: &str, b: &str, step: u64) -> bool {
+    let store = dir.join("store");
+    let (x, y) = (parameters(&store, a, step), parameters(&store, b, step));
+    x.len() == y.len() && x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits())
+}
+
 /// How many times a run's world was re-formed, from its report's generations (the reforms
 /// recorded must agree).
 fn generations(report: &serde_json::Value) -> u64 {
@@ -963,10 +947,7 @@ fn a_stopped_worker_is_declared_lost_and_fenced_out_when_it_wakes() {
         log.contains("worker rank 1 of generation 1") && log.contains("sent no heartbeat for 2 s"),
         "{log}"
     );
-    let report: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(dir.path().join("store/runs/hang/coordinator.json")).unwrap(),
-    )
-    .unwrap();
+    let report = run_report(dir.path(), "hang");
     assert_eq!(report["committed_steps"], 8, "{report}");
     assert_eq!(generations(&report), 1, "{report}");
     assert_eq!(report["reforms"][0]["committed_step"], 2, "{report}");
@@ -1020,18 +1001,10 @@ fn a_worker_killed_mid_step_leaves_the_run_to_the_survivors_losing_no_snippet() 
         "rank 1 did not load through a decode worker:\n{}",
         text(&outs[1])
     );
-    let (refs, rc) = run_three(dir.path(), "ref", None);
-    for o in refs.iter().chain([&rc]) {
-        assert!(o.status.success(), "reference run:\n{}", text(o));
-    }
-
-    let read = |name: &str| -> serde_json::Value {
-        let p = dir
-            .path()
-            .join(format!("store/runs/{name}/coordinator.json"));
-        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
-    };
-    let (report, reference) = (read("elastic"), read("ref"));
+    let (report, reference) = (
+        run_report(dir.path(), "elastic"),
+        reference_run(dir.path(), &[]),
+    );
     assert_eq!(report["committed_steps"], 8, "{report}");
     assert_eq!(generations(&report), 1, "{report}");
     let reform = &report["reforms"][0];
@@ -1144,17 +1117,10 @@ fn a_ring_connection_reset_mid_all_reduce_reforms_the_same_world_and_ends_on_the
     for o in outs.iter().chain([&oc]) {
         assert!(o.status.success(), "{}", text(o));
     }
-    let (refs, rc) = run_three(dir.path(), "ref", None);
-    for o in refs.iter().chain([&rc]) {
-        assert!(o.status.success(), "reference run:\n{}", text(o));
-    }
-    let read = |name: &str| -> serde_json::Value {
-        let p = dir
-            .path()
-            .join(format!("store/runs/{name}/coordinator.json"));
-        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
-    };
-    let (report, reference) = (read("reset"), read("ref"));
+    let (report, reference) = (
+        run_report(dir.path(), "reset"),
+        reference_run(dir.path(), &[]),
+    );
     assert!(generations(&report) >= 1, "{report}");
     let reform = &report["reforms"][0];
     assert_eq!(reform["workers"], 3, "{reform}");
@@ -1172,13 +1138,8 @@ fn a_ring_connection_reset_mid_all_reduce_reforms_the_same_world_and_ends_on_the
     );
     assert_eq!(report["ledger"], reference["ledger"]);
     assert_exactly_once(&report);
-    let store = dir.path().join("store");
-    let (after, want) = (parameters(&store, "reset", 8), parameters(&store, "ref", 8));
     assert!(
-        after
-            .iter()
-            .zip(&want)
-            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        same_bits(dir.path(), "reset", "ref", 8),
         "the re-formed run's weights differ from the uninterrupted run's"
     );
 }
@@ -1228,26 +1189,14 @@ fn a_slow_lossy_network_changes_nothing_but_the_time() {
             "the {name} link lost nothing in {chunks} reads (seed {seed})"
         );
     }
-    let (refs, rc) = run_three(dir.path(), "ref", None);
-    for o in refs.iter().chain([&rc]) {
-        assert!(o.status.success(), "reference run:\n{}", text(o));
-    }
-    let read = |name: &str| -> serde_json::Value {
-        let p = dir
-            .path()
-            .join(format!("store/runs/{name}/coordinator.json"));
-        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
-    };
-    let (report, reference) = (read("lossy"), read("ref"));
+    let (report, reference) = (
+        run_report(dir.path(), "lossy"),
+        reference_run(dir.path(), &[]),
+    );
     assert_eq!(generations(&report), 0, "seed {seed}: {report}");
     assert_eq!(report["ledger"], reference["ledger"]);
-    let store = dir.path().join("store");
-    let (after, want) = (parameters(&store, "lossy", 8), parameters(&store, "ref", 8));
     assert!(
-        after
-            .iter()
-            .zip(&want)
-            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        same_bits(dir.path(), "lossy", "ref", 8),
         "seed {seed}: the run over the lossy links ended on other weights than the reference"
     );
 }
@@ -1281,10 +1230,7 @@ fn a_worker_partitioned_from_the_coordinator_is_fenced_out_and_the_run_goes_on()
     for o in outs.iter().chain([&oc]) {
         assert!(o.status.success(), "{}{}", text(o), log.text());
     }
-    let report: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(dir.path().join("store/runs/partition/coordinator.json")).unwrap(),
-    )
-    .unwrap();
+    let report = run_report(dir.path(), "partition");
     assert_eq!(report["committed_steps"], 8, "{report}");
     assert_eq!(report["reforms"][0]["workers"], 2, "{report}");
     assert!(
@@ -1327,10 +1273,7 @@ fn a_killed_coordinator_restarted_with_resume_is_rejoined_and_the_run_ends_on_th
         "{}",
         text(&oc)
     );
-    let report: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(dir.path().join("store/runs/crash/coordinator.json")).unwrap(),
-    )
-    .unwrap();
+    let report = run_report(dir.path(), "crash");
     let resumed = report["resumed_from"].as_u64().unwrap();
     assert!((3..8).contains(&resumed), "{report}");
     assert_eq!(report["committed_steps"], 8, "{report}");
@@ -1346,17 +1289,9 @@ fn a_killed_coordinator_restarted_with_resume_is_rejoined_and_the_run_ends_on_th
         .map(|r| r["step"].as_u64().unwrap())
         .collect();
     assert_eq!(steps, (1..=8).collect::<Vec<_>>(), "{report}");
-    let (refs, rc) = run_three(dir.path(), "ref", None);
-    for o in refs.iter().chain([&rc]) {
-        assert!(o.status.success(), "reference run:\n{}", text(o));
-    }
-    let store = dir.path().join("store");
-    let (after, want) = (parameters(&store, "crash", 8), parameters(&store, "ref", 8));
+    reference_run(dir.path(), &[]);
     assert!(
-        after
-            .iter()
-            .zip(&want)
-            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        same_bits(dir.path(), "crash", "ref", 8),
         "the run across a coordinator restart ends on other weights than the uninterrupted one"
     );
 }
@@ -1408,13 +1343,7 @@ fn a_replacement_worker_grows_the_world_back_at_the_next_checkpoint() {
         text(&joined)
     );
     assert!(oc.status.success(), "coordinator:\n{}", text(&oc));
-    let read = |name: &str| -> serde_json::Value {
-        let p = dir
-            .path()
-            .join(format!("store/runs/{name}/coordinator.json"));
-        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
-    };
-    let report = read("grow");
+    let report = run_report(dir.path(), "grow");
     assert_eq!(report["committed_steps"], 16, "{report}");
     assert_eq!(generations(&report), 2, "{report}");
     let (shrink, grow) = (&report["reforms"][0], &report["reforms"][1]);
@@ -1436,11 +1365,7 @@ fn a_replacement_worker_grows_the_world_back_at_the_next_checkpoint() {
         coord_log.contains("replacement worker joined"),
         "{coord_log}"
     );
-    let (refs, rc) = run_three_with(dir.path(), "ref", &long, None);
-    for o in refs.iter().chain([&rc]) {
-        assert!(o.status.success(), "reference run:\n{}", text(o));
-    }
-    let reference = read("ref");
+    let reference = reference_run(dir.path(), &long);
     assert_eq!(report["ledger"], reference["ledger"]);
     // Before the loss the same bits; after it the same steps summed in another order until
     // the grow, then the reference's own order again: a float32 rounding apart.
@@ -1500,13 +1425,7 @@ fn a_standby_worker_takes_over_the_first_loss() {
     for o in outs[..2].iter().chain([&joined, &oc]) {
         assert!(o.status.success(), "{}", text(o));
     }
-    let read = |name: &str| -> serde_json::Value {
-        let p = dir
-            .path()
-            .join(format!("store/runs/{name}/coordinator.json"));
-        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
-    };
-    let report = read("standby");
+    let report = run_report(dir.path(), "standby");
     assert_eq!(generations(&report), 2, "{report}");
     let (shrink, grow) = (&report["reforms"][0], &report["reforms"][1]);
     assert_eq!(shrink["workers"], 2, "{shrink}");
@@ -1519,9 +1438,5 @@ fn a_standby_worker_takes_over_the_first_loss() {
         "{grow}"
     );
     assert_exactly_once(&report);
-    let (refs, rc) = run_three(dir.path(), "ref", None);
-    for o in refs.iter().chain([&rc]) {
-        assert!(o.status.success(), "reference run:\n{}", text(o));
-    }
-    assert_eq!(report["ledger"], read("ref")["ledger"]);
+    assert_eq!(report["ledger"], reference_run(dir.path(), &[])["ledger"]);
 }
