@@ -3,8 +3,10 @@
 //! 1. **Transport**: 3-frame snippets as the decoders send them (f32 planes: frames,
 //!    augmented frames, target pyramid) published through an iceoryx2 service exactly as
 //!    `scipad-decode` creates it (one memcpy into a loaned chunk, send, receive), against a
-//!    plain memcpy of the same bytes between two warm buffers. Also with the receiver's
-//!    copy out of shared memory (what the trainer does once into its batch).
+//!    plain memcpy of the same bytes: between two warm buffers, and into 10 buffers in turn
+//!    (the pool's 10 chunks: the same bytes over the same memory, so the same cache misses).
+//!    Also with the receiver's copy out of shared memory (what the trainer does once into
+//!    its batch).
 //! 2. **Decode per core**: `SnippetLoader::load` + writing the planes, one thread, on
 //!    synthetic KITTI-size (1242x375) PNG frames.
 //! 3. **End to end**: one `scipad-decode` process feeding a `DecodePool`.
@@ -24,15 +26,22 @@ fn seconds() -> f64 {
         .unwrap_or(2.0)
 }
 
-fn memcpy_rate(bytes: usize) -> f64 {
+/// The publisher's sample preallocation: chunks that one snippet after another is written to.
+const CHUNKS: usize = 10;
+
+/// Copies/s of `bytes` from one buffer into `targets` buffers in turn.
+fn memcpy_rate(bytes: usize, targets: usize) -> f64 {
     let src: Vec<u8> = (0..bytes).map(|i| i as u8).collect();
-    let mut dst = vec![0u8; bytes];
-    dst.copy_from_slice(&src);
+    let mut dst: Vec<Vec<u8>> = (0..targets).map(|_| vec![0u8; bytes]).collect();
+    for d in &mut dst {
+        d.copy_from_slice(&src);
+    }
     let start = Instant::now();
     let mut n = 0u64;
     while start.elapsed().as_secs_f64() < seconds() {
-        dst.copy_from_slice(std::hint::black_box(&src));
-        std::hint::black_box(&mut dst);
+        let d = &mut dst[n as usize % targets];
+        d.copy_from_slice(std::hint::black_box(&src));
+        std::hint::black_box(d);
         n += 1;
     }
     n as f64 / start.elapsed().as_secs_f64()
@@ -69,7 +78,7 @@ fn transport_rate(layout: Layout, copy_out: bool, tag: &str) -> f64 {
             .initial_max_slice_len(bytes)
             .max_loaned_samples(1)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .override_sample_preallocation(|_| 10)
+            .override_sample_preallocation(|_| CHUNKS)
             .create()
             .unwrap();
         let src: Vec<u8> = (0..bytes).map(|i| (i * 7) as u8).collect();
@@ -139,20 +148,26 @@ fn kitti_set() -> tempfile::TempDir {
 
 fn main() {
     println!("## transport (3-frame snippets, f32 planes + pyramid, as decoders send them)");
-    println!("| size | MB/snippet | memcpy GB/s | shm GB/s | shm / memcpy | snippets/s | frames/s | shm + copy-out GB/s |");
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!(
+        "| size | MB/snippet | memcpy GB/s (2 warm buffers) | memcpy GB/s (into {CHUNKS} in turn) | \
+         shm GB/s | shm / memcpy (warm, {CHUNKS}) | snippets/s | frames/s | shm + copy-out GB/s |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for (h, w) in [(192usize, 640usize), (320, 1024)] {
         let layout = Layout::new(3, h, w, true);
         let bytes = layout.bytes() as f64;
-        let m = memcpy_rate(layout.bytes());
+        let warm = memcpy_rate(layout.bytes(), 1);
+        let pooled = memcpy_rate(layout.bytes(), CHUNKS);
         let t = transport_rate(layout, false, &format!("{h}x{w}"));
         let c = transport_rate(layout, true, &format!("{h}x{w}-copy"));
         println!(
-            "| {h}x{w} | {:.2} | {:.2} | {:.2} | {:.0} % | {:.0} | {:.0} | {:.2} |",
+            "| {h}x{w} | {:.2} | {:.2} | {:.2} | {:.2} | {:.0} %, {:.0} % | {:.0} | {:.0} | {:.2} |",
             bytes / 1e6,
-            m * bytes / 1e9,
+            warm * bytes / 1e9,
+            pooled * bytes / 1e9,
             t * bytes / 1e9,
-            100.0 * t / m,
+            100.0 * t / warm,
+            100.0 * t / pooled,
             t,
             3.0 * t,
             c * bytes / 1e9
