@@ -353,6 +353,11 @@ spec:
               valueFrom:
                 fieldRef:
                   fieldPath: status.podIP
+            # CubeCL keeps its autotune results and compiled kernels under $XDG_CACHE_HOME/cubecl.
+            - name: XDG_CACHE_HOME
+              value: /var/cache/scipad
+            - name: CUBECL_AUTOTUNE_LEVEL
+              value: "minimal"
             - name: RUST_LOG
               value: info
           resources:
@@ -371,6 +376,8 @@ spec:
               mountPath: /dev/shm
             - name: iceoryx2
               mountPath: /tmp/iceoryx2
+            - name: kernel-cache
+              mountPath: /var/cache/scipad
             - name: auth
               mountPath: /etc/scipad-auth
               readOnly: true
@@ -386,6 +393,8 @@ spec:
         # iceoryx2's runtime folder (node and service files), shared so the trainer sees its
         # decoders and can clean up after a dead one.
         - name: iceoryx2
+          emptyDir: {}
+        - name: kernel-cache
           emptyDir: {}
         - name: auth
           secret:

@@ -430,7 +430,7 @@ def check_chart(rep: Report, flags: Flags) -> None:
                 variant_flags = Flags(None)
         check_chart_variant(rep, name, values, docs, variant_flags)
     # A value the schema forbids must be refused, not silently ignored.
-    for bad_values in ({"workers": {"count": 0}}, {"workers": {"backend": "tpu"}}, {"scheduler": {"name": "yunikorn"}}, {"workres": {}}):
+    for bad_values in ({"workers": {"count": 0}}, {"workers": {"backend": "tpu"}}, {"workers": {"kernelCache": {"autotuneLevel": "max"}}}, {"scheduler": {"name": "yunikorn"}}, {"workres": {}}):
         try:
             render.render(bad_values)
             rep.fail(f"helm template accepted invalid values {bad_values}")

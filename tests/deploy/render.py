@@ -36,6 +36,7 @@ VARIANTS: dict[str, dict] = {
     "volcano-queue": {"scheduler": {"name": "volcano", "volcano": {"queue": "scipad", "createQueue": True, "priorityClassName": "high"}}},
     "kueue-priority": {"scheduler": {"name": "kueue", "kueue": {"queueName": "gpu-queue", "priorityClass": "high"}}},
     "decoders-in-trainer": {"decoders": {"count": 4}},
+    "kernel-cache-on-node": {"workers": {"kernelCache": {"hostPath": "/var/cache/scipad", "autotuneLevel": "balanced"}}},
     "decode-sidecars": {
         "decoders": {
             "count": 2,

@@ -93,8 +93,8 @@ workers:
   port: 29401
   # Seconds a trainer keeps retrying an unreachable coordinator or peer.
   connectTimeout: 600
-  # Pod retries of the Job. A lost trainer stops the run; with run.resume=auto the restarted
-  # coordinator and retried trainers continue from the newest checkpoint.
+  # Pod retries of the Job. A lost trainer does not stop the run: the others re-form without
+  # it, and the retried pod joins at the next checkpoint step (docs/FAULT_TOLERANCE.md).
   backoffLimit: 3
   resources:
     requests: {cpu: "8", memory: 32Gi}
@@ -108,6 +108,17 @@ workers:
   # /dev/shm: an in-memory emptyDir shared by the trainer and its decoders (decoded frames
   # travel through it; counts against the pod's memory).
   shmSize: 8Gi
+  # CubeCL's on-disk cache of autotune results and compiled kernels (cuda and wgpu). A fresh
+  # trainer tunes and compiles every kernel of the model before its first step (over 9 min
+  # on an H200 at the minimal level: BENCHMARKS.md); with the cache on the node, a retried or
+  # replacement pod there starts warm. Mounted at /var/cache/scipad (XDG_CACHE_HOME).
+  kernelCache:
+    # A node folder shared by the trainers on that node, writable by uid 10001 (the image's
+    # user; CubeCL falls back to recompiling when it is not); "" = an emptyDir (survives
+    # container restarts, not a new pod).
+    hostPath: ""
+    # CUBECL_AUTOTUNE_LEVEL: minimal tunes fewest candidates; balanced is CubeCL's default.
+    autotuneLevel: minimal
 
 # Decode workers (scipad-decode, iceoryx2 shared memory) beside each trainer.
 decoders:

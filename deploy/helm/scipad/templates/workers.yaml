@@ -71,6 +71,11 @@ spec:
               valueFrom:
                 fieldRef:
                   fieldPath: status.podIP
+            # CubeCL keeps its autotune results and compiled kernels under $XDG_CACHE_HOME/cubecl.
+            - name: XDG_CACHE_HOME
+              value: /var/cache/scipad
+            - name: CUBECL_AUTOTUNE_LEVEL
+              value: {{ .Values.workers.kernelCache.autotuneLevel | quote }}
             {{- with .Values.env }}
             {{- toYaml . | nindent 12 }}
             {{- end }}
@@ -88,6 +93,8 @@ spec:
               mountPath: /dev/shm
             - name: iceoryx2
               mountPath: /tmp/iceoryx2
+            - name: kernel-cache
+              mountPath: /var/cache/scipad
             {{- include "scipad.authMount" . | nindent 12 }}
             {{- with (include "scipad.dataMount" .) }}{{ . | nindent 12 }}{{- end }}
         {{- if $sidecar }}
@@ -130,6 +137,14 @@ spec:
         # decoders and can clean up after a dead one.
         - name: iceoryx2
           emptyDir: {}
+        - name: kernel-cache
+          {{- with .Values.workers.kernelCache.hostPath }}
+          hostPath:
+            path: {{ . }}
+            type: DirectoryOrCreate
+          {{- else }}
+          emptyDir: {}
+          {{- end }}
         {{- include "scipad.authVolume" . | nindent 8 }}
         {{- if $sidecar }}
         - name: config
