@@ -288,6 +288,7 @@ fn run_distributed(
     args: &Args,
     coordinator: String,
     launch: &scipad_dist::env::LaunchEnv,
+    security: scipad_dist::security::Security,
 ) -> anyhow::Result<()> {
     if !args.set.is_empty()
         || args.max_steps.is_some()
@@ -328,7 +329,6 @@ fn run_distributed(
              this worker: give --listen (e.g. 0.0.0.0:29401) with --auth-token-file or TLS"
         ),
     };
-    let security = scipad_dist::security::Security::from_args(&args.security)?;
     let options = scipad_dist::worker::WorkerOptions {
         coordinator,
         listen,
@@ -364,14 +364,18 @@ fn run_distributed(
     Ok(())
 }
 
-/// `--metrics`: the server lives until the returned value is dropped.
-fn serve_metrics(args: &Args) -> anyhow::Result<Option<scipad_telemetry::BackgroundServer>> {
+/// `--metrics`, behind the run's token when `security` has one: the server lives until the
+/// returned value is dropped.
+fn serve_metrics(
+    args: &Args,
+    security: &scipad_dist::security::Security,
+) -> anyhow::Result<Option<scipad_telemetry::BackgroundServer>> {
     let Some(address) = args.metrics else {
         return Ok(None);
     };
     // Registered before serving, so the first scrape lists every family.
     let _ = scipad_telemetry::metrics::worker();
-    let access = scipad_dist::security::Security::from_args(&args.security)?.http_access();
+    let access = security.http_access();
     let server = scipad_telemetry::BackgroundServer::start(address, &access)?;
     println!(
         "scipad-worker: metrics on http://{}/metrics",
@@ -419,8 +423,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     let launch = scipad_dist::env::read_launch_env(|k| std::env::var(k).ok())?;
     if let Some(coordinator) = args.coord.clone().or(launch.coordinator.clone()) {
         init_logging(&args.log_format)?;
-        let _metrics = serve_metrics(&args)?;
-        return run_distributed(&args, coordinator, &launch);
+        let security = scipad_dist::security::Security::from_args(&args.security)?;
+        let _metrics = serve_metrics(&args, &security)?;
+        return run_distributed(&args, coordinator, &launch, security);
     }
     let overrides = args.overrides()?;
     let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
@@ -450,7 +455,8 @@ fn run(args: Args) -> anyhow::Result<()> {
         show_bar: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         log_every: config.run.log_every,
     };
-    let _metrics = serve_metrics(&args)?;
+    let security = scipad_dist::security::Security::from_args(&args.security)?;
+    let _metrics = serve_metrics(&args, &security)?;
     let summary = train(&config, &device, &mut AloneMetrics(&mut progress))?;
     if let Some(bar) = BAR.get() {
         bar.finish_and_clear();
