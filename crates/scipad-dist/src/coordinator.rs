@@ -1300,6 +1300,14 @@ fn complete_step(
             listed.join(", ")
         ));
     }
+    // Every member of this generation applied a step, so its replacements have loaded the
+    // checkpoint they started from: drop it (it is the whole model and optimiser state).
+    if s.joiner_weights
+        .as_ref()
+        .is_some_and(|(generation, _, _)| *generation == s.generation)
+    {
+        s.joiner_weights = None;
+    }
     let epoch = sh.epoch_of(step);
     let snippets: Vec<u64> = (0..sh.world as u32)
         .flat_map(|d| s.leases.remove(&(step, d)).unwrap_or_default())
