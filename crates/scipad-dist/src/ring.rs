@@ -39,6 +39,11 @@ pub const HTTP2_CONNECTION_WINDOW: u32 = 32 << 20;
 /// Frames of 1 MiB instead of HTTP/2's 16 KiB default: fewer frames per chunk.
 pub const HTTP2_MAX_FRAME: u32 = 1 << 20;
 
+/// How often a client pings an HTTP/2 connection, and how long it waits for the answer
+/// before failing the calls on it.
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
+pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
+
 /// A tonic server builder with scipad's HTTP/2 windows (use it for every scipad server).
 pub fn server_builder() -> tonic::transport::Server {
     tonic::transport::Server::builder()
@@ -236,6 +241,13 @@ pub async fn connect_channel(
         })?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
+        // HTTP/2 pings: a peer whose host vanished without closing the connection (a node
+        // lost, a cable pulled) fails the calls waiting on it within about 30 s, not after
+        // the kernel's TCP timeout (hours). A standby's Join waits on one for as long as
+        // the run is whole.
+        .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
+        .keep_alive_timeout(KEEPALIVE_TIMEOUT)
+        .keep_alive_while_idle(true)
         .initial_stream_window_size(Some(HTTP2_STREAM_WINDOW))
         .initial_connection_window_size(Some(HTTP2_CONNECTION_WINDOW))
         .max_frame_size(HTTP2_MAX_FRAME);

@@ -208,7 +208,17 @@ pub fn run_worker(
             Err(s) => {
                 server.abort();
                 rt.shutdown_timeout(Duration::from_secs(1));
-                return Err(s.into());
+                return Err(match DistError::from(s) {
+                    DistError::CoordinatorLost(m) => DistError::Connect {
+                        address: options.coordinator.clone(),
+                        message: format!(
+                            "the connection broke while waiting to join ({m}): the coordinator \
+                             went away or stopped answering HTTP/2 keep-alive pings for {} s",
+                            crate::ring::KEEPALIVE_TIMEOUT.as_secs()
+                        ),
+                    },
+                    other => other,
+                });
             }
         };
         tracing::info!(rank = joined.rank, world = joined.world_size, generation = joined.generation, collective = %advertise, "joined the run");

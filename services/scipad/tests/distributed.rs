@@ -1440,3 +1440,66 @@ fn a_standby_worker_takes_over_the_first_loss() {
     assert_exactly_once(&report);
     assert_eq!(report["ledger"], reference_run(dir.path(), &[])["ledger"]);
 }
+
+/// A worker whose coordinator's host vanishes while it waits in Join (the proxy swallows
+/// every byte: no FIN, no RST, as when a node is lost) notices through HTTP/2 keep-alive
+/// pings (10 s interval, 20 s timeout) and exits with an error, instead of waiting on the
+/// dead connection for the kernel's TCP timeout (hours). A standby waits in Join this way
+/// for as long as the world is whole.
+#[test]
+fn a_worker_waiting_on_a_vanished_coordinator_gives_up_through_keepalive() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 6);
+    let port = free_port();
+    let mut c = coord(
+        &args(&[
+            "--workers",
+            "2",
+            "--data",
+            "synth",
+            "--store",
+            "store",
+            "--max-steps",
+            "1",
+            "--set",
+            "optim.batch_size=1",
+        ]),
+        port,
+        dir.path(),
+    );
+    let log = CoordinatorLog::follow(&mut c);
+    let link = FaultProxy::start(format!("127.0.0.1:{port}"));
+    let w = worker(
+        &["--data", "synth", "--connect-timeout", "1"],
+        link.port,
+        dir.path(),
+    );
+    // Its Join waits for a second worker that never comes; then the link goes silent.
+    log.wait_for("worker joined");
+    link.hold();
+    let silent = Instant::now();
+    let o = finish(
+        w,
+        "the worker behind the silent link",
+        Duration::from_secs(120),
+    );
+    let waited = silent.elapsed();
+    let _ = c.kill();
+    let _ = c.wait();
+    assert!(
+        !o.status.success()
+            && text(&o).contains(&format!("cannot reach 127.0.0.1:{}", link.port))
+            && text(&o).contains("keep-alive"),
+        "{}",
+        text(&o)
+    );
+    assert!(
+        waited >= scipad_dist::ring::KEEPALIVE_INTERVAL && waited < Duration::from_secs(60),
+        "gave up after {waited:?}:\n{}",
+        text(&o)
+    );
+    eprintln!(
+        "gave up {waited:?} after the link went silent:\n{}",
+        text(&o)
+    );
+}
