@@ -134,6 +134,34 @@ pub fn sniff_format(bytes: &[u8]) -> Option<ImageFormat> {
     }
 }
 
+/// The most a decoder may allocate for one decoded image (256 MiB: a 4K RGBA frame is 33 MB,
+/// a KITTI frame 1.4 MB). A header is read before any pixel buffer is allocated, so a file of a
+/// few bytes claiming 160 x 150 million pixels is an error naming its size, not a 72 GB
+/// allocation (found by fuzzing).
+pub const MAX_DECODED_BYTES: usize = 256 << 20;
+
+/// Refuses a decoded size above [`MAX_DECODED_BYTES`], naming the dimensions.
+pub(crate) fn check_decoded_size(
+    name: &Path,
+    format: &str,
+    width: usize,
+    height: usize,
+    bytes: usize,
+) -> Result<()> {
+    if bytes > MAX_DECODED_BYTES {
+        return Err(DataError::image(
+            name,
+            format!(
+                "{format}: the header says {width}x{height} pixels ({} MiB decoded), more than \
+                 the {} MiB a frame may take",
+                bytes >> 20,
+                MAX_DECODED_BYTES >> 20
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Decodes PNG or JPEG `bytes` to RGB8. `name` is the file (or object key) the bytes came
 /// from; it is only used in error messages.
 pub fn decode_rgb8(bytes: &[u8], name: &Path) -> Result<Rgb8Image> {
@@ -165,6 +193,8 @@ fn decode_png(bytes: &[u8], name: &Path) -> Result<Rgb8Image> {
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| DataError::image(name, "PNG: image too large"))?;
+    let (w, h) = (reader.info().width as usize, reader.info().height as usize);
+    check_decoded_size(name, "PNG", w, h, size)?;
     let mut buf = vec![0u8; size];
     let info = reader.next_frame(&mut buf).map_err(err)?;
     buf.truncate(info.buffer_size());
@@ -231,6 +261,13 @@ fn decode_jpeg(bytes: &[u8], name: &Path) -> Result<Rgb8Image> {
         .set_strict_mode(true)
         .jpeg_set_out_colorspace(ColorSpace::RGB);
     let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    decoder
+        .decode_headers()
+        .map_err(|e| DataError::image(name, format!("JPEG: {e:?}")))?;
+    if let Some(info) = decoder.info() {
+        let (w, h) = (usize::from(info.width), usize::from(info.height));
+        check_decoded_size(name, "JPEG", w, h, w * h * 3)?;
+    }
     let pixels = decoder
         .decode()
         .map_err(|e| DataError::image(name, format!("JPEG: {e:?}")))?;

@@ -32,6 +32,9 @@ pub fn decode_depth_png(path: impl AsRef<Path>, bytes: &[u8]) -> Result<DepthMap
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| DataError::image(path, "image too large".to_string()))?;
+    // The metres as f32 take twice the 16-bit samples.
+    let decoded = size.max(width.saturating_mul(height).saturating_mul(4));
+    crate::decode::check_decoded_size(path, "depth PNG", width, height, decoded)?;
     let mut buf = vec![0u8; size];
     let frame = reader.next_frame(&mut buf).map_err(bad)?;
     let stride = frame.line_size;

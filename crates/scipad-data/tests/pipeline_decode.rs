@@ -256,3 +256,70 @@ fn flip_mirrors_columns() {
     }
     assert_eq!(f.flipped_horizontally(), img);
 }
+
+/// CRC-32 (PNG's, ISO-HDLC), bit by bit: enough for one header chunk.
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in bytes {
+        crc ^= b as u32;
+        for _ in 0..8 {
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+/// A PNG whose valid IHDR claims `w` x `h` RGB8 pixels, followed by a small IDAT and IEND.
+fn png_claiming(w: u32, h: u32) -> Vec<u8> {
+    let mut out = vec![0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
+    let mut chunk = |kind: &[u8], data: &[u8]| {
+        out.extend((data.len() as u32).to_be_bytes());
+        let mut body = kind.to_vec();
+        body.extend(data);
+        out.extend(&body);
+        out.extend(crc32(&body).to_be_bytes());
+    };
+    let mut ihdr = Vec::new();
+    ihdr.extend(w.to_be_bytes());
+    ihdr.extend(h.to_be_bytes());
+    ihdr.extend([8, 2, 0, 0, 0]);
+    chunk(b"IHDR", &ihdr);
+    chunk(b"IDAT", &[0x78, 0x01, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]);
+    chunk(b"IEND", &[]);
+    out
+}
+
+/// A header claiming more pixels than a frame may take is refused before any pixel buffer is
+/// allocated: a PNG claiming 160 x 150,994,944 pixels (72 GB; the shape fuzzing found, whose
+/// 10 KB file is in fuzz/corpus/image/), and a JPEG whose frame header is patched to
+/// 16000 x 16000.
+#[test]
+fn a_header_claiming_a_huge_image_is_refused_before_allocating() {
+    assert_eq!(crc32(b"IEND"), 0xAE42_6082);
+    let png = png_claiming(160, 150_994_944);
+    let err = decode_rgb8(&png, Path::new("image_02/data/0000000000.png")).unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("160x150994944") && msg.contains("256 MiB"),
+        "{msg}"
+    );
+    assert_image_error(err, "image_02/data/0000000000.png");
+
+    let (w, h) = (16u32, 8u32);
+    let mut jpeg = encode_jpeg(w, h, image::ExtendedColorType::Rgb8, &gradient(w, h));
+    let sof = jpeg
+        .windows(2)
+        .position(|m| m[0] == 0xFF && m[1] == 0xC0)
+        .expect("a baseline frame header");
+    // FF C0, length (2), precision (1), height (2), width (2).
+    // 16000 x 16000: inside zune-jpeg's own 16384 limit, 732 MiB decoded.
+    jpeg[sof + 5..sof + 9].copy_from_slice(&[0x3E, 0x80, 0x3E, 0x80]);
+    let err = decode_rgb8(&jpeg, Path::new("frame.jpg")).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("16000x16000"), "{msg}");
+    assert_image_error(err, "frame.jpg");
+}
