@@ -157,10 +157,22 @@ fn read_header(r: &mut impl Read) -> Result<Header, String> {
         }
         v => return Err(format!("unsupported .npy format version {v}")),
     };
-    let mut h = vec![0u8; len];
-    r.read_exact(&mut h)
-        .map_err(|e| format!("truncated .npy header ({e})"))?;
+    let h = read_up_to(r, len).map_err(|e| format!("truncated .npy header ({e})"))?;
     parse_header(&String::from_utf8_lossy(&h))
+}
+
+/// Exactly `n` bytes of `r`. The buffer grows with the bytes that arrive, so a length field
+/// that lies (4 GB promised by a 100-byte file) costs nothing (found by fuzzing).
+fn read_up_to(r: &mut impl Read, n: usize) -> std::io::Result<Vec<u8>> {
+    let mut b = Vec::with_capacity(n.min(1 << 16));
+    r.take(n as u64).read_to_end(&mut b)?;
+    if b.len() < n {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::UnexpectedEof,
+            format!("{} of {n} bytes", b.len()),
+        ));
+    }
+    Ok(b)
 }
 
 /// Element type of a numeric descr.
@@ -171,7 +183,8 @@ enum Num {
 }
 
 fn numeric(descr: &str) -> Result<(Num, bool), String> {
-    let (endian, kind) = descr.split_at(1.min(descr.len()));
+    // Not `split_at`: a first character of several bytes would panic (found by fuzzing).
+    let (endian, kind) = descr.split_at_checked(1).unwrap_or(("", descr));
     let big = match endian {
         "<" | "|" | "=" => false,
         ">" => true,
@@ -240,11 +253,16 @@ fn fortran_to_c(shape: &[usize], data: Vec<f32>) -> Vec<f32> {
 
 fn read_numeric_body(r: &mut impl Read, h: &Header, path: &Path) -> Result<NdArrayF32, NpyError> {
     let (num, big) = numeric(&h.descr).map_err(|e| malformed(path, e))?;
-    let count: usize = h.shape.iter().product();
     let size = match num {
         Num::F4 => 4,
         Num::F8 => 8,
     };
+    let count = h
+        .shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .filter(|c| c.checked_mul(size).is_some())
+        .ok_or_else(|| malformed(path, format!("shape {:?} overflows", h.shape)))?;
     let mut raw = Vec::new();
     r.read_to_end(&mut raw).map_err(io_err(path))?;
     if raw.len() < count * size {
@@ -511,9 +529,7 @@ mod pickle {
 
     impl<R: Read> Machine<'_, R> {
         fn bytes(&mut self, n: usize) -> Res<Vec<u8>> {
-            let mut b = vec![0u8; n];
-            self.r
-                .read_exact(&mut b)
+            let b = super::read_up_to(&mut self.r, n)
                 .map_err(|e| format!("pickle truncated at byte {} ({e})", self.pos))?;
             self.pos += n as u64;
             Ok(b)
