@@ -542,12 +542,9 @@ fn one_step_on_wgpu() {
     one_step_on("wgpu");
 }
 
-/// A coordinator and two workers on `backend` through one step.
-fn one_step_on(backend: &str) {
-    let dir = tempfile::tempdir().unwrap();
-    synth(dir.path(), 6);
-    let port = free_port();
-    let c = coord(
+/// A coordinator on `port` for two workers, one step of batch 1.
+fn coord_two_one_step(port: u16, dir: &Path) -> Child {
+    coord(
         &args(&[
             "--workers",
             "2",
@@ -561,8 +558,16 @@ fn one_step_on(backend: &str) {
             "optim.batch_size=1",
         ]),
         port,
-        dir.path(),
-    );
+        dir,
+    )
+}
+
+/// A coordinator and two workers on `backend` through one step.
+fn one_step_on(backend: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 6);
+    let port = free_port();
+    let c = coord_two_one_step(port, dir.path());
     let flags = ["--data", "synth", "--backend", backend];
     let ws = [
         worker(&flags, port, dir.path()),
@@ -1451,22 +1456,7 @@ fn a_worker_waiting_on_a_vanished_coordinator_gives_up_through_keepalive() {
     let dir = tempfile::tempdir().unwrap();
     synth(dir.path(), 6);
     let port = free_port();
-    let mut c = coord(
-        &args(&[
-            "--workers",
-            "2",
-            "--data",
-            "synth",
-            "--store",
-            "store",
-            "--max-steps",
-            "1",
-            "--set",
-            "optim.batch_size=1",
-        ]),
-        port,
-        dir.path(),
-    );
+    let mut c = coord_two_one_step(port, dir.path());
     let log = CoordinatorLog::follow(&mut c);
     let link = FaultProxy::start(format!("127.0.0.1:{port}"));
     let w = worker(
