@@ -22,8 +22,8 @@
 #        first step JIT-compiles and autotunes every kernel of the model (minutes).
 #        CUBECL_AUTOTUNE_LEVEL=minimal|balanced|extensive picks the tuning effort.
 # CubeCL's on-disk cache (autotune results, compiled kernels; the `persistence` feature) is
-# written to OUT_DIR/cubecl-env.tgz; carry it back as .cubecl-env/cubecl-env.tgz and the next
-# run starts warm.
+# written to OUT_DIR/cubecl-env.tgz.NN (15 MiB pieces: the device returns files of 16 MiB at
+# most); carry the pieces back in .cubecl-env/ and the next run starts warm.
 # Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
 set -u
 mode=${1:?check|fast|agree|more|learn|learn16}
@@ -45,7 +45,9 @@ if ls .gl/*.deb >/dev/null 2>&1; then
 fi
 export VK_DRIVER_FILES=${VK_DRIVER_FILES:-/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json}
 # CubeCL's cache under the repo's target/environment, and its autotune log in the results.
-[ -f .cubecl-env/cubecl-env.tgz ] && mkdir -p target && tar xzf .cubecl-env/cubecl-env.tgz -C target
+if ls .cubecl-env/cubecl-env.tgz* >/dev/null 2>&1; then
+  mkdir -p target && cat .cubecl-env/cubecl-env.tgz* | tar xz -C target
+fi
 [ -f cubecl.toml ] || printf '[autotune.logger]\nlevel = "minimal"\nfile = "%s/autotune.log"\n' "$work" > cubecl.toml
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$work/gpu.txt"
 summary=$work/summary.txt
@@ -149,5 +151,6 @@ case $mode in
     ;;
 esac
 tar czf "$out/results.tgz" -C "$work" .
-[ -d target/environment ] && tar czf "$out/cubecl-env.tgz" -C target environment
+[ -d target/environment ] && tar cz -C target environment | split -b 15m -d - "$out/cubecl-env.tgz."
+du -sh target/environment 2>/dev/null
 cp "$summary" "$out/summary.txt"
