@@ -372,19 +372,11 @@ impl HsvTables {
                 }
             }
         }
-        let mut sector = [(0, 0.0); 256];
-        let mut fs = [0.0; 256];
-        for v in 0..256 {
-            let h6 = v as f32 as f64 * 6.0 / 255.0;
-            let i = h6 as i32;
-            sector[v] = (i, (h6 - i as f32 as f64) as f32);
-            fs[v] = (v as f32 as f64 / 255.0) as f32;
-        }
         HsvTables {
             saturation,
             hue,
-            sector,
-            fs,
+            sector: std::array::from_fn(|h| hue_sector(h as u8)),
+            fs: std::array::from_fn(|s| saturation_fraction(s as u8)),
         }
     }
 
@@ -479,12 +471,23 @@ pub fn hsv_to_rgb(h: u8, s: u8, v: u8) -> [u8; 3] {
     if s == 0 {
         return [v, v, v];
     }
+    let (i, f) = hue_sector(h);
+    rgb_from_sector(i, f, saturation_fraction(s), v)
+}
+
+/// Pillow's hue sector `floor(h * 6 / 255)` and the fraction of it, in its C types.
+#[inline]
+fn hue_sector(h: u8) -> (i32, f32) {
     let h6 = h as f32 as f64 * 6.0 / 255.0;
     // `floor`: h6 is in [0, 6], so truncation is the same.
     let i = h6 as i32;
-    let f = (h6 - i as f32 as f64) as f32;
-    let fs = (s as f32 as f64 / 255.0) as f32;
-    rgb_from_sector(i, f, fs, v)
+    (i, (h6 - i as f32 as f64) as f32)
+}
+
+/// `s / 255` as Pillow's C float.
+#[inline]
+fn saturation_fraction(s: u8) -> f32 {
+    (s as f32 as f64 / 255.0) as f32
 }
 
 /// The end of Pillow's `hsv2rgb`: the colour of hue sector `i` at fraction `f` of it, with

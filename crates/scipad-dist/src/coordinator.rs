@@ -895,24 +895,18 @@ impl Service {
             }
             let id = s.next_joiner;
             s.next_joiner += 1;
-            if alive + s.joiners.len() < sh.world {
-                tracing::info!(
-                    host = %r.hostname,
-                    address = %r.collective_address,
-                    backend = %r.backend,
-                    workers = alive,
-                    "a replacement worker waits to join at the next checkpoint step"
-                );
+            let waits_for = if alive + s.joiners.len() < sh.world {
+                "a replacement worker waits to join at the next checkpoint step"
             } else {
-                tracing::info!(
-                    host = %r.hostname,
-                    address = %r.collective_address,
-                    backend = %r.backend,
-                    workers = alive,
-                    "the world is whole: a standby worker waits for a loss, then the next \
-                     checkpoint step"
-                );
-            }
+                "the world is whole: a standby worker waits for a loss, then the next checkpoint step"
+            };
+            tracing::info!(
+                host = %r.hostname,
+                address = %r.collective_address,
+                backend = %r.backend,
+                workers = alive,
+                "{waits_for}"
+            );
             s.joiners.push((id, Member::joining(&r, Vec::new(), true)));
             id
         };
