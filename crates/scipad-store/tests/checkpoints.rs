@@ -352,7 +352,7 @@ fn seaweedfs_s3() {
         return;
     };
     let url = format!("s3://{BUCKET}/scipad-tests");
-    let store = open_store(&url, &server.options()).unwrap();
+    let store = open_store(&url, &options(&server)).unwrap();
     assert_eq!(store.options().multipart_threshold, 8 << 20);
 
     // Put, multipart (a 12 MiB model: 8 MiB threshold, 8 MiB chunks → 2 parts), conditional
@@ -455,14 +455,14 @@ fn seaweedfs_s3() {
             "wrong secret",
             StoreOptions {
                 secret_access_key: Some("not-the-secret".into()),
-                ..server.options()
+                ..options(&server)
             },
         ),
         (
             "unknown key",
             StoreOptions {
                 access_key_id: Some("nobody".into()),
-                ..server.options()
+                ..options(&server)
             },
         ),
         (
@@ -471,7 +471,7 @@ fn seaweedfs_s3() {
                 anonymous: true,
                 access_key_id: None,
                 secret_access_key: None,
-                ..server.options()
+                ..options(&server)
             },
         ),
     ] {
@@ -499,6 +499,6 @@ fn seaweedfs_s3() {
         ("AWS_ALLOW_HTTP", "true".to_string()),
     ];
     let kill_url = format!("s3://{BUCKET}/kill");
-    let kill_store = open_store(&kill_url, &server.options()).unwrap();
+    let kill_store = open_store(&kill_url, &options(&server)).unwrap();
     kill_during_upload(&kill_store, &kill_url, &env);
 }

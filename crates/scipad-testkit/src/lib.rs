@@ -1,0 +1,3 @@
+//! Test helpers shared by the workspace's integration tests (a dev-dependency only).
+
+pub mod seaweed;
