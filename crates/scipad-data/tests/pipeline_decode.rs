@@ -257,22 +257,6 @@ fn flip_mirrors_columns() {
     assert_eq!(f.flipped_horizontally(), img);
 }
 
-/// CRC-32 (PNG's, ISO-HDLC), bit by bit: enough for one header chunk.
-fn crc32(bytes: &[u8]) -> u32 {
-    let mut crc = !0u32;
-    for &b in bytes {
-        crc ^= b as u32;
-        for _ in 0..8 {
-            crc = if crc & 1 == 1 {
-                (crc >> 1) ^ 0xEDB8_8320
-            } else {
-                crc >> 1
-            };
-        }
-    }
-    !crc
-}
-
 /// A PNG whose valid IHDR claims `w` x `h` RGB8 pixels, followed by a small IDAT and IEND.
 fn png_claiming(w: u32, h: u32) -> Vec<u8> {
     let mut out = vec![0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
@@ -281,7 +265,7 @@ fn png_claiming(w: u32, h: u32) -> Vec<u8> {
         let mut body = kind.to_vec();
         body.extend(data);
         out.extend(&body);
-        out.extend(crc32(&body).to_be_bytes());
+        out.extend(crc32fast::hash(&body).to_be_bytes());
     };
     let mut ihdr = Vec::new();
     ihdr.extend(w.to_be_bytes());
@@ -299,7 +283,6 @@ fn png_claiming(w: u32, h: u32) -> Vec<u8> {
 /// 16000 x 16000.
 #[test]
 fn a_header_claiming_a_huge_image_is_refused_before_allocating() {
-    assert_eq!(crc32(b"IEND"), 0xAE42_6082);
     let png = png_claiming(160, 150_994_944);
     let err = decode_rgb8(&png, Path::new("image_02/data/0000000000.png")).unwrap_err();
     let msg = err.to_string();
