@@ -388,38 +388,33 @@ fn plaintext_needs_insecure_and_loopback_and_token_files_must_be_private() {
         a.extend(s(extra));
         a
     };
+    // `bin args` must fail, its output naming every one of `names`; returns the output.
+    let refused = |bin: &str, args: &[String], names: &[&str]| {
+        let (ok, out) = run(bin, args, d);
+        assert!(!ok, "{bin} {args:?} must be refused: {out}");
+        for name in names {
+            assert!(out.contains(name), "{bin} {args:?}: no {name:?} in {out}");
+        }
+        out
+    };
     // Nothing given: refused, naming the flag and the address.
     let lo = format!("127.0.0.1:{port}");
-    let (ok, out) = run(COORD, &base(&lo, &[]), d);
-    assert!(
-        !ok && out.contains("--insecure") && out.contains(&lo),
-        "{out}"
-    );
+    refused(COORD, &base(&lo, &[]), &["--insecure", &lo]);
     // --insecure on all interfaces: refused.
     let any = format!("0.0.0.0:{port}");
-    let (ok, out) = run(COORD, &base(&any, &["--insecure"]), d);
-    assert!(
-        !ok && out.contains("--insecure") && out.contains(&any),
-        "{out}"
-    );
-    let (ok, out) = run(
-        WORKER,
-        &s(&[
-            "--coord",
-            "127.0.0.1:1",
-            "--listen",
-            "0.0.0.0:0",
-            "--insecure",
-            "--data",
-            "synth",
-        ]),
-        d,
-    );
-    assert!(
-        !ok && out.contains("--insecure") && out.contains("0.0.0.0:0"),
-        "{out}"
-    );
+    refused(COORD, &base(&any, &["--insecure"]), &["--insecure", &any]);
+    let worker = s(&[
+        "--coord",
+        "127.0.0.1:1",
+        "--listen",
+        "0.0.0.0:0",
+        "--insecure",
+        "--data",
+        "synth",
+    ]);
+    refused(WORKER, &worker, &["--insecure", "0.0.0.0:0"]);
     // An HTTP endpoint without the token (none given, or --metrics-open) only on loopback.
+    let unauthenticated = ["--metrics 0.0.0.0:0", "without authentication"];
     let token = token_file(d, "token", "secret-value-2", 0o600);
     let token = token.to_str().unwrap();
     for extra in [
@@ -428,58 +423,37 @@ fn plaintext_needs_insecure_and_loopback_and_token_files_must_be_private() {
     ] {
         let mut a = base(&lo, extra);
         a.extend(s(&["--metrics", "0.0.0.0:0"]));
-        let (ok, out) = run(COORD, &a, d);
-        assert!(
-            !ok && out.contains("--metrics 0.0.0.0:0") && out.contains("without authentication"),
-            "{extra:?}: {out}"
-        );
+        refused(COORD, &a, &unauthenticated);
         let mut a = s(&["--coord", &lo, "--metrics", "0.0.0.0:0", "--data", "synth"]);
         a.extend(s(extra));
-        let (ok, out) = run(WORKER, &a, d);
-        assert!(
-            !ok && out.contains("--metrics 0.0.0.0:0") && out.contains("without authentication"),
-            "worker {extra:?}: {out}"
-        );
+        refused(WORKER, &a, &unauthenticated);
     }
-    let (ok, out) = run(
-        EVAL,
-        &s(&[
-            "watch",
-            "--store",
-            "store",
-            "--data",
-            "synth",
-            "--once",
-            "--metrics",
-            "0.0.0.0:0",
-        ]),
-        d,
-    );
-    assert!(
-        !ok && out.contains("--metrics 0.0.0.0:0") && out.contains("without authentication"),
-        "scipad-eval: {out}"
-    );
+    let watch = s(&[
+        "watch",
+        "--store",
+        "store",
+        "--data",
+        "synth",
+        "--once",
+        "--metrics",
+        "0.0.0.0:0",
+    ]);
+    refused(EVAL, &watch, &unauthenticated);
     // A token file group or others can read, or an empty one: refused, naming the file.
     let open = token_file(d, "open-token", "secret-value-1", 0o644);
-    let (ok, out) = run(
+    let open = open.to_str().unwrap();
+    let out = refused(
         COORD,
-        &base(&lo, &["--auth-token-file", open.to_str().unwrap()]),
-        d,
-    );
-    assert!(
-        !ok && out.contains(open.to_str().unwrap()) && out.contains("644"),
-        "{out}"
+        &base(&lo, &["--auth-token-file", open]),
+        &[open, "644"],
     );
     assert!(!out.contains("secret-value-1"), "{out}");
     let empty = token_file(d, "empty-token", "", 0o600);
-    let (ok, out) = run(
+    let empty = empty.to_str().unwrap();
+    refused(
         WORKER,
-        &s(&["--coord", &lo, "--auth-token-file", empty.to_str().unwrap()]),
-        d,
-    );
-    assert!(
-        !ok && out.contains(empty.to_str().unwrap()) && out.contains("empty"),
-        "{out}"
+        &s(&["--coord", &lo, "--auth-token-file", empty]),
+        &[empty, "empty"],
     );
     // The defaults are loopback, and --help says so.
     let (_, help) = run(COORD, &s(&["--help"]), d);
