@@ -207,6 +207,11 @@ pub struct AllReduceStats {
     pub bytes_sent: u64,
 }
 
+/// [`RingMember::receive_timeout`]'s default (`scipad-worker --allreduce-timeout`).
+pub const RECEIVE_TIMEOUT: Duration = Duration::from_secs(120);
+/// [`RingMember::first_receive_timeout`]'s default (`--first-allreduce-timeout`).
+pub const FIRST_RECEIVE_TIMEOUT: Duration = Duration::from_secs(3600);
+
 /// One rank's end of the ring.
 pub struct RingMember {
     pub rank: usize,
@@ -217,6 +222,13 @@ pub struct RingMember {
     inbox: Arc<Mutex<mpsc::UnboundedReceiver<RingChunk>>>,
     /// How long to wait for the previous rank's next chunk before giving up.
     pub receive_timeout: Duration,
+    /// The same for this ring's first all-reduce, which waits for every member's first step
+    /// of the world: a fresh worker's first step tunes and compiles its GPU kernels (minutes
+    /// on CUDA), so it is far longer than any later one. A dead or stopped peer is still
+    /// found by the coordinator's heartbeats ([`RingMember::newest_generation`]).
+    pub first_receive_timeout: Duration,
+    /// Whether an all-reduce of this ring has completed (later ones wait `receive_timeout`).
+    reduced: AtomicBool,
     /// Set when the run is over elsewhere (the coordinator said so): a waiting receive
     /// gives up within a second instead of waiting out `receive_timeout`.
     pub abort: Arc<AtomicBool>,
@@ -333,7 +345,9 @@ impl RingMember {
             next,
             next_address,
             inbox,
-            receive_timeout: Duration::from_secs(120),
+            receive_timeout: RECEIVE_TIMEOUT,
+            first_receive_timeout: FIRST_RECEIVE_TIMEOUT,
+            reduced: AtomicBool::new(false),
             abort: Arc::new(AtomicBool::new(false)),
             newest_generation: Arc::new(AtomicU64::new(generation)),
         })
@@ -356,6 +370,11 @@ impl RingMember {
         let mut inbox = self.inbox.lock().await;
         let mut bytes_sent = 0u64;
         let prev = (r + n - 1) % n;
+        let (limit, flag) = if self.reduced.load(Ordering::SeqCst) {
+            (self.receive_timeout, "--allreduce-timeout")
+        } else {
+            (self.first_receive_timeout, "--first-allreduce-timeout")
+        };
         for phase in 0..2 * (n - 1) {
             let reduce = phase < n - 1;
             // Reduce-scatter sends (r − p), all-gather sends (r + 1 − p'), p' = phase − (n − 1).
@@ -411,10 +430,10 @@ impl RingMember {
                                     "rank {r}: the run ended elsewhere during the all-reduce of step {step}"
                                 )))
                             }
-                            Err(_) if waiting.elapsed() >= self.receive_timeout => {
+                            Err(_) if waiting.elapsed() >= limit => {
                                 return Err(DistError::Ring(format!(
-                                    "rank {r}: no ring traffic from rank {prev} for {} s (step {step}, phase {phase})",
-                                    self.receive_timeout.as_secs()
+                                    "rank {r}: no ring traffic from rank {prev} for {} s (step {step}, phase {phase}; the worker's {flag})",
+                                    limit.as_secs()
                                 )))
                             }
                             Err(_) => {}
@@ -439,6 +458,7 @@ impl RingMember {
             Ok(Ok(_)) => {}
             other => return Err(self.send_failed(other)),
         }
+        self.reduced.store(true, Ordering::SeqCst);
         Ok(AllReduceStats {
             seconds: started.elapsed().as_secs_f64(),
             bytes_sent,

@@ -88,6 +88,11 @@ pub struct WorkerOptions {
     pub config_digest: Option<String>,
     /// How long to keep retrying the coordinator.
     pub connect_patience: Duration,
+    /// How long an all-reduce waits for the previous rank ([`RingMember::receive_timeout`]),
+    /// and a world's first all-reduce, which waits out every member's first step and so its
+    /// GPU kernels' tuning ([`RingMember::first_receive_timeout`]).
+    pub allreduce_timeout: Duration,
+    pub first_allreduce_timeout: Duration,
     /// Who may call this worker's collective service, and how it calls the coordinator and
     /// its peer (the run's token, TLS, or loopback-only plaintext).
     pub security: Security,
@@ -610,6 +615,8 @@ fn train_generation(
         .map_err(|e| DistError::Ring(e.to_string()))?;
     ring.abort = stopped.clone();
     ring.newest_generation = newest.clone();
+    ring.receive_timeout = options.allreduce_timeout;
+    ring.first_receive_timeout = options.first_allreduce_timeout;
 
     // Rank 0 writes the checkpoints (its --store), with retention after each.
     let sink = if rank == 0 {

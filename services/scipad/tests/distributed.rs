@@ -1446,6 +1446,53 @@ fn a_standby_worker_takes_over_the_first_loss() {
     assert_eq!(report["ledger"], reference_run(dir.path(), &[])["ledger"]);
 }
 
+/// A world's first all-reduce waits for its slowest member's first step (on a GPU it tunes
+/// and compiles every kernel, for minutes), later ones only `--allreduce-timeout`: with that
+/// at 2 s, rank 1 held 4 s in step 1 changes nothing, rank 2 held 4 s in step 3 voids the
+/// step, the world re-forms whole and redoes it, and every snippet is still used once.
+#[test]
+fn a_slow_first_step_is_waited_for_and_a_slow_later_step_is_redone() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    let (first, later) = (dir.path().join("first"), dir.path().join("later"));
+    let holds = [
+        format!("step:1:{}", first.display()),
+        format!("step:3:{}", later.display()),
+    ];
+    let (mut ws, c) = start_three(dir.path(), "slow", free_port(), &|rank, a, cmd| {
+        a.extend(["--allreduce-timeout".into(), "2".into()]);
+        if rank > 0 {
+            cmd.env(scipad_dist::fault::FAULT_HOLD_ENV, &holds[rank - 1]);
+        }
+    });
+    let logs: Vec<CoordinatorLog> = ws.iter_mut().map(CoordinatorLog::follow).collect();
+    for (rank, step, go) in [(1, 1, &first), (2, 3, &later)] {
+        logs[rank].wait_for(&format!("holding at step of step {step}"));
+        std::thread::sleep(Duration::from_secs(4));
+        std::fs::write(go, b"").unwrap();
+    }
+    let outs: Vec<Output> = ws.into_iter().map(|w| finish(w, "worker", LIMIT)).collect();
+    let oc = finish(c, "coordinator", LIMIT);
+    let all_logs: String = logs.iter().map(CoordinatorLog::text).collect();
+    for o in outs.iter().chain([&oc]) {
+        assert!(o.status.success(), "{}\n{all_logs}", text(o));
+    }
+    let report = run_report(dir.path(), "slow");
+    assert_eq!(generations(&report), 1, "{report}");
+    let reform = &report["reforms"][0];
+    assert_eq!(reform["committed_step"], 2, "{reform}");
+    assert_eq!(reform["workers"], 3, "{reform}");
+    assert!(
+        all_logs.contains("for 2 s (step 3") && all_logs.contains("--allreduce-timeout"),
+        "{all_logs}"
+    );
+    assert!(
+        !all_logs.contains("--first-allreduce-timeout)"),
+        "{all_logs}"
+    );
+    assert_exactly_once(&report);
+}
+
 /// A worker whose coordinator's host vanishes while it waits in Join (the proxy swallows
 /// every byte: no FIN, no RST, as when a node is lost) notices through HTTP/2 keep-alive
 /// pings (10 s interval, 20 s timeout) and exits with an error, instead of waiting on the

@@ -91,6 +91,15 @@ struct Args {
     /// Seconds to keep retrying an unreachable coordinator or peer (with back-off).
     #[arg(long, default_value_t = 60)]
     connect_timeout: u64,
+    /// Seconds an all-reduce waits for the previous rank's data before the step is void and
+    /// the world re-formed (a peer that is gone or stopped is found sooner, by heartbeats).
+    #[arg(long, value_name = "SECS", default_value_t = scipad_dist::ring::RECEIVE_TIMEOUT.as_secs())]
+    allreduce_timeout: u64,
+    /// The same for each world's first all-reduce: it waits out every member's first step,
+    /// in which a fresh GPU worker tunes and compiles its kernels (minutes on CUDA; kept in
+    /// CubeCL's cache for the next start).
+    #[arg(long, value_name = "SECS", default_value_t = scipad_dist::ring::FIRST_RECEIVE_TIMEOUT.as_secs())]
+    first_allreduce_timeout: u64,
     /// Decode processes feeding the trainer through shared memory: K, or auto (the cores
     /// less two, at most 12; none on two cores); 0 = decode in-process [config: data.decoders].
     #[arg(long, value_name = "K|auto")]
@@ -341,6 +350,8 @@ fn run_distributed(
         decoder_service: args.decoder_service.clone(),
         config_digest,
         connect_patience: std::time::Duration::from_secs(args.connect_timeout),
+        allreduce_timeout: std::time::Duration::from_secs(args.allreduce_timeout),
+        first_allreduce_timeout: std::time::Duration::from_secs(args.first_allreduce_timeout),
         security,
     };
     let mut progress = Progress {
