@@ -49,6 +49,7 @@ async fn member(rank: usize, peers: &[String], rx: UnboundedReceiver<RingChunk>)
     .await
     .unwrap();
     m.receive_timeout = Duration::from_secs(5);
+    m.first_receive_timeout = Duration::from_secs(5);
     m
 }
 
