@@ -10,6 +10,7 @@ use scipad_synth::{generate, SynthOptions};
 
 mod proxy;
 use proxy::{FaultProxy, Impairment};
+use scipad_testkit::process::text;
 
 /// The run shared by the tests: the tiny model at 64×192 on the synthetic set.
 const TINY: [&str; 10] = [
@@ -93,14 +94,6 @@ fn finish(child: Child, what: &str, limit: Duration) -> Output {
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
 }
 
 fn args<'a>(extra: &[&'a str]) -> Vec<&'a str> {

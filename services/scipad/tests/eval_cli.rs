@@ -12,6 +12,7 @@ use scipad_eval::npy::{
 use scipad_eval::odometry::{format_kitti_poses, read_kitti_poses, Pose};
 use scipad_eval::protocol::{evaluate_depth_predictions, Protocol};
 use scipad_synth::{generate, SynthOptions};
+use scipad_testkit::process::{ok, text};
 use serde_json::Value;
 
 fn eval(args: &[&str], cwd: &Path) -> Output {
@@ -20,20 +21,6 @@ fn eval(args: &[&str], cwd: &Path) -> Output {
         .current_dir(cwd)
         .output()
         .expect("scipad-eval starts")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
-fn ok(o: &Output) -> String {
-    let t = text(o);
-    assert!(o.status.success(), "{t}");
-    t
 }
 
 /// A clean failure: exit status 1, the needle in stderr, no panic.

@@ -2,24 +2,11 @@
 //! store, idempotent across runs, corrupt checkpoints skipped with a message naming them.
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Command;
 
 use scipad_synth::{generate, SynthOptions};
+use scipad_testkit::process::ok;
 use serde_json::Value;
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
-fn ok(o: &Output) -> String {
-    let t = text(o);
-    assert!(o.status.success(), "{t}");
-    t
-}
 
 fn watch(d: &Path) -> String {
     ok(&Command::new(env!("CARGO_BIN_EXE_scipad-eval"))

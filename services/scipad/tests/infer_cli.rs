@@ -8,26 +8,13 @@ use scipad_data::decode::decode_file;
 use scipad_eval::npy::read_npy_images;
 use scipad_eval::odometry::read_kitti_poses;
 use scipad_synth::{generate, SynthOptions};
+use scipad_testkit::process::{ok, text};
 use serde_json::Value;
 
 const PHOTO: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/../../../shared/data/images/monodepth2_test_image.jpg"
 );
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
-fn ok(o: &Output) -> String {
-    let t = text(o);
-    assert!(o.status.success(), "{t}");
-    t
-}
 
 fn run(bin: &str, args: &[&str], cwd: &Path) -> Output {
     Command::new(bin)
