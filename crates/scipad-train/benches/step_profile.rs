@@ -27,6 +27,10 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+#[path = "common/flags.rs"]
+mod flags;
+use flags::Flags;
+
 use burn::nn::conv::Conv2dConfig;
 use burn::nn::PaddingConfig2d;
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode, PadMode};
@@ -60,40 +64,23 @@ struct Args {
 }
 
 fn parse_args() -> Args {
-    let mut a = Args {
-        backend: "flex".into(),
-        pose: "scipad".into(),
-        size: "full".into(),
-        height: 192,
-        width: 640,
-        batch: 8,
-        warmup: 1,
-        reps: 5,
-        precision: "f32".into(),
-        only: None,
-        json: None,
+    let mut f = Flags::from_env();
+    let a = Args {
+        backend: f.get("backend", "flex".into()),
+        pose: f.get("pose", "scipad".into()),
+        size: f.get("size", "full".into()),
+        height: f.get("height", 192),
+        width: f.get("width", 640),
+        batch: f.get("batch", 8),
+        warmup: f.get("warmup", 1),
+        reps: f.get("reps", 5),
+        precision: f.get("precision", "f32".into()),
+        only: f
+            .take("only")
+            .map(|v| v.split(',').map(str::to_string).collect()),
+        json: f.take("json"),
     };
-    let mut it = std::env::args().skip(1);
-    while let Some(flag) = it.next() {
-        if flag == "--bench" {
-            continue; // cargo bench passes this
-        }
-        let mut value = || it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
-        match flag.as_str() {
-            "--backend" => a.backend = value(),
-            "--pose" => a.pose = value(),
-            "--size" => a.size = value(),
-            "--height" => a.height = value().parse().expect("--height"),
-            "--width" => a.width = value().parse().expect("--width"),
-            "--batch" => a.batch = value().parse().expect("--batch"),
-            "--warmup" => a.warmup = value().parse().expect("--warmup"),
-            "--reps" => a.reps = value().parse().expect("--reps"),
-            "--precision" => a.precision = value(),
-            "--only" => a.only = Some(value().split(',').map(str::to_string).collect()),
-            "--json" => a.json = Some(value()),
-            other => panic!("unknown flag {other}"),
-        }
-    }
+    f.finish();
     assert!(a.reps > 0, "--reps must be at least 1");
     a
 }

@@ -14,6 +14,10 @@
 
 use std::time::Instant;
 
+#[path = "common/flags.rs"]
+mod flags;
+use flags::Flags;
+
 use scipad_train::backend::open_device;
 use scipad_train::batch::synthetic_batch;
 use scipad_train::config::BackendKind;
@@ -34,38 +38,20 @@ struct Args {
 }
 
 fn parse_args() -> Args {
-    let mut a = Args {
-        backend: "flex".into(),
-        pose: "scipad".into(),
-        size: "full".into(),
-        height: 192,
-        width: 640,
-        batch: 8,
-        warmup: 3,
-        steps: 10,
-        json: None,
-        precision: "f32".into(),
+    let mut f = Flags::from_env();
+    let a = Args {
+        backend: f.get("backend", "flex".into()),
+        pose: f.get("pose", "scipad".into()),
+        size: f.get("size", "full".into()),
+        height: f.get("height", 192),
+        width: f.get("width", 640),
+        batch: f.get("batch", 8),
+        warmup: f.get("warmup", 3),
+        steps: f.get("steps", 10),
+        json: f.take("json"),
+        precision: f.get("precision", "f32".into()),
     };
-    let mut it = std::env::args().skip(1);
-    while let Some(flag) = it.next() {
-        if flag == "--bench" {
-            continue; // cargo bench passes this
-        }
-        let mut value = || it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
-        match flag.as_str() {
-            "--backend" => a.backend = value(),
-            "--pose" => a.pose = value(),
-            "--size" => a.size = value(),
-            "--height" => a.height = value().parse().expect("--height"),
-            "--width" => a.width = value().parse().expect("--width"),
-            "--batch" => a.batch = value().parse().expect("--batch"),
-            "--warmup" => a.warmup = value().parse().expect("--warmup"),
-            "--steps" => a.steps = value().parse().expect("--steps"),
-            "--json" => a.json = Some(value()),
-            "--precision" => a.precision = value(),
-            other => panic!("unknown flag {other}"),
-        }
-    }
+    f.finish();
     a
 }
 
