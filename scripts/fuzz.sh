@@ -5,15 +5,20 @@
 #   scripts/fuzz.sh run [SECONDS]    # libFuzzer on every target, SECONDS each (default 60);
 #                                    # needs a nightly toolchain and cargo-fuzz; the config
 #                                    # target (it builds burn) only with SCIPAD_FUZZ_CONFIG=1
+#   scripts/fuzz.sh ci [RUNS]        # CI's short fuzz: RUNS inputs per target (default 5000)
+#                                    # from a fixed seed, so a failure replays exactly
+#   scripts/fuzz.sh install          # cargo-fuzz, where a nightly toolchain exists
 #   scripts/fuzz.sh has-nightly      # exit 0 when `run` can work here
+# FUZZ_TARGETS="calib npy" picks targets.
 #
-# New inputs libFuzzer finds go into fuzz/corpus/<target>/ (commit the interesting ones: the
-# stable replay test, crates/scipad-fuzz/tests/replay.rs, runs them all in CI); crashes go to
-# fuzz/artifacts/<target>/ and the run fails.
+# New inputs libFuzzer finds go into fuzz/found/<target>/ (git-ignored; thousands per minute):
+# commit the interesting ones into fuzz/corpus/<target>/, which the stable replay test
+# (crates/scipad-fuzz/tests/replay.rs) runs in CI. Crashes go to fuzz/artifacts/<target>/ and
+# the run fails.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 corpus=fuzz/corpus
-targets="calib split poses odometry_eval velodyne image depth_png intrinsics npy npz mat manifest store_url config"
+targets=${FUZZ_TARGETS:-"calib split poses odometry_eval velodyne image depth_png intrinsics npy npz mat manifest store_url config"}
 
 has_nightly() { rustup toolchain list 2>/dev/null | grep -q '^nightly' && cargo +nightly fuzz --version >/dev/null 2>&1; }
 
@@ -62,10 +67,20 @@ JSON
     ls -R "$corpus" | head -60
     ;;
   has-nightly) has_nightly ;;
-  run)
-    seconds=${2:-60}
+  install)
+    rustup toolchain list 2>/dev/null | grep -q '^nightly' || { echo "fuzz: no nightly toolchain" >&2; exit 2; }
+    cargo +nightly fuzz --version >/dev/null 2>&1 || cargo install --locked cargo-fuzz --version 0.13.2
+    ;;
+  run | ci)
     has_nightly || { echo "fuzz: needs a nightly toolchain and cargo-fuzz (cargo install cargo-fuzz)" >&2; exit 2; }
     export CARGO_TARGET_DIR="${FUZZ_TARGET_DIR:-$HOME/.cache/scipad/target-fuzz}"
+    if [ "$1" = run ]; then
+      limit=(-max_total_time="${2:-60}")
+    else
+      # A fixed seed and input count: the same inputs on every CI run; the time cap only
+      # guards the CI budget.
+      limit=(-seed=1 -runs="${2:-5000}" -max_total_time=120)
+    fi
     for t in $targets; do
       features=()
       if [ "$t" = config ]; then
@@ -73,11 +88,13 @@ JSON
         [ "${SCIPAD_FUZZ_CONFIG:-0}" = 1 ] || { echo "== fuzz config skipped (SCIPAD_FUZZ_CONFIG=1 builds it)"; continue; }
         features=(--features train)
       fi
-      echo "== fuzz $t for ${seconds}s"
+      echo "== fuzz $t (${limit[*]})"
+      mkdir -p "fuzz/found/$t"
+      # New inputs go to the first folder (fuzz/found), the committed corpus is only read.
       # -malloc_limit_mb: a single allocation above 256 MB is a finding (a lying header).
-      cargo +nightly fuzz run --fuzz-dir fuzz "${features[@]}" "$t" "$corpus/$t" -- \
-        -max_total_time="$seconds" -rss_limit_mb=2048 -malloc_limit_mb=256 -max_len=65536 \
-        -timeout=10 -print_final_stats=1 2>&1 | grep -E '^(#|==|INFO: seed|stat::|SUMMARY|Done)' | tail -6
+      cargo +nightly fuzz run --fuzz-dir fuzz "${features[@]}" "$t" "fuzz/found/$t" "$corpus/$t" -- \
+        "${limit[@]}" -rss_limit_mb=2048 -malloc_limit_mb=256 -max_len=65536 \
+        -timeout=10 -print_final_stats=1 2>&1 | { grep -E '^(#|==|INFO: seed|stat::|SUMMARY|Done)|panicked|Test unit written' || true; } | tail -12
     done
     ;;
   *) sed -n 2,12p "$0"; exit 2 ;;
