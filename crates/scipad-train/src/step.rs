@@ -402,18 +402,21 @@ impl TrainStep {
     }
 }
 
+/// One-element tensors read back with a single device-to-host transfer.
+fn read_scalars<const N: usize>(parts: [&Tensor<1>; N]) -> [f32; N] {
+    let all = Tensor::cat(parts.map(|t| t.clone().detach()).to_vec(), 0);
+    let v: Vec<f32> = all.into_data().iter::<f32>().collect();
+    std::array::from_fn(|i| v[i])
+}
+
 /// Reads the four scalars with one device-to-host transfer.
 pub fn read_metrics(out: &LossOutput) -> StepMetrics {
-    let all = Tensor::cat(
-        vec![
-            out.total.clone().detach(),
-            out.photometric.clone().detach(),
-            out.smoothness.clone().detach(),
-            out.automask_fraction.clone().detach(),
-        ],
-        0,
-    );
-    let v: Vec<f32> = all.into_data().iter::<f32>().collect();
+    let v = read_scalars([
+        &out.total,
+        &out.photometric,
+        &out.smoothness,
+        &out.automask_fraction,
+    ]);
     StepMetrics {
         loss: v[0],
         photometric: v[1],
@@ -426,19 +429,16 @@ pub fn read_metrics(out: &LossOutput) -> StepMetrics {
 /// The framework's scalars with one device-to-host transfer; `photometric` is the student's
 /// plus the teacher's.
 pub fn read_framework_metrics(out: &FrameworkLossOutput) -> StepMetrics {
-    let all = Tensor::cat(
-        vec![
-            out.total.clone().detach(),
-            (out.student_photometric.clone() + out.teacher_photometric.clone()).detach(),
-            out.smoothness.clone().detach(),
-            out.automask_fraction.clone().detach(),
-            out.consistency.clone().detach(),
-            out.triplet.clone().detach(),
-            out.multi_frame_fraction.clone().detach(),
-        ],
-        0,
-    );
-    let v: Vec<f32> = all.into_data().iter::<f32>().collect();
+    let photometric = out.student_photometric.clone() + out.teacher_photometric.clone();
+    let v = read_scalars([
+        &out.total,
+        &photometric,
+        &out.smoothness,
+        &out.automask_fraction,
+        &out.consistency,
+        &out.triplet,
+        &out.multi_frame_fraction,
+    ]);
     StepMetrics {
         loss: v[0],
         photometric: v[1],
