@@ -93,12 +93,14 @@ struct Args {
     connect_timeout: u64,
     /// Seconds an all-reduce waits for the previous rank's data before the step is void and
     /// the world re-formed (a peer that is gone or stopped is found sooner, by heartbeats).
-    #[arg(long, value_name = "SECS", default_value_t = scipad_dist::ring::RECEIVE_TIMEOUT.as_secs())]
+    #[arg(long, value_name = "SECS", value_parser = clap::value_parser!(u64).range(1..),
+          default_value_t = scipad_dist::ring::RECEIVE_TIMEOUT.as_secs())]
     allreduce_timeout: u64,
     /// The same for each world's first all-reduce: it waits out every member's first step,
     /// in which a fresh GPU worker tunes and compiles its kernels (minutes on CUDA; kept in
     /// CubeCL's cache for the next start).
-    #[arg(long, value_name = "SECS", default_value_t = scipad_dist::ring::FIRST_RECEIVE_TIMEOUT.as_secs())]
+    #[arg(long, value_name = "SECS", value_parser = clap::value_parser!(u64).range(1..),
+          default_value_t = scipad_dist::ring::FIRST_RECEIVE_TIMEOUT.as_secs())]
     first_allreduce_timeout: u64,
     /// Decode processes feeding the trainer through shared memory: K, or auto (the cores
     /// less two, at most 12; none on two cores); 0 = decode in-process [config: data.decoders].
