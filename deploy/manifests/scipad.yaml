@@ -308,6 +308,7 @@ spec:
             - --listen=0.0.0.0:29401
             - --advertise=$(POD_IP):29401
             - --connect-timeout=600
+            - --first-allreduce-timeout=3600
             - --log-format=json
             - --no-progress
             - --auth-token-file=/etc/scipad-auth/token

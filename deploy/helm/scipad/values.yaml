@@ -93,6 +93,10 @@ workers:
   port: 29401
   # Seconds a trainer keeps retrying an unreachable coordinator or peer.
   connectTimeout: 600
+  # Seconds a world's first all-reduce waits for the slowest trainer's first step, in which a
+  # trainer with a cold kernel cache tunes and compiles its GPU kernels (over 9 minutes for
+  # SCIPaD at 192x640: docs/OPERATIONS.md). Later all-reduces wait 120 s.
+  firstAllreduceTimeout: 3600
   # Pod retries of the Job. A lost trainer does not stop the run: the others re-form without
   # it, and the retried pod joins at the next checkpoint step (docs/FAULT_TOLERANCE.md).
   backoffLimit: 3

@@ -48,6 +48,7 @@ spec:
             - --listen=0.0.0.0:{{ .Values.workers.port }}
             - --advertise=$(POD_IP):{{ .Values.workers.port }}
             - --connect-timeout={{ .Values.workers.connectTimeout }}
+            - --first-allreduce-timeout={{ .Values.workers.firstAllreduceTimeout }}
             {{- if gt $k 0 }}
             - --decoders={{ $k }}
             {{- if $sidecar }}
