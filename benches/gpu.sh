@@ -9,7 +9,7 @@
 #   the bench binaries of target-cuda/release/deps and xz's them into .device-bin-*/ (git-ignored).
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
-#   benches/gpu.sh check|fast|agree|more|learn|learn16|warm OUT_DIR
+#   benches/gpu.sh check|fast|agree|more|learn|learn16|warm|profile OUT_DIR
 #
 # check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
 #        the PyTorch reference at the same settings (eager, TF32 on and off).
@@ -21,6 +21,7 @@
 # warm:  only the headline step (SCIPaD, 192x640 b8 f32), given the whole budget: CubeCL's
 #        first step JIT-compiles and autotunes every kernel of the model (minutes).
 #        CUBECL_AUTOTUNE_LEVEL=minimal|balanced|extensive picks the tuning effort.
+# profile: only the step profile (where the time goes), given the whole budget.
 # CubeCL's on-disk cache (autotune results, compiled kernels; the `persistence` feature) is
 # written to OUT_DIR/cubecl-env.tgz.NN (15 MiB pieces: the device returns files of 16 MiB at
 # most); carry the pieces back in .cubecl-env/ and the next run starts warm.
@@ -134,14 +135,20 @@ case $mode in
   warm)
     STEP_LIMIT=$budget WARMUP=${WARMUP:-2} step scipad-192x640-b8-f32 scipad 192 640 8 f32
     ;;
+  profile)
+    # Where the warm step's time goes (carry .device-bin-prof: step_profile alone, plus the cache).
+    run profile-scipad-192x640-b8 $budget $bin/step_profile --backend cuda --pose scipad --height 192 \
+      --width 640 --batch 8 --warmup 1 --reps ${REPS:-3} --json "$work/profile.full.json"
+    ;;
   learn)
     steps=${LEARN_STEPS:-600}
     common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every 100 --drives 4 --frames 60"
-    # SCIPaD's PoseNet with the single-frame DepthNet, then inside SCIPaD's framework (the
-    # multi-frame student and its teacher, both scored), then the baseline PoseNet.
+    # SCIPaD's PoseNet and the baseline PoseNet with the single-frame DepthNet (issue 12's
+    # comparison) first, then SCIPaD's PoseNet inside SCIPaD's framework (the multi-frame
+    # student and its teacher, both scored), which gets what is left of the budget.
     run learn-scipad-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose scipad --precision f32 $common
-    run learn-scipad-manydepth-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose scipad --depth manydepth --precision f32 $common
     run learn-baseline-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose baseline --precision f32 $common
+    run learn-scipad-manydepth-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose scipad --depth manydepth --precision f32 $common
     ;;
   learn16)
     steps=${LEARN_STEPS:-600}

@@ -4,7 +4,7 @@
 //! ```text
 //! cargo bench -p scipad-dist --bench backend_agreement [--features cuda] -- \
 //!     [--backend cuda] [--reference ndarray] [--pose scipad|baseline] [--size full|tiny] \
-//!     [--height 96] [--width 320] [--batch 2] [--set key=value]... [--json FILE]
+//!     [--height 96] [--width 320] [--batch 2] [--set key=value]... [--eval-only] [--json FILE]
 //! ```
 //! The reference trainer builds the weights (seeded); the other loads them byte for byte.
 //! Auto-masking's tie-breaking noise is turned off (each backend has its own random stream).
@@ -130,96 +130,143 @@ fn main() {
     };
     row("disparity_scale0", compare(&disp(&a), &disp(&c)));
 
-    let (ga, ma) = a.gradients(&batch).expect("reference step");
-    let (gc, mc) = c.gradients(&batch).expect("step");
-    for (name, x, y) in [
-        ("loss", ma.loss, mc.loss),
-        ("photometric", ma.photometric, mc.photometric),
-        ("smoothness", ma.smoothness, mc.smoothness),
+    // Inference, as evaluation and the probes run it: the validation copy of the model (no
+    // autodiff, BatchNorm on its running statistics), on the un-augmented target, for the
+    // whole batch and for its first sample alone; encoder stages, every decoder scale and
+    // the depth map, so a disagreement can be placed.
+    let eval = |t: &Trainer, n: usize| {
+        let valid = t.model().valid();
+        let frame = batch.to_device(t.device()).frames[0]
+            .clone()
+            .narrow(0, 0, n);
+        let stages: Vec<Vec<f32>> = valid
+            .depth
+            .encoder
+            .forward(frame.clone())
+            .expect("encoder")
+            .into_iter()
+            .map(values)
+            .collect();
+        let disp = valid.depth.forward(frame).expect("DepthNet").disp;
+        let depth = values(valid.depth.depth(disp[0].clone()).depth);
         (
-            "automask_fraction",
-            ma.automask_fraction,
-            mc.automask_fraction,
-        ),
-    ] {
-        row(name, compare(&[x], &[y]));
+            stages,
+            disp.into_iter().map(values).collect::<Vec<_>>(),
+            depth,
+        )
+    };
+    let mut lows = Vec::new();
+    for n in if b > 1 { vec![b, 1] } else { vec![1] } {
+        let ((sa, da, za), (sc, dc, zc)) = (eval(&a, n), eval(&c, n));
+        for (i, (x, y)) in sa.iter().zip(&sc).enumerate() {
+            row(&format!("eval_b{n}.encoder_stage{i}"), compare(x, y));
+        }
+        for (i, (x, y)) in da.iter().zip(&dc).enumerate() {
+            row(&format!("eval_b{n}.disparity_scale{i}"), compare(x, y));
+        }
+        row(&format!("eval_b{n}.depth"), compare(&za, &zc));
+        // A depth map must be positive everywhere: 1 / (disp · (1/min − 1/max) + 1/max).
+        let lowest = zc.iter().fold(f32::INFINITY, |m, &v| m.min(v));
+        eprintln!("eval_b{n}.depth on {backend}: lowest value {lowest:.4e}");
+        lows.push(format!("\"eval_b{n}.depth_min\":{lowest:.4e}"));
     }
-    sync_running_statistics(a.model());
-    sync_running_statistics(c.model());
-    let fa = flatten(a.model(), &ga, true);
-    let fc = flatten(c.model(), &gc, true);
-    row(
-        "gradients",
-        compare(&fa.values[..fa.gradient_len], &fc.values[..fc.gradient_len]),
-    );
-    // Where the gradient disagreement sits, network by network.
-    let part =
-        |name: &str, fa: Vec<f32>, fc: Vec<f32>, row: &mut dyn FnMut(&str, (f64, f64, f64))| {
-            row(&format!("gradients.{name}"), compare(&fa, &fc));
-        };
-    {
-        let (ma_, mc_) = (a.model(), c.model());
-        part(
-            "depth.encoder",
-            grad_only(&ma_.depth.encoder, &ga),
-            grad_only(&mc_.depth.encoder, &gc),
-            &mut row,
+
+    // `--eval-only`: stop after the inference rows (no training step, so no backward kernels
+    // to compile and tune on a GPU).
+    let losses = if std::env::args().any(|a| a == "--eval-only") {
+        String::new()
+    } else {
+        let (ga, ma) = a.gradients(&batch).expect("reference step");
+        let (gc, mc) = c.gradients(&batch).expect("step");
+        for (name, x, y) in [
+            ("loss", ma.loss, mc.loss),
+            ("photometric", ma.photometric, mc.photometric),
+            ("smoothness", ma.smoothness, mc.smoothness),
+            (
+                "automask_fraction",
+                ma.automask_fraction,
+                mc.automask_fraction,
+            ),
+        ] {
+            row(name, compare(&[x], &[y]));
+        }
+        sync_running_statistics(a.model());
+        sync_running_statistics(c.model());
+        let fa = flatten(a.model(), &ga, true);
+        let fc = flatten(c.model(), &gc, true);
+        row(
+            "gradients",
+            compare(&fa.values[..fa.gradient_len], &fc.values[..fc.gradient_len]),
         );
-        part(
-            "depth.decoder",
-            grad_only(&ma_.depth.decoder, &ga),
-            grad_only(&mc_.depth.decoder, &gc),
-            &mut row,
-        );
-        match (&ma_.pose, &mc_.pose) {
-            (PoseNet::Scipad(x), PoseNet::Scipad(y)) => {
-                if let (Some(p), Some(q)) = (&x.semantic, &y.semantic) {
+        // Where the gradient disagreement sits, network by network.
+        let part =
+            |name: &str, fa: Vec<f32>, fc: Vec<f32>, row: &mut dyn FnMut(&str, (f64, f64, f64))| {
+                row(&format!("gradients.{name}"), compare(&fa, &fc));
+            };
+        {
+            let (ma_, mc_) = (a.model(), c.model());
+            part(
+                "depth.encoder",
+                grad_only(&ma_.depth.encoder, &ga),
+                grad_only(&mc_.depth.encoder, &gc),
+                &mut row,
+            );
+            part(
+                "depth.decoder",
+                grad_only(&ma_.depth.decoder, &ga),
+                grad_only(&mc_.depth.decoder, &gc),
+                &mut row,
+            );
+            match (&ma_.pose, &mc_.pose) {
+                (PoseNet::Scipad(x), PoseNet::Scipad(y)) => {
+                    if let (Some(p), Some(q)) = (&x.semantic, &y.semantic) {
+                        part(
+                            "pose.semantic",
+                            grad_only(p, &ga),
+                            grad_only(q, &gc),
+                            &mut row,
+                        );
+                    }
+                    if let (Some(p), Some(q)) = (&x.pca, &y.pca) {
+                        part("pose.pca", grad_only(p, &ga), grad_only(q, &gc), &mut row);
+                    }
+                    if let (Some(p), Some(q)) = (&x.hpei, &y.hpei) {
+                        part("pose.hpei", grad_only(p, &ga), grad_only(q, &gc), &mut row);
+                    }
                     part(
-                        "pose.semantic",
-                        grad_only(p, &ga),
-                        grad_only(q, &gc),
+                        "pose.decoder",
+                        grad_only(&x.decoder, &ga),
+                        grad_only(&y.decoder, &gc),
                         &mut row,
                     );
                 }
-                if let (Some(p), Some(q)) = (&x.pca, &y.pca) {
-                    part("pose.pca", grad_only(p, &ga), grad_only(q, &gc), &mut row);
-                }
-                if let (Some(p), Some(q)) = (&x.hpei, &y.hpei) {
-                    part("pose.hpei", grad_only(p, &ga), grad_only(q, &gc), &mut row);
-                }
-                part(
-                    "pose.decoder",
-                    grad_only(&x.decoder, &ga),
-                    grad_only(&y.decoder, &gc),
-                    &mut row,
-                );
+                (x, y) => part("pose", grad_only(x, &ga), grad_only(y, &gc), &mut row),
             }
-            (x, y) => part("pose", grad_only(x, &ga), grad_only(y, &gc), &mut row),
         }
-    }
-    row(
-        "batchnorm_running_stats",
-        compare(&fa.values[fa.gradient_len..], &fc.values[fc.gradient_len..]),
-    );
-    a.apply(ga, 1e-4);
-    c.apply(gc, 1e-4);
-    row(
-        "weights_after_adam",
-        compare(&parameter_values(a.model()), &parameter_values(c.model())),
-    );
-    // How far one Adam step moves the weights: the scale the disagreement above is read against.
-    let moved = compare(
-        &parameter_values(&open(&reference).model().clone()),
-        &parameter_values(a.model()),
-    );
-    row("adam_step_size_reference", moved);
+        row(
+            "batchnorm_running_stats",
+            compare(&fa.values[fa.gradient_len..], &fc.values[fc.gradient_len..]),
+        );
+        a.apply(ga, 1e-4);
+        c.apply(gc, 1e-4);
+        row(
+            "weights_after_adam",
+            compare(&parameter_values(a.model()), &parameter_values(c.model())),
+        );
+        // How far one Adam step moves the weights: the scale the disagreement above is read against.
+        let moved = compare(
+            &parameter_values(&open(&reference).model().clone()),
+            &parameter_values(a.model()),
+        );
+        row("adam_step_size_reference", moved);
+        format!("\"loss\":[{},{}],", ma.loss, mc.loss)
+    };
 
     let summary = format!(
         "{{\"backend\":\"{backend}\",\"reference\":\"{reference}\",\"pose\":\"{pose}\",\"size\":\"{size}\",\
-         \"height\":{h},\"width\":{w},\"batch\":{b},\"loss\":[{},{}],{}}}",
-        ma.loss,
-        mc.loss,
-        report.join(",")
+         \"height\":{h},\"width\":{w},\"batch\":{b},{losses}{},{}}}",
+        report.join(","),
+        lows.join(",")
     );
     println!("{summary}");
     let json = arg("--json", "");
