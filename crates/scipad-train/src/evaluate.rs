@@ -407,6 +407,9 @@ pub struct CheckpointEvalOptions {
     /// Which network's depth is scored (the multi-frame student by default, when the
     /// checkpoint has one; `--teacher` for the single-frame DepthNet).
     pub depth_branch: DepthBranch,
+    /// On `wgpu` and `cuda`, first check the backend against the CPU on a test pair
+    /// ([`crate::cross_check`]) and refuse to score on a disagreement.
+    pub backend_check: bool,
 }
 
 /// One sequence's trajectory and its scores.
@@ -797,6 +800,18 @@ pub fn evaluate_checkpoint(
     };
     let (config, model) = load_checkpoint(&opts.checkpoint, &device)?;
     let (h, w) = (config.data.height, config.data.width);
+    let checked = if opts.backend_check {
+        crate::cross_check::check_checkpoint(
+            &opts.checkpoint,
+            backend,
+            &model,
+            &device,
+            opts.depth_branch,
+            (w, h),
+        )?
+    } else {
+        None
+    };
     let batch = opts.batch_size.max(1);
     let make3d_depth = opts.protocol == Protocol::Make3d;
     if make3d_depth && opts.odometry {
@@ -834,6 +849,17 @@ pub fn evaluate_checkpoint(
         odometry: Vec::new(),
         notes: Vec::new(),
     };
+    if let Some(found) = checked {
+        report.notes.push(format!(
+            "{} checked against the CPU (flex) on a test pair: disparity {:.1e}, translation \
+             {:.1e}, rotation {:.1e} relative error (limit {})",
+            backend.name(),
+            found.disparity,
+            found.translation,
+            found.rotation,
+            crate::cross_check::TOLERANCE
+        ));
+    }
     if opts.depth || opts.odometry {
         std::fs::create_dir_all(&opts.out).map_err(|e| DataError::io(&opts.out, e))?;
     }

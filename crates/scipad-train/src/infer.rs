@@ -86,6 +86,16 @@ impl Inference {
             open_device(backend)?
         };
         let (config, model) = load_checkpoint(dir, &device)?;
+        // A GPU backend's predictions are only handed out once they match the CPU's.
+        let size = (config.data.width, config.data.height);
+        crate::cross_check::check_checkpoint(
+            dir,
+            backend,
+            &model,
+            &device,
+            DepthBranch::default(),
+            size,
+        )?;
         Ok(Inference {
             config,
             backend,

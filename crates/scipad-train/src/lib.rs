@@ -15,6 +15,7 @@ pub mod batch;
 pub mod batch_source;
 pub mod checkpoint;
 pub mod config;
+pub mod cross_check;
 pub mod error;
 pub mod evaluate;
 pub mod infer;

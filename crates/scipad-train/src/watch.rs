@@ -67,6 +67,8 @@ pub struct WatchOptions {
     pub batch_size: usize,
     /// The student or the teacher of multi-frame checkpoints.
     pub depth_branch: crate::model::DepthBranch,
+    /// See [`CheckpointEvalOptions::backend_check`].
+    pub backend_check: bool,
     /// Also render report.html + report.md with this many depth samples.
     pub report_samples: Option<usize>,
     /// Time between polls.
@@ -336,6 +338,7 @@ fn run_evaluation(
         out: out.to_path_buf(),
         batch_size: options.batch_size,
         depth_branch: options.depth_branch,
+        backend_check: options.backend_check,
     };
     let evaluating = std::time::Instant::now();
     let report = evaluate_checkpoint(&opts, &mut |m| tracing::debug!("{m}"))?;

@@ -148,6 +148,10 @@ enum Command {
         /// of its multi-frame student.
         #[arg(long)]
         teacher: bool,
+        /// Skip the check of a wgpu/cuda backend against the CPU on a test pair before
+        /// scoring (burn's fusion can compute wrong values without an error).
+        #[arg(long)]
+        no_backend_check: bool,
         #[arg(long)]
         json: Option<PathBuf>,
         /// Also write report.html + report.md (tables, depth samples beside their input and
@@ -195,6 +199,10 @@ enum Command {
         /// Score the single-frame teacher of multi-frame checkpoints, not the student.
         #[arg(long)]
         teacher: bool,
+        /// Skip the check of a wgpu/cuda backend against the CPU on a test pair before
+        /// scoring (burn's fusion can compute wrong values without an error).
+        #[arg(long)]
+        no_backend_check: bool,
         /// Seconds between listings of the store.
         #[arg(long, default_value_t = 30.0)]
         poll_interval: f64,
@@ -330,6 +338,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             out,
             batch_size,
             teacher,
+            no_backend_check,
             json,
             report: with_report,
             report_samples,
@@ -386,6 +395,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 align,
                 batch_size,
                 depth_branch: depth_branch(teacher),
+                backend_check: !no_backend_check,
             };
             let report = evaluate_checkpoint(&opts, &mut |m| eprintln!("{m}"))?;
             print!("{}", report.format_table());
@@ -411,6 +421,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             align,
             batch_size,
             teacher,
+            no_backend_check,
             poll_interval,
             once,
             report,
@@ -467,6 +478,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 align,
                 batch_size,
                 depth_branch: depth_branch(teacher),
+                backend_check: !no_backend_check,
                 report_samples: report.then_some(report_samples),
                 poll_interval: std::time::Duration::from_secs_f64(poll_interval),
                 once,
