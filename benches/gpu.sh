@@ -9,7 +9,7 @@
 #   the bench binaries of target-cuda/release/deps and xz's them into .device-bin-*/ (git-ignored).
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
-#   benches/gpu.sh check|fast|agree|more|learn|learn16|warm|profile OUT_DIR
+#   benches/gpu.sh check|fast|agree|more|learn|learn16|warm|profile|eval OUT_DIR
 #
 # check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
 #        the PyTorch reference at the same settings (eager, TF32 on and off).
@@ -22,6 +22,8 @@
 #        first step JIT-compiles and autotunes every kernel of the model (minutes).
 #        CUBECL_AUTOTUNE_LEVEL=minimal|balanced|extensive picks the tuning effort.
 # profile: only the step profile (where the time goes), given the whole budget.
+# eval:  CUDA inference (the validation model) against ndarray stage by stage, then the
+#        agreement of the whole training step.
 # CubeCL's on-disk cache (autotune results, compiled kernels; the `persistence` feature) is
 # written to OUT_DIR/cubecl-env.tgz.NN (15 MiB pieces: the device returns files of 16 MiB at
 # most); carry the pieces back in .cubecl-env/ and the next run starts warm.
@@ -134,6 +136,15 @@ case $mode in
     ;;
   warm)
     STEP_LIMIT=$budget WARMUP=${WARMUP:-2} step scipad-192x640-b8-f32 scipad 192 640 8 f32
+    ;;
+  eval)
+    # CUDA inference against ndarray, stage by stage (carry .device-bin-eval: backend_agreement
+    # alone, plus the cache): the learning bench's 192x640 batch-1 probe, then 96x320 batch 2
+    # with the training step's rows too.
+    run eval-cuda-192x640-b1 ${EVAL_LIMIT:-200} $bin/backend_agreement --backend cuda --reference ndarray \
+      --pose scipad --height 192 --width 640 --batch 1 --eval-only
+    run agree-cuda-scipad-96x320-b2 $budget $bin/backend_agreement --backend cuda --reference ndarray \
+      --pose scipad --height 96 --width 320 --batch 2
     ;;
   profile)
     # Where the warm step's time goes (carry .device-bin-prof: step_profile alone, plus the cache).

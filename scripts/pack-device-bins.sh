@@ -2,7 +2,8 @@
 # Packs the GPU benchmark binaries built as benches/gpu.sh's header says into the git-ignored
 # folders the device tool carries (64 MiB per call): .device-bin-fast (train_step,
 # step_profile), .device-bin-learn (learning), .device-bin-agree (backend_agreement,
-# shm_transport, scipad-decode). Newest build of each wins.
+# shm_transport, scipad-decode), and one per folder for gpu.sh's warm, profile and eval modes.
+# Newest build of each wins.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 target=${CARGO_TARGET_DIR:-$HOME/.cache/scipad/target-cuda}
@@ -27,3 +28,7 @@ pack() { # FOLDER NAME...
 pack .device-bin-fast train_step step_profile
 pack .device-bin-learn learning
 pack .device-bin-agree backend_agreement shm_transport scipad-decode
+# One binary per folder, to carry beside the kernel cache (.cubecl-env) within 64 MiB.
+pack .device-bin-warm train_step
+pack .device-bin-prof step_profile
+pack .device-bin-eval backend_agreement
