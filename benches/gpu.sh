@@ -18,6 +18,8 @@
 # learn: the learning benchmark at 192x640, f32: SCIPaD PoseNet + DepthNet, SCIPaD PoseNet in
 #        SCIPaD's multi-frame framework (student and teacher scored), baseline PoseNet.
 # learn16: SCIPaD PoseNet + DepthNet in bf16, and with the unfrozen flow backbone.
+#        LEARN_EVAL_BACKEND=flex scores a CPU copy of the weights (CUDA inference returned
+#        negative depths in session 13); LEARN_STEPS, LEARN_EVAL_EVERY, LEARN_TIMEOUT.
 # warm:  only the headline step (SCIPaD, 192x640 b8 f32), given the whole budget: CubeCL's
 #        first step JIT-compiles and autotunes every kernel of the model (minutes).
 #        CUBECL_AUTOTUNE_LEVEL=minimal|balanced|extensive picks the tuning effort.
@@ -153,7 +155,7 @@ case $mode in
     ;;
   learn)
     steps=${LEARN_STEPS:-600}
-    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every 100 --drives 4 --frames 60"
+    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every ${LEARN_EVAL_EVERY:-100} --drives 4 --frames 60 --eval-backend ${LEARN_EVAL_BACKEND:-cuda}"
     # SCIPaD's PoseNet and the baseline PoseNet with the single-frame DepthNet (issue 12's
     # comparison) first, then SCIPaD's PoseNet inside SCIPaD's framework (the multi-frame
     # student and its teacher, both scored), which gets what is left of the budget.
@@ -163,7 +165,7 @@ case $mode in
     ;;
   learn16)
     steps=${LEARN_STEPS:-600}
-    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every 100 --drives 4 --frames 60"
+    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every ${LEARN_EVAL_EVERY:-100} --drives 4 --frames 60 --eval-backend ${LEARN_EVAL_BACKEND:-cuda}"
     run learn-scipad-bf16 ${LEARN_TIMEOUT:-250} $bin/learning --pose scipad --precision bf16 $common
     run learn-scipad-unfrozen-f32 ${LEARN_TIMEOUT:-250} $bin/learning --pose scipad --unfrozen --precision f32 $common
     ;;

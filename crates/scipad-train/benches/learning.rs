@@ -6,8 +6,11 @@
 //!     [--pose scipad|baseline] [--unfrozen] [--depth single|manydepth] [--size full|tiny] \
 //!     [--height 64] [--width 192] \
 //!     [--batch 8] [--steps 2000] [--lr 1e-4] [--eval-every 250] [--drives 4] [--frames 60] \
-//!     [--seed 0] [--precision f32|bf16|f16] [--texture rich|smooth] [--json FILE]
+//!     [--seed 0] [--precision f32|bf16|f16] [--texture rich|smooth] [--eval-backend NAME] \
+//!     [--json FILE]
 //! ```
+//! `--eval-backend` (default: the training backend) scores a copy of the weights on another
+//! backend: `flex` while CUDA inference is in doubt (BENCHMARKS.md, session 13).
 //! The dataset is rendered at the training size (no resize), with the synthetic set's default
 //! rich textures (`--texture smooth` for the band-limited ones, which at 64x192 hardly
 //! constrain depth per pixel: scipad-train's tests/depth_signal.rs), trained on
@@ -33,6 +36,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use burn::module::Module;
+use burn::store::ModuleRecord;
 use burn::tensor::{Tensor, TensorData};
 use scipad_data::dataset::{open_dataset, DatasetOptions, IntrinsicsChoice, MissingNeighbour};
 use scipad_data::snippet::{Sample, SnippetLoader, SnippetOptions};
@@ -43,7 +47,7 @@ use scipad_synth::{generate, SynthOptions, Texture};
 use scipad_train::backend::open_device;
 use scipad_train::batch::{invert_4x4, HostBatch};
 use scipad_train::config::BackendKind;
-use scipad_train::model::{DepthBranch, PoseNet, ScipadModel};
+use scipad_train::model::{build_model, DepthBranch, PoseNet, ScipadModel};
 use scipad_train::probe::depth_errors;
 use scipad_train::sampler::epoch_batches;
 use scipad_train::trainer::{open_training_data, Trainer};
@@ -201,6 +205,7 @@ fn main() {
     let unfrozen = flag("--unfrozen");
     let texture: Texture = arg("--texture", Texture::Rich);
     let depth_kind: String = arg("--depth", "single".to_string());
+    let eval_backend: String = arg("--eval-backend", backend.clone());
     let preset = match depth_kind.as_str() {
         "single" => "monodepth2",
         "manydepth" => "scipad_release",
@@ -283,10 +288,32 @@ fn main() {
     let mut last_loss = f32::NAN;
     // The curve's loss: the mean since the previous evaluation.
     let (mut loss_sum, mut loss_n) = (0f64, 0u64);
+    let eval_device = if eval_backend == backend {
+        device.clone()
+    } else {
+        open_device(BackendKind::parse(&eval_backend).unwrap()).unwrap_or_else(|e| panic!("{e}"))
+    };
     let evaluate = |trainer: &Trainer, step: u64, loss: f32, secs: f64| {
         let valid = trainer.model().valid();
+        let valid = if eval_backend == backend {
+            valid
+        } else {
+            // The same weights, byte for byte, in a model built on the evaluation backend.
+            let bytes = valid
+                .into_record()
+                .into_bytes()
+                .expect("serialise the weights");
+            let record =
+                ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes.to_vec()))
+                    .expect("read the weights");
+            build_model(&config.model, &eval_device)
+                .unwrap_or_else(|e| panic!("{e}"))
+                .0
+                .load_record(record)
+        };
+        let device = &eval_device;
         let errors = |branch| {
-            depth_errors(&valid, &test, root, &device, branch).unwrap_or_else(|e| panic!("{e}"))
+            depth_errors(&valid, &test, root, device, branch).unwrap_or_else(|e| panic!("{e}"))
         };
         let d = errors(DepthBranch::Student);
         let teacher = if valid.multi.is_some() {
@@ -298,7 +325,7 @@ fn main() {
         } else {
             String::new()
         };
-        let (t, r) = pose_errors(&valid, &test, root, &device);
+        let (t, r) = pose_errors(&valid, &test, root, device);
         // JSON has no NaN: the first row (before any step) has no loss.
         let loss = if loss.is_finite() {
             format!("{loss:.5}")
@@ -341,7 +368,7 @@ fn main() {
         epoch += 1;
     }
     let summary = format!(
-        "{{\"pose\":\"{pose}\",\"depth\":\"{depth_kind}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"texture\":\"{texture}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
+        "{{\"pose\":\"{pose}\",\"depth\":\"{depth_kind}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"eval_backend\":\"{eval_backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"texture\":\"{texture}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
         rows.join(",")
     );
     println!("{summary}");
