@@ -617,7 +617,7 @@ mod tests {
             254.49999999999997,
             254.5,
         ] {
-            assert_eq!(round_non_negative(x), (x as f64).round() as i32, "{x}");
+            assert_eq!(round_non_negative(x), x.round() as i32, "{x}");
         }
     }
 }

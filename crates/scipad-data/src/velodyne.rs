@@ -62,7 +62,7 @@ impl DepthMap {
 /// Parses the bytes of a scan (`path` is used in errors only).
 /// The size must be a multiple of 16 bytes (4 little-endian f32 per point).
 pub fn parse_velodyne(path: impl AsRef<Path>, bytes: &[u8]) -> Result<Vec<[f32; 4]>> {
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(DataError::format(
             path.as_ref(),
             format!("Velodyne scan size {} bytes is not a multiple of 16 (x, y, z, reflectance as float32)", bytes.len()),

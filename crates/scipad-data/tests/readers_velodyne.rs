@@ -143,7 +143,7 @@ fn random_cloud_matches_reference() {
     }
     let map = project_to_depth_map(&c, &v, &points, 2).unwrap();
     let mut reference = vec![0.0f64; W * H];
-    let mut seen = vec![false; W * H];
+    let mut seen = [false; W * H];
     for p in &points {
         if p[0] < 0.0 {
             continue;

@@ -196,7 +196,7 @@ impl DecodeConfig {
                 self.height, self.width
             )));
         }
-        if self.pyramid && (self.height % 8 != 0 || self.width % 8 != 0) {
+        if self.pyramid && (!self.height.is_multiple_of(8) || !self.width.is_multiple_of(8)) {
             return Err(DecodeError::Config(format!(
                 "the target pyramid needs a training size divisible by 8, got {}x{}",
                 self.height, self.width

@@ -557,7 +557,9 @@ impl Shared {
     /// and at the last step.
     fn checkpoint_due(&self, step: u64) -> bool {
         let every = self.config.run.checkpoint_every;
-        (every > 0 && step % every == 0) || step % self.per_epoch == 0 || step == self.total_steps
+        (every > 0 && step.is_multiple_of(every))
+            || step.is_multiple_of(self.per_epoch)
+            || step == self.total_steps
     }
 
     /// Writes the ledger and step records so far to the store (`ledger.json`). Called with the
@@ -1345,7 +1347,7 @@ fn complete_step(
             .fold(0.0, f64::max),
     };
     let every = sh.config.run.log_every.max(1);
-    if step % every == 0 || step == 1 || step == sh.total_steps {
+    if step.is_multiple_of(every) || step == 1 || step == sh.total_steps {
         let per_worker: Vec<String> = commits
             .iter()
             .map(|c| format!("{:.2}", c.images_per_second))

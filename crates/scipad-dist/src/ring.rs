@@ -86,7 +86,7 @@ pub struct RingInbox {
 /// The stateless and (once known) membership checks of one incoming chunk.
 fn validate_chunk(c: &RingChunk, expected: Option<&Expected>) -> std::result::Result<(), Status> {
     let bytes = c.data.len();
-    if bytes == 0 || bytes % 4 != 0 {
+    if bytes == 0 || !bytes.is_multiple_of(4) {
         return Err(Status::invalid_argument(format!(
             "ring chunk from rank {}: data is {bytes} bytes, expected a non-zero multiple of 4 (little-endian float32)",
             c.from_rank

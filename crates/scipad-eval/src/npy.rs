@@ -989,10 +989,10 @@ mod pickle {
         if (0..256).contains(&v) {
             w.write_all(&[b'K', v as u8])
         } else if (0..65536).contains(&v) {
-            w.write_all(&[b'M'])?;
+            w.write_all(b"M")?;
             w.write_all(&(v as u16).to_le_bytes())
         } else if (i32::MIN as i64..=i32::MAX as i64).contains(&v) {
-            w.write_all(&[b'J'])?;
+            w.write_all(b"J")?;
             w.write_all(&(v as i32).to_le_bytes())
         } else {
             w.write_all(&[0x8a, 8])?;

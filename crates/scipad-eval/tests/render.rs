@@ -78,7 +78,7 @@ fn balanced(svg: &str) -> bool {
         };
         let tag = &rest[start + 1..start + end];
         rest = &rest[start + end + 1..];
-        if tag.matches('"').count() % 2 != 0 {
+        if !tag.matches('"').count().is_multiple_of(2) {
             return false;
         }
         if tag.starts_with('?') || tag.starts_with('!') || tag.ends_with('/') {

@@ -62,7 +62,7 @@ fn check_shape(
         && expected
             .iter()
             .zip(got)
-            .all(|(e, g)| e.map_or(true, |e| e == *g));
+            .all(|(e, g)| e.is_none_or(|e| e == *g));
     if ok {
         Ok(())
     } else {

@@ -157,8 +157,9 @@ pub fn resize_bilinear(
     // Integer-factor upsampling with half-pixel centres (the loss's disparities: ×2, ×4, ×8)
     // as per-phase blends of shifted copies: plain f32 (GPU matmuls read f32 as TF32), and
     // two reads per output sample instead of a dense row of `in` weights.
-    let integer =
-        |input: usize, output: usize| !align_corners && output > input && output % input == 0;
+    let integer = |input: usize, output: usize| {
+        !align_corners && output > input && output.is_multiple_of(input)
+    };
     if integer(in_h, out_h) || integer(in_w, out_w) {
         let x = if integer(in_w, out_w) {
             upsample_integer(x, 3, out_w / in_w)

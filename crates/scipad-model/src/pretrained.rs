@@ -283,7 +283,7 @@ pub fn load_resnet_weights(
             && found.len() == 4
             && expected.len() == 4
             && found[1] == 3
-            && expected[1] % 3 == 0
+            && expected[1].is_multiple_of(3)
             && [found[0], found[2], found[3]] == [expected[0], expected[2], expected[3]]
         {
             let k = expected[1] / 3;

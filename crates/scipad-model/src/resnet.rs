@@ -157,7 +157,11 @@ pub fn check_input_size(
     width: usize,
     multiple: usize,
 ) -> Result<(), InputSizeError> {
-    if height % multiple != 0 || width % multiple != 0 || height == 0 || width == 0 {
+    if !height.is_multiple_of(multiple)
+        || !width.is_multiple_of(multiple)
+        || height == 0
+        || width == 0
+    {
         return Err(InputSizeError::NotMultiple {
             network,
             height,

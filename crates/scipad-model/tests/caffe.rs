@@ -248,7 +248,7 @@ fn confidence_is_higher_for_a_unique_match_than_for_flat_or_occluded_windows() {
     // Flat window: the same feature vector everywhere, every affinity is 1.
     let v = rng.normals(c);
     let flat_values: Vec<f32> = (0..c)
-        .flat_map(|ci| std::iter::repeat(v[ci]).take(h * w))
+        .flat_map(|ci| std::iter::repeat_n(v[ci], h * w))
         .collect();
     let flat_t = tensor4(flat_values, [1, c, h, w], &device);
     let flat = conf_at(flat_t.clone(), flat_t);

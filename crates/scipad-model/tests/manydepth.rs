@@ -210,10 +210,7 @@ fn cost_volume_matches_a_direct_per_pixel_computation() {
     );
     // The case exercises every branch: confident and unconfident pixels, filled entries.
     let confident = direct.confidence.iter().filter(|&&v| v == 1.0).count();
-    assert!(
-        confident >= 5 && confident < 40,
-        "{confident} confident pixels"
-    );
+    assert!((5..40).contains(&confident), "{confident} confident pixels");
     assert!(direct.filled > 5, "{} filled entries", direct.filled);
 
     let volume = values(out.volume);
@@ -362,7 +359,7 @@ fn full_size_shapes_and_input_errors() {
     let conf = values(out.cost.confidence);
     assert!(conf.iter().all(|&v| v == 0.0 || v == 1.0));
     assert!(
-        conf.iter().any(|&v| v == 1.0),
+        conf.contains(&1.0),
         "a forward motion leaves confident pixels"
     );
     let depth = values(out.cost.matching_depth);

@@ -88,7 +88,7 @@ impl TripletLossConfig {
                 message,
             })
         };
-        if self.kernel_size == 0 || self.kernel_size % 2 == 0 {
+        if self.kernel_size == 0 || self.kernel_size.is_multiple_of(2) {
             return invalid(
                 "kernel_size",
                 format!("must be odd, got {}", self.kernel_size),

@@ -268,10 +268,10 @@ impl Store {
         let mut parts = BTreeMap::new();
         for (name, want) in &m.parts {
             let key = layout::part_key(&m.run, m.step, name);
-            let Some((bytes, _)) = self.get_opt(&key).await.or_else(|e| match e {
+            let Some((bytes, _)) = self.get_opt(&key).await.map_err(|e| match e {
                 // A part whose length disagrees with its own listing is a damaged object.
-                StoreError::Invalid { message, .. } => Err(corrupt(info, name, message)),
-                e => Err(e),
+                StoreError::Invalid { message, .. } => corrupt(info, name, message),
+                e => e,
             })?
             else {
                 return Err(corrupt(info, name, "missing from the store".into()));

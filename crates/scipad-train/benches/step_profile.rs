@@ -101,7 +101,7 @@ impl Report {
     fn wanted(&self, name: &str) -> bool {
         self.only
             .as_ref()
-            .map_or(true, |o| o.iter().any(|p| name.starts_with(p.as_str())))
+            .is_none_or(|o| o.iter().any(|p| name.starts_with(p.as_str())))
     }
 
     /// Runs `f` warmup + reps times with a device sync after each, records the median.

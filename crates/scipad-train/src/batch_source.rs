@@ -183,7 +183,7 @@ impl SourcePlan {
             connect,
             config: decode_config(config)?,
             options,
-            fallback: (d.decoders == Decoders::Auto).then(|| (loader, d.loader_threads)),
+            fallback: (d.decoders == Decoders::Auto).then_some((loader, d.loader_threads)),
         })
     }
 

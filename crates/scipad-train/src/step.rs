@@ -240,8 +240,8 @@ impl TrainStep {
             .iter()
             .map(|&u| {
                 let u = u as f64;
-                u >= STATIC_FRAME_PROBABILITY
-                    && u < STATIC_FRAME_PROBABILITY + ZERO_POSE_PROBABILITY
+                (STATIC_FRAME_PROBABILITY..STATIC_FRAME_PROBABILITY + ZERO_POSE_PROBABILITY)
+                    .contains(&u)
             })
             .collect();
         (stat, zero)

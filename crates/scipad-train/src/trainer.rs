@@ -568,7 +568,7 @@ pub fn train(
         Ok(())
     };
     while trainer.step < total_steps {
-        let lr = learning_rate_at(&config, epoch);
+        let lr = learning_rate_at(config, epoch);
         trainer.prepare_epoch(epoch, per_epoch);
         // A resumed epoch continues after the batches its checkpoint had applied.
         let in_epoch = (per_epoch - skip).min(total_steps - trainer.step);

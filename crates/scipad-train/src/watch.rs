@@ -123,7 +123,7 @@ pub fn report_metrics(report: &CheckpointReport) -> BTreeMap<String, f64> {
     let mut m = BTreeMap::new();
     if let Some(d) = &report.depth {
         let proto = d.options.protocol.to_string();
-        if let Ok(serde_json::Value::Object(o)) = serde_json::to_value(&d.mean) {
+        if let Ok(serde_json::Value::Object(o)) = serde_json::to_value(d.mean) {
             for (k, v) in o {
                 if let Some(v) = v.as_f64() {
                     m.insert(format!("{proto}/{k}"), v);

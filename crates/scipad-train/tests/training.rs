@@ -316,18 +316,14 @@ mod checkpoint {
 
         // A corrupt weights file is an error naming it (the manifest's checksum catches it).
         std::fs::write(ck.join("model.bpk"), b"not a burnpack").unwrap();
-        let e = load_checkpoint(&ck, &device)
-            .err()
-            .expect("corrupt weights are refused");
+        let e = load_checkpoint(&ck, &device).expect_err("corrupt weights are refused");
         assert!(
             matches!(&e, TrainError::Checkpoint { path, .. } if path.ends_with("model.bpk")),
             "{e}"
         );
         // Without a manifest (a hand-made folder) the burnpack reader still refuses it.
         std::fs::remove_file(ck.join("manifest.json")).unwrap();
-        let e = load_checkpoint(&ck, &device)
-            .err()
-            .expect("corrupt weights are refused");
+        let e = load_checkpoint(&ck, &device).expect_err("corrupt weights are refused");
         assert!(
             matches!(&e, TrainError::Checkpoint { path, .. } if path.ends_with("model.bpk")),
             "{e}"

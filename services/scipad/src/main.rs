@@ -327,7 +327,7 @@ fn inspect(
     let dataset: Arc<dyn scipad_data::dataset::Dataset> = Arc::from(dataset);
     println!("{}", dataset.describe());
     println!("snippets: {}", dataset.len());
-    if dataset.len() == 0 {
+    if dataset.is_empty() {
         bail!("{location}: the dataset has no snippets");
     }
     let loader = SnippetLoader::new(

@@ -158,7 +158,7 @@ pub fn window_affinity(
     reference: Tensor<4>,
     window: usize,
 ) -> Result<Tensor<4>, ScipadPoseError> {
-    if window == 0 || window % 2 == 0 {
+    if window == 0 || window.is_multiple_of(2) {
         return Err(ScipadPoseError::BadWindow { window });
     }
     let [b, c, h, w] = target.dims();

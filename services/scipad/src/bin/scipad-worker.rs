@@ -265,7 +265,7 @@ impl TrainObserver for Progress {
             step_ms = format!("{:.1}", r.step_seconds * 1e3),
             "step timing"
         );
-        if r.step % self.log_every == 0 || r.step == r.total_steps {
+        if r.step.is_multiple_of(self.log_every) || r.step == r.total_steps {
             tracing::info!(
                 step = r.step,
                 epoch = r.epoch,
