@@ -13,13 +13,12 @@
 //! gradient flattening it compares with is the all-reduce's (`scipad_dist::flat`).
 
 use burn::module::Module;
-use burn::store::ModuleRecord;
 use burn::tensor::Tensor;
 use scipad_dist::flat::{flatten, parameter_values, sync_running_statistics};
 use scipad_train::backend::open_device;
 use scipad_train::batch::synthetic_batch;
 use scipad_train::config::BackendKind;
-use scipad_train::model::PoseNet;
+use scipad_train::model::{copy_weights, PoseNet};
 use scipad_train::trainer::Trainer;
 use scipad_train::TrainConfig;
 
@@ -102,15 +101,9 @@ fn main() {
     };
     let mut a = open(&reference);
     let mut c = open(&backend);
-    let bytes = a
-        .model()
-        .clone()
-        .into_record()
-        .into_bytes()
-        .expect("serialise the reference weights");
-    let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes.to_vec()))
-        .expect("read the reference weights");
-    c.map_model(|m| m.load_record(record));
+    c.map_model(|m| {
+        copy_weights(a.model(), m).unwrap_or_else(|e| panic!("the reference weights: {e}"))
+    });
     let weights = compare(&parameter_values(a.model()), &parameter_values(c.model()));
     assert_eq!(weights.0, 0.0, "the weights did not transfer exactly");
 

@@ -36,7 +36,6 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use burn::module::Module;
-use burn::store::ModuleRecord;
 use burn::tensor::{Tensor, TensorData};
 use scipad_data::dataset::{open_dataset, DatasetOptions, IntrinsicsChoice, MissingNeighbour};
 use scipad_data::snippet::{Sample, SnippetLoader, SnippetOptions};
@@ -47,7 +46,7 @@ use scipad_synth::{generate, SynthOptions, Texture};
 use scipad_train::backend::open_device;
 use scipad_train::batch::{invert_4x4, HostBatch};
 use scipad_train::config::BackendKind;
-use scipad_train::model::{build_model, DepthBranch, PoseNet, ScipadModel};
+use scipad_train::model::{build_model, copy_weights, DepthBranch, PoseNet, ScipadModel};
 use scipad_train::probe::depth_errors;
 use scipad_train::sampler::epoch_batches;
 use scipad_train::trainer::{open_training_data, Trainer};
@@ -298,18 +297,8 @@ fn main() {
         let valid = if eval_backend == backend {
             valid
         } else {
-            // The same weights, byte for byte, in a model built on the evaluation backend.
-            let bytes = valid
-                .into_record()
-                .into_bytes()
-                .expect("serialise the weights");
-            let record =
-                ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes.to_vec()))
-                    .expect("read the weights");
-            build_model(&config.model, &eval_device)
-                .unwrap_or_else(|e| panic!("{e}"))
-                .0
-                .load_record(record)
+            let fresh = build_model(&config.model, &eval_device).unwrap_or_else(|e| panic!("{e}"));
+            copy_weights(&valid, fresh.0).unwrap_or_else(|e| panic!("{e}"))
         };
         let device = &eval_device;
         let errors = |branch| {

@@ -8,13 +8,16 @@
 //! backend and on flex; if they disagree beyond [`TOLERANCE`], the evaluation stops with the
 //! measured errors instead of reporting metrics from wrong predictions.
 //!
-//! The tolerance catches gross failures, not rounding: CUDA's tensor-core matmuls read f32 as
-//! TF32 (10-bit mantissa), which moves outputs by about 1e-3 relative.
+//! The tolerance is meant for gross failures, not rounding: CUDA's tensor-core kernels may read
+//! f32 as TF32 (10-bit mantissa, about 1e-3 relative per operation). What the check measures
+//! on a real GPU is not recorded yet, so the 5 % limit is a judgement, not a measurement.
 
 use std::path::Path;
 
 use burn::tensor::Device;
+use scipad_data::dataset::NormalisedIntrinsics;
 use scipad_data::decode::Rgb8Image;
+use scipad_data::snippet::scaled_k;
 use scipad_eval::odometry::Pose;
 
 use crate::config::BackendKind;
@@ -76,17 +79,6 @@ pub fn test_pair(width: u32, height: u32) -> (Rgb8Image, Rgb8Image) {
     (frame(0.0), frame(2.0))
 }
 
-/// KITTI's normalised intrinsics (Monodepth2's `K`) at `width × height`.
-fn test_intrinsics(width: u32, height: u32) -> [[f32; 4]; 4] {
-    let (w, h) = (width as f32, height as f32);
-    [
-        [0.58 * w, 0.0, 0.5 * w, 0.0],
-        [0.0, 1.92 * h, 0.5 * h, 0.0],
-        [0.0, 0.0, 1.0, 0.0],
-        [0.0, 0.0, 0.0, 1.0],
-    ]
-}
-
 /// The scaled disparity and the relative pose `branch` of `model` predicts for the test pair.
 fn predict(
     model: &ScipadModel,
@@ -95,7 +87,7 @@ fn predict(
     (width, height): (u32, u32),
 ) -> Result<(Vec<f32>, Pose)> {
     let (first, second) = test_pair(width, height);
-    let k = test_intrinsics(width, height);
+    let k = scaled_k(&NormalisedIntrinsics::MONODEPTH2, width, height, false);
     // Frame 0 is `second`; its previous frame (the student's lookup) is `first`.
     let query = depth_query(&[&second], &[Some(&first)], &[k], device)?;
     let disparity = scaled_disparities(model, query, branch)?
@@ -198,10 +190,8 @@ pub fn check_checkpoint(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::build_model;
+    use crate::model::{build_model, copy_weights};
     use crate::TrainConfig;
-    use burn::module::Module;
-    use burn::store::ModuleRecord;
 
     fn tiny(device: &Device) -> (ScipadModel, (u32, u32)) {
         let config = TrainConfig::load(
@@ -217,19 +207,12 @@ mod tests {
         (model, (config.data.width, config.data.height))
     }
 
-    fn copy_to(model: &ScipadModel, device: &Device) -> ScipadModel {
-        let bytes = model.clone().into_record().into_bytes().unwrap();
-        let record =
-            ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes.to_vec())).unwrap();
-        tiny(device).0.load_record(record)
-    }
-
     #[test]
     fn the_same_weights_on_two_cpu_backends_agree() {
         let flex = Device::flex();
         let ndarray = crate::backend::open_device(BackendKind::Ndarray).unwrap();
         let (model, size) = tiny(&flex);
-        let other = copy_to(&model, &ndarray);
+        let other = copy_weights(&model, tiny(&ndarray).0).unwrap();
         let found = compare(
             (&model, &flex),
             (&other, &ndarray),

@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use burn::module::Module;
+use burn::store::ModuleRecord;
 use burn::tensor::{Device, Tensor, TensorData};
 use scipad_geometry::pose::transformation_from_parameters;
 use scipad_model::depth_net::{DepthNet, DepthNetConfig, ScaledDisparity};
@@ -229,6 +230,23 @@ impl ModelConfig {
         }
         Ok(config)
     }
+}
+
+/// `into` with `from`'s weights, byte for byte, wherever each lives (`from` on a GPU and `into`
+/// on the CPU, say). Everything else about `into` (its device, its BatchNorm mode) stays.
+///
+/// # Errors
+/// [`TrainError::Model`] if the weights do not serialise or do not fit `into`.
+pub fn copy_weights(from: &ScipadModel, into: ScipadModel) -> Result<ScipadModel> {
+    let bytes = from
+        .clone()
+        .into_record()
+        .into_bytes()
+        .map_err(|e| TrainError::Model(format!("serialising the weights: {e:?}")))?;
+    let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes.to_vec()))
+        .map_err(|e| TrainError::Model(format!("reading the weights back: {e:?}")))?;
+    into.try_load_record(record)
+        .map_err(|e| TrainError::Model(format!("the weights do not fit the model: {e:?}")))
 }
 
 /// Builds the networks on `device` (seed the device first for reproducible weights) and
