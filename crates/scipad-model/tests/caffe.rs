@@ -368,52 +368,64 @@ fn bad_inputs_are_rejected_with_named_errors() {
 }
 
 /// The affinity volume itself (eq. 2) against dot products written out, in window order
-/// `ky * d + kx`, with zeros outside the image, including windows wider than the map and the
-/// 1x1 window.
+/// `ky * d + kx`, with zeros outside the image: windows wider than the map, the 1x1 window,
+/// and rows cut into several column tiles (widths 24, 32 and 40).
 #[test]
 fn window_affinity_equals_direct_dot_products() {
     let device = Device::flex();
     let mut rng = Rng::new(11);
-    let [b, c, h, w] = [2, 3, 4, 6];
-    let t = rng.normals(b * c * h * w);
-    let rf = rng.normals(b * c * h * w);
-    let at = |v: &[f32], bi: usize, ci: usize, y: usize, x: usize| {
-        v[((bi * c + ci) * h + y) * w + x] as f64
-    };
-    for window in [1, 3, 7, 9] {
-        let got = values(
-            window_affinity(
-                tensor4(t.clone(), [b, c, h, w], &device),
-                tensor4(rf.clone(), [b, c, h, w], &device),
-                window,
-            )
-            .expect("valid window"),
-        );
-        let n = window * window;
-        assert_eq!(got.len(), b * n * h * w);
-        let r = (window / 2) as isize;
-        let mut worst = 0f64;
-        for bi in 0..b {
-            for k in 0..n {
-                let (oy, ox) = ((k / window) as isize - r, (k % window) as isize - r);
-                for y in 0..h {
-                    for x in 0..w {
-                        let (ry, rx) = (y as isize + oy, x as isize + ox);
-                        let want = if ry < 0 || rx < 0 || ry >= h as isize || rx >= w as isize {
-                            0.0
-                        } else {
-                            (0..c)
-                                .map(|ci| {
-                                    at(&t, bi, ci, y, x) * at(&rf, bi, ci, ry as usize, rx as usize)
-                                })
-                                .sum()
-                        };
-                        let v = got[((bi * n + k) * h + y) * w + x] as f64;
-                        worst = worst.max((v - want).abs());
+    for (shape, windows) in [
+        ([2, 3, 4, 6], &[1, 3, 7, 9][..]),
+        ([1, 2, 3, 32], &[3, 5, 9][..]),
+        ([1, 2, 2, 24], &[9][..]),
+        ([2, 1, 2, 40], &[3, 11][..]),
+    ] {
+        let [b, c, h, w] = shape;
+        let t = rng.normals(b * c * h * w);
+        let rf = rng.normals(b * c * h * w);
+        let at = |v: &[f32], bi: usize, ci: usize, y: usize, x: usize| {
+            v[((bi * c + ci) * h + y) * w + x] as f64
+        };
+        for &window in windows {
+            let got = values(
+                window_affinity(
+                    tensor4(t.clone(), shape, &device),
+                    tensor4(rf.clone(), shape, &device),
+                    window,
+                )
+                .expect("valid window"),
+            );
+            let n = window * window;
+            assert_eq!(got.len(), b * n * h * w);
+            let r = (window / 2) as isize;
+            let mut worst = 0f64;
+            for bi in 0..b {
+                for k in 0..n {
+                    let (oy, ox) = ((k / window) as isize - r, (k % window) as isize - r);
+                    for y in 0..h {
+                        for x in 0..w {
+                            let (ry, rx) = (y as isize + oy, x as isize + ox);
+                            let outside = ry < 0 || rx < 0 || ry >= h as isize || rx >= w as isize;
+                            let want: f64 = if outside {
+                                0.0
+                            } else {
+                                (0..c)
+                                    .map(|ci| {
+                                        at(&t, bi, ci, y, x)
+                                            * at(&rf, bi, ci, ry as usize, rx as usize)
+                                    })
+                                    .sum()
+                            };
+                            let v = got[((bi * n + k) * h + y) * w + x] as f64;
+                            worst = worst.max((v - want).abs());
+                        }
                     }
                 }
             }
+            assert!(
+                worst < 1e-5,
+                "{shape:?}, window {window}: max error {worst}"
+            );
         }
-        assert!(worst < 1e-5, "window {window}: max error {worst}");
     }
 }

@@ -21,15 +21,11 @@
 //!   in a 9x9 window of otherwise orthogonal features gets probability e / (e + 80) ~ 0.033).
 //!
 //! # Formulation
-//! The affinity volume is computed row by row as matrix products: for each of the `d` row
-//! offsets, every target row `[W, C]` is multiplied with the zero-padded reference row
-//! `[C, W + 2r]` it is compared with, and the `d` diagonals `x' = x .. x + 2r` of the
-//! `[W, W + 2r]` product are the affinities of that window row (taken with a pad-and-reshape,
-//! no gather). That is `d` batched matmuls in place of `d^2` multiply-and-sum passes over
-//! `[B, C, H, W]` (the previous formulation, session 13: 18 ms of the step's forward at H/4 on
-//! an H200); the matmul does `(W + 2r) / d` times the necessary multiplications, which tensor
-//! cores absorb. `unfold4d` would materialise a `[B, C*d^2, H*W]` tensor (0.6 GB per sample at
-//! H/4 of 192x640 with 256 channels). On CUDA the matmul runs in TF32, as burn's convolutions.
+//! The affinity volume is computed with one zero-padded copy of the reference and `d^2` shifted
+//! slices of it (multiply with the target, sum over channels). `unfold4d` would materialise a
+//! `[B, C*d^2, H*W]` tensor (0.6 GB per sample at H/4 of 192x640 with 256 channels) and in
+//! burn is a convolution with a one-hot `[C*d^2, C, d, d]` kernel; the shifted slices never
+//! hold more than one `[B, C, H, W]` product at a time outside autodiff.
 
 use burn::tensor::activation::softmax;
 use burn::tensor::ops::PadMode;
@@ -175,30 +171,16 @@ pub fn window_affinity(
         });
     }
     let r = window / 2;
-    let wp = w + 2 * r;
     // Zeros outside the image: affinity 0 there, as the released zero-padded unfold.
     let padded = reference.pad([(r, r), (r, r)], PadMode::Constant(0.0)); // [B, C, H+2r, W+2r]
-    let target_rows = target.permute([0, 2, 3, 1]).reshape([b * h, w, c]); // [B*H, W, C]
-    let mut window_rows = Vec::with_capacity(window);
+    let mut slices = Vec::with_capacity(window * window);
     for ky in 0..window {
-        let reference_rows = padded
-            .clone()
-            .slice([0..b, 0..c, ky..ky + h, 0..wp]) // [B, C, H, W+2r]
-            .permute([0, 2, 1, 3])
-            .reshape([b * h, c, wp]); // [B*H, C, W+2r]
-                                      // all[x, x'] = target(x) . reference(x' - r): every pair of the two rows.
-        let all = target_rows.clone().matmul(reference_rows); // [B*H, W, W+2r]
-                                                              // The diagonals all[x, x + kx], kx < d: rows of length W+2r+1 over the flat
-                                                              // product put them in the first d columns.
-        let band = all
-            .reshape([b * h, w * wp])
-            .pad([(0, w)], PadMode::Constant(0.0)) // [B*H, W*(W+2r+1)]
-            .reshape([b * h, w, wp + 1])
-            .slice([0..b * h, 0..w, 0..window]); // [B*H, W, d]
-        window_rows.push(band.reshape([b, h, w, window]));
+        for kx in 0..window {
+            let shifted = padded.clone().slice([0..b, 0..c, ky..ky + h, kx..kx + w]); // [B, C, H, W]
+            slices.push((shifted * target.clone()).sum_dim(1)); // [B, 1, H, W]
+        }
     }
-    // [B, H, W, d*d] with index ky * d + kx -> [B, d*d, H, W]
-    Ok(Tensor::cat(window_rows, 3).permute([0, 3, 1, 2]))
+    Ok(Tensor::cat(slices, 1)) // [B, d*d, H, W]
 }
 
 /// The window offsets `(dy, dx)` of the soft-argmax, relative to the window centre.
