@@ -369,7 +369,7 @@ fn bad_inputs_are_rejected_with_named_errors() {
 
 /// The affinity volume itself (eq. 2) against dot products written out, in window order
 /// `ky * d + kx`, with zeros outside the image: windows wider than the map, the 1x1 window,
-/// and rows cut into several column tiles (widths 24, 32 and 40).
+/// and wider maps (widths 24, 32 and 40).
 #[test]
 fn window_affinity_equals_direct_dot_products() {
     let device = Device::flex();
