@@ -13,7 +13,10 @@
 //! - `depth_fwd`, `depth_fwd_bwd`: DepthNet on frame 0 (backward of the sum of the 4 means);
 //! - `pose_scipad_fwd`, `pose_baseline_fwd` (and `_fwd_bwd`): both sources, as the step does;
 //!   `pose_scipad_frozen_r50_fwd` (one frame through the frozen ResNet-50 branch) and
-//!   `pose_scipad_caffe_l1_fwd` (CAFFE, window 9 at H/4, on its features);
+//!   `pose_scipad_caffe_l1_fwd` (CAFFE, window 9 at H/4, on its features), its affinity
+//!   volume alone (`pose_scipad_caffe_l1_affinity_fwd`) and the same volume as `d` batched
+//!   row matmuls (`pose_scipad_caffe_l1_affinity_matmul_fwd`, the candidate formulation below,
+//!   with its largest difference from the library's, in millionths);
 //! - `objective_fwd`, `objective_fwd_bwd`: the Monodepth2 objective from fixed disparities
 //!   and poses (leaves that require gradients);
 //! - `step`: `Trainer::train_step` (forward, backward, Adam);
@@ -38,6 +41,7 @@ use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use scipad_geometry::pose::transformation_from_parameters;
 use scipad_geometry::resize::resize_bilinear;
 use scipad_model::pose_baseline::BaselinePoseNetConfig;
+use scipad_model::pose_scipad::caffe::window_affinity;
 use scipad_model::pose_scipad::{caffe, ScipadPoseInput, ScipadPoseNetConfig, SourceFrame};
 use scipad_model::precision;
 use scipad_objective::loss::LossInputs;
@@ -155,6 +159,42 @@ impl Report {
                 .unwrap_or_else(|e| panic!("{path}: {e}"));
         }
     }
+}
+
+/// CAFFE's affinity volume (the library's `window_affinity`: `d^2` shifted multiply-and-sum
+/// passes) as `d` batched matmuls instead: every target row `[W, C]` times the zero-padded
+/// reference row `[C, W + 2r]` of each window row, whose `d` diagonals `x' = x .. x + 2r` are
+/// the affinities (taken by pad-and-reshape). It does `(W + 2r) / d` times the necessary
+/// multiplications (19x at H/4 of 640 columns), which tensor cores may absorb: on flex it was
+/// 2.1x slower (commit fae5496 had it in the library), on a GPU it is not measured yet. Timed
+/// here beside the library's to decide.
+///
+/// # Shapes
+/// `target`, `reference`: `[B, C, H, W]` -> `[B, d*d, H, W]`, window index `ky * d + kx`
+fn affinity_by_row_matmul(target: Tensor<4>, reference: Tensor<4>, window: usize) -> Tensor<4> {
+    let [b, c, h, w] = target.dims();
+    let r = window / 2;
+    let wp = w + 2 * r;
+    let padded = reference.pad([(r, r), (r, r)], PadMode::Constant(0.0)); // [B, C, H+2r, W+2r]
+    let target_rows = target.permute([0, 2, 3, 1]).reshape([b * h, w, c]); // [B*H, W, C]
+    let rows: Vec<Tensor<4>> = (0..window)
+        .map(|ky| {
+            let reference_rows = padded
+                .clone()
+                .slice([0..b, 0..c, ky..ky + h, 0..wp])
+                .permute([0, 2, 1, 3])
+                .reshape([b * h, c, wp]); // [B*H, C, W+2r]
+            target_rows
+                .clone()
+                .matmul(reference_rows) // [B*H, W, W+2r]
+                .reshape([b * h, w * wp])
+                .pad([(0, w)], PadMode::Constant(0.0)) // rows of W+2r+1: diagonals first
+                .reshape([b * h, w, wp + 1])
+                .slice([0..b * h, 0..w, 0..window]) // [B*H, W, d]
+                .reshape([b, h, w, window])
+        })
+        .collect();
+    Tensor::cat(rows, 3).permute([0, 3, 1, 2]) // [B, d*d, H, W]
 }
 
 /// An identity sampling grid with a small horizontal shift, `[B, H, W, 2]`, corner-aligned.
@@ -370,6 +410,32 @@ fn main() {
         report.time("pose_scipad_caffe_l1_fwd", &ad, || {
             let _ = caffe(fq[0].clone().inner(), fr[0].clone().inner(), window).expect("caffe");
         });
+        let (q, r) = (fq[0].clone().inner(), fr[0].clone().inner());
+        let plain_device = q.device();
+        report.time("pose_scipad_caffe_l1_affinity_fwd", &plain_device, || {
+            let _ = window_affinity(q.clone(), r.clone(), window).expect("affinity");
+        });
+        if report
+            .time(
+                "pose_scipad_caffe_l1_affinity_matmul_fwd",
+                &plain_device,
+                || {
+                    let _ = affinity_by_row_matmul(q.clone(), r.clone(), window);
+                },
+            )
+            .is_some()
+        {
+            let sliced = window_affinity(q.clone(), r.clone(), window).expect("affinity");
+            let diff: f32 = (affinity_by_row_matmul(q.clone(), r.clone(), window) - sliced)
+                .abs()
+                .max()
+                .into_scalar();
+            eprintln!("{:>24}: {diff:e}", "matmul affinity max |diff|");
+            report.extra.insert(
+                "caffe_l1_affinity_matmul_max_abs_diff_1e6".into(),
+                diff as f64 * 1e6,
+            );
+        }
     }
     report.time("pose_scipad_fwd", &ad, || scipad_pose(false));
     report.time("pose_scipad_fwd_bwd", &ad, || scipad_pose(true));
