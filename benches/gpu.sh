@@ -23,7 +23,8 @@
 # warm:  only the headline step (SCIPaD, 192x640 b8 f32), given the whole budget: CubeCL's
 #        first step JIT-compiles and autotunes every kernel of the model (minutes).
 #        CUBECL_AUTOTUNE_LEVEL=minimal|balanced|extensive picks the tuning effort.
-# profile: only the step profile (where the time goes), given the whole budget.
+# profile: only the step profile (where the time goes), given the whole budget;
+#        PROFILE_ONLY=pose_scipad_caffe times CAFFE's two affinity formulations alone.
 # eval:  CUDA inference (the validation model) against ndarray stage by stage, then the
 #        agreement of the whole training step.
 # CubeCL's on-disk cache (autotune results, compiled kernels; the `persistence` feature) is
@@ -151,7 +152,8 @@ case $mode in
   profile)
     # Where the warm step's time goes (carry .device-bin-prof: step_profile alone, plus the cache).
     run profile-scipad-192x640-b8 $budget $bin/step_profile --backend cuda --pose scipad --height 192 \
-      --width 640 --batch 8 --warmup 1 --reps ${REPS:-3} --json "$work/profile.full.json"
+      --width 640 --batch 8 --warmup 1 --reps ${REPS:-3} --json "$work/profile.full.json" \
+      ${PROFILE_ONLY:+--only $PROFILE_ONLY}
     ;;
   learn)
     steps=${LEARN_STEPS:-600}
