@@ -20,7 +20,9 @@ pack() { # FOLDER NAME...
     fi
     [ -x "$bin" ] || { echo "no $name binary under $target" >&2; exit 1; }
     strip -o "/tmp/$name" "$bin"
-    xz -T2 -6 -c "/tmp/$name" > "$folder/$name.xz"
+    # -9e: ~30 MB a binary instead of ~31.5, so that two fit one call beside the kernel
+    # cache and the tracked tree (64 MiB in all; 67.7 MB at -6 was refused in session 14).
+    xz -T2 -9e -c "/tmp/$name" > "$folder/$name.xz"
     rm -f "/tmp/$name"
     echo "$folder/$name.xz $(du -h "$folder/$name.xz" | cut -f1)"
   done

@@ -287,18 +287,21 @@ fn main() {
     let mut last_loss = f32::NAN;
     // The curve's loss: the mean since the previous evaluation.
     let (mut loss_sum, mut loss_n) = (0f64, 0u64);
-    let eval_device = if eval_backend == backend {
-        device.clone()
+    // Another scoring backend: a model built there once, given the trainer's weights at
+    // every evaluation.
+    let (eval_device, eval_model) = if eval_backend == backend {
+        (device.clone(), None)
     } else {
-        open_device(BackendKind::parse(&eval_backend).unwrap()).unwrap_or_else(|e| panic!("{e}"))
+        let d = open_device(BackendKind::parse(&eval_backend).unwrap())
+            .unwrap_or_else(|e| panic!("{e}"));
+        let (m, _) = build_model(&config.model, &d).unwrap_or_else(|e| panic!("{e}"));
+        (d, Some(m))
     };
     let evaluate = |trainer: &Trainer, step: u64, loss: f32, secs: f64| {
         let valid = trainer.model().valid();
-        let valid = if eval_backend == backend {
-            valid
-        } else {
-            let fresh = build_model(&config.model, &eval_device).unwrap_or_else(|e| panic!("{e}"));
-            copy_weights(&valid, fresh.0).unwrap_or_else(|e| panic!("{e}"))
+        let valid = match &eval_model {
+            None => valid,
+            Some(m) => copy_weights(&valid, m.clone()).unwrap_or_else(|e| panic!("{e}")),
         };
         let device = &eval_device;
         let errors = |branch| {

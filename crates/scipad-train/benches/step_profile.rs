@@ -165,9 +165,9 @@ impl Report {
 /// passes) as `d` batched matmuls instead: every target row `[W, C]` times the zero-padded
 /// reference row `[C, W + 2r]` of each window row, whose `d` diagonals `x' = x .. x + 2r` are
 /// the affinities (taken by pad-and-reshape). It does `(W + 2r) / d` times the necessary
-/// multiplications (19x at H/4 of 640 columns), which tensor cores may absorb: on flex it was
-/// 2.1x slower (commit fae5496 had it in the library), on a GPU it is not measured yet. Timed
-/// here beside the library's to decide.
+/// multiplications (19x at H/4 of 640 columns), which tensor cores may absorb: on flex the
+/// volume alone is 1.6x slower (BENCHMARKS.md, session 14), on a GPU it is not measured yet.
+/// Timed here beside the library's to decide.
 ///
 /// # Shapes
 /// `target`, `reference`: `[B, C, H, W]` -> `[B, d*d, H, W]`, window index `ky * d + kx`

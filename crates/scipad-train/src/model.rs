@@ -243,7 +243,7 @@ pub fn copy_weights(from: &ScipadModel, into: ScipadModel) -> Result<ScipadModel
         .into_record()
         .into_bytes()
         .map_err(|e| TrainError::Model(format!("serialising the weights: {e:?}")))?;
-    let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes.to_vec()))
+    let record = ModuleRecord::from_bytes(bytes)
         .map_err(|e| TrainError::Model(format!("reading the weights back: {e:?}")))?;
     into.try_load_record(record)
         .map_err(|e| TrainError::Model(format!("the weights do not fit the model: {e:?}")))
