@@ -1,7 +1,7 @@
 //! Choosing the burn backend at run time.
 //!
 //! burn 0.22 picks the backend from the device; a binary holds flex and ndarray always, and
-//! wgpu and cuda when built with those features. A backend that was not compiled in, or that
+//! wgpu, cuda and cpu (cubecl's CPU JIT) when built with those features. A backend that was not compiled in, or that
 //! finds no device, is a [`TrainError::Backend`], never a panic.
 
 use burn::tensor::{Device, Tensor};
@@ -17,6 +17,9 @@ pub fn compiled_backends() -> Vec<BackendKind> {
     }
     if cfg!(feature = "cuda") {
         v.push(BackendKind::Cuda);
+    }
+    if cfg!(feature = "cpu") {
+        v.push(BackendKind::Cpu);
     }
     v
 }
@@ -34,6 +37,7 @@ pub fn open_device(kind: BackendKind) -> Result<Device> {
         BackendKind::Ndarray => Device::ndarray(),
         BackendKind::Wgpu => wgpu_device().map_err(err)?,
         BackendKind::Cuda => cuda_device().map_err(err)?,
+        BackendKind::Cpu => cpu_device().map_err(err)?,
     };
     // Backends open their device lazily and panic when there is none: find out here.
     let probe = device.clone();
@@ -77,4 +81,14 @@ fn cuda_device() -> std::result::Result<Device, String> {
 #[cfg(not(feature = "cuda"))]
 fn cuda_device() -> std::result::Result<Device, String> {
     Err("not compiled into this binary (build with `--features cuda`)".into())
+}
+
+#[cfg(feature = "cpu")]
+fn cpu_device() -> std::result::Result<Device, String> {
+    Ok(Device::cpu())
+}
+
+#[cfg(not(feature = "cpu"))]
+fn cpu_device() -> std::result::Result<Device, String> {
+    Err("not compiled into this binary (build with `--features cpu`)".into())
 }

@@ -369,6 +369,9 @@ pub enum BackendKind {
     Ndarray,
     Wgpu,
     Cuda,
+    /// cubecl's CPU JIT runtime (fusion + autotune, like the GPU backends): for checking the
+    /// GPU backends' kernel paths where there is no GPU. Slow; not a training backend.
+    Cpu,
 }
 
 impl BackendKind {
@@ -379,20 +382,22 @@ impl BackendKind {
             BackendKind::Ndarray => "ndarray",
             BackendKind::Wgpu => "wgpu",
             BackendKind::Cuda => "cuda",
+            BackendKind::Cpu => "cpu",
         }
     }
 
-    /// Parses `flex|ndarray|wgpu|cuda`.
+    /// Parses `flex|ndarray|wgpu|cuda|cpu`.
     pub fn parse(text: &str) -> Result<Self> {
         match text {
             "flex" => Ok(BackendKind::Flex),
             "ndarray" => Ok(BackendKind::Ndarray),
             "wgpu" => Ok(BackendKind::Wgpu),
             "cuda" => Ok(BackendKind::Cuda),
+            "cpu" => Ok(BackendKind::Cpu),
             other => Err(TrainError::ConfigValue {
                 key: "run.backend".into(),
                 message: format!(
-                    "unknown backend `{other}` (expected flex, ndarray, wgpu or cuda)"
+                    "unknown backend `{other}` (expected flex, ndarray, wgpu, cuda or cpu)"
                 ),
             }),
         }
@@ -512,8 +517,8 @@ impl TrainConfig {
             return bad(
                 "model.depth",
                 format!(
-                    "`{}` needs loss.preset = monodepth2 and `manydepth` one of scipad_release, \
-                     manydepth or tridepth (got loss.preset = {:?})",
+                    "`{}` does not go with loss.preset = {:?}: `single` needs monodepth2, \
+                     `manydepth` one of scipad_release, manydepth or tridepth",
                     if framework { "single" } else { "manydepth" },
                     self.loss.preset
                 ),

@@ -50,7 +50,10 @@ impl Disagreement {
 
 /// The backends whose kernels are fused and generated at run time: the ones checked.
 pub fn needs_check(backend: BackendKind) -> bool {
-    matches!(backend, BackendKind::Cuda | BackendKind::Wgpu)
+    matches!(
+        backend,
+        BackendKind::Cuda | BackendKind::Wgpu | BackendKind::Cpu
+    )
 }
 
 /// A deterministic test pair at `width × height`: smooth texture plus a fine pattern, the

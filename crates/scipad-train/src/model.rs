@@ -155,7 +155,7 @@ impl ScipadModel {
             .map_err(|e| model_err(&e))?
             .disp[0]
             .clone();
-        let teacher = self.depth.depth(teacher);
+        let teacher = self.depth.depth(run_queued(teacher)?);
         let Some(multi) = self.multi.as_ref().filter(|_| self.uses_student(branch)) else {
             return Ok(teacher);
         };
@@ -202,8 +202,21 @@ impl ScipadModel {
                 max_depth_bin: range.max_depth,
             })
             .map_err(|e| model_err(&e))?;
-        Ok(multi.depth(out.disp[0].clone()))
+        Ok(multi.depth(run_queued(out.disp[0].clone())?))
     }
+}
+
+/// Runs the operations queued on `disp`'s device before the disparity → depth conversion.
+///
+/// burn 0.22's fusion (cuda, wgpu, and the cpu JIT) computes that conversion wrongly when it
+/// is fused into the network's still-pending inference kernels: relative errors of ~10^2 and
+/// negative depths, reproduced on `--features cpu` by `tests/fused_cpu_backend.rs`. Inference
+/// only: one sync per batch.
+fn run_queued(disp: Tensor<4>) -> Result<Tensor<4>> {
+    disp.device()
+        .sync()
+        .map_err(|e| TrainError::Model(format!("running the depth network: {e:?}")))?;
+    Ok(disp)
 }
 
 impl ModelConfig {

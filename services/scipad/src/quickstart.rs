@@ -95,7 +95,7 @@ pub struct QuickstartArgs {
     /// Number of trainers (`scipad-worker` processes).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
-    /// Backend of the trainers and the evaluator: flex (fast CPU), ndarray, wgpu or cuda.
+    /// Backend of the trainers and the evaluator: flex (fast CPU), ndarray, wgpu, cuda, or cpu (diagnostics).
     #[arg(long, default_value = "flex")]
     pub backend: String,
     /// Decode workers per trainer, passed on as `scipad-worker --decoders K|auto` (shared

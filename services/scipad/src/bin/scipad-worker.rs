@@ -34,7 +34,7 @@ struct Args {
     /// Override one key, e.g. `--set optim.batch_size=12` (repeatable, applied in order).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
-    /// Backend: flex (fast CPU), ndarray, wgpu or cuda [config: run.backend].
+    /// Backend: flex (fast CPU), ndarray, wgpu, cuda, or cpu (cubecl's JIT, for diagnostics) [config: run.backend].
     #[arg(long)]
     backend: Option<String>,
     /// Dataset: KITTI Raw, KITTI Odometry, own frames or the synthetic set [config: data.path].
