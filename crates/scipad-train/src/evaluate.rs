@@ -517,10 +517,6 @@ pub(crate) fn frames_tensor(frames: &[&Rgb8Image], device: &Device) -> Tensor<4>
     Tensor::<4>::from_data(TensorData::new(data, [frames.len(), 3, h, w]), device)
 }
 
-fn model_err(e: impl std::fmt::Display) -> EvalError {
-    EvalError::Train(TrainError::Model(e.to_string()))
-}
-
 /// A [`DepthQuery`] for frames of one size: `frames0[i]`, its frame −1 (`None` at the start
 /// of a sequence) and its intrinsics at that size.
 ///
@@ -602,8 +598,10 @@ pub(crate) fn relative_poses(
     // The SCIPaD PoseNet back-projects frame k with its DepthNet depth.
     let depth0 = match &model.pose {
         PoseNet::Scipad(_) => {
-            let disp = model.depth.forward(first.clone()).map_err(model_err)?.disp[0].clone();
-            model.depth.depth(disp).depth
+            model
+                .single_frame_depth(first.clone())
+                .map_err(EvalError::Train)?
+                .depth
         }
         // Read only by the SCIPaD PoseNet: any [B, 1, H, W] view will do.
         PoseNet::Baseline(_) => first.clone().slice([0..b, 0..1]),

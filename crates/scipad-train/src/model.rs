@@ -134,6 +134,16 @@ impl ScipadModel {
         ))
     }
 
+    /// The single-frame DepthNet's scale-0 depth of `frame` `[B, 3, H, W]`, for inference
+    /// (use a validation copy); see [`run_queued`].
+    ///
+    /// # Errors
+    /// A frame size the network cannot take.
+    pub fn single_frame_depth(&self, frame: Tensor<4>) -> Result<ScaledDisparity> {
+        let disp = self.depth.forward(frame).map_err(|e| model_err(&e))?.disp[0].clone();
+        Ok(self.depth.depth(run_queued(disp)?))
+    }
+
     /// Frame 0's scale-0 depth from `branch`: the DepthNet alone, or (the student) the
     /// DepthNet's depth → the PoseNet's pose of frame −1 → the cost volume over frame −1
     /// at the checkpoint's adaptive depth range → the multi-frame network, as ManyDepth's
@@ -149,13 +159,7 @@ impl ScipadModel {
             k,
             inv_k,
         } = query;
-        let teacher = self
-            .depth
-            .forward(frame0.clone())
-            .map_err(|e| model_err(&e))?
-            .disp[0]
-            .clone();
-        let teacher = self.depth.depth(run_queued(teacher)?);
+        let teacher = self.single_frame_depth(frame0.clone())?;
         let Some(multi) = self.multi.as_ref().filter(|_| self.uses_student(branch)) else {
             return Ok(teacher);
         };
