@@ -1,8 +1,8 @@
 //! Choosing the burn backend at run time.
 //!
 //! burn 0.22 picks the backend from the device; a binary holds flex and ndarray always, and
-//! wgpu, cuda and cpu (cubecl's CPU JIT) when built with those features. A backend that was not compiled in, or that
-//! finds no device, is a [`TrainError::Backend`], never a panic.
+//! wgpu, cuda and cpu (cubecl's CPU JIT) when built with those features. A backend that was
+//! not compiled in, or that finds no device, is a [`TrainError::Backend`], never a panic.
 
 use burn::tensor::{Device, Tensor};
 
@@ -91,4 +91,25 @@ fn cpu_device() -> std::result::Result<Device, String> {
 #[cfg(not(feature = "cpu"))]
 fn cpu_device() -> std::result::Result<Device, String> {
     Err("not compiled into this binary (build with `--features cpu`)".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_cpu_backend_parses_and_without_its_feature_is_a_clear_error() {
+        assert_eq!(BackendKind::parse("cpu").unwrap(), BackendKind::Cpu);
+        assert_eq!(BackendKind::Cpu.name(), "cpu");
+        if cfg!(feature = "cpu") {
+            assert!(compiled_backends().contains(&BackendKind::Cpu));
+        } else {
+            assert!(!compiled_backends().contains(&BackendKind::Cpu));
+            let message = open_device(BackendKind::Cpu).unwrap_err().to_string();
+            assert!(
+                message.contains("cpu") && message.contains("--features cpu"),
+                "{message}"
+            );
+        }
+    }
 }

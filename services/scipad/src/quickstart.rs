@@ -213,6 +213,9 @@ fn cargo_build_bins(cargo: &Path, manifest_dir: &Path, exe_dir: &Path) -> Result
     if cfg!(feature = "wgpu") {
         features.push("wgpu");
     }
+    if cfg!(feature = "cpu") {
+        features.push("cpu");
+    }
     if !features.is_empty() {
         cmd.args(["--features", &features.join(",")]);
     }
