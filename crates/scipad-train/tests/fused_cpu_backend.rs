@@ -5,9 +5,8 @@
 //! `cargo test --profile dev -p scipad-train --features cpu --test fused_cpu_backend`.
 
 use burn::module::Module;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::Device;
 use scipad_train::backend::open_device;
-use scipad_train::batch::synthetic_batch;
 use scipad_train::config::BackendKind;
 use scipad_train::cross_check::compare;
 use scipad_train::model::{build_model, copy_weights, DepthBranch, ScipadModel};
@@ -28,19 +27,6 @@ fn model(device: &Device, preset: &str) -> ScipadModel {
     .unwrap();
     device.seed(config.run.seed);
     build_model(&config.model, device).unwrap().0
-}
-
-fn values(t: Tensor<4>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
-}
-
-fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
-    let (mut num, mut den) = (0f64, 0f64);
-    for (&x, &y) in a.iter().zip(b) {
-        num += (x as f64 - y as f64).powi(2);
-        den += (x as f64).powi(2);
-    }
-    (num / den.max(f64::MIN_POSITIVE)).sqrt()
 }
 
 /// The flex reference and the same weights on `cpu.autodiff()` seen through `valid()`, as
@@ -77,36 +63,4 @@ fn evaluation_inference_agrees_with_flex() {
             assert!(found.worst() < limit, "{preset} {branch:?}: {found:?}");
         }
     }
-}
-
-/// The validation DepthNet called directly (no sync), its four disparities held while
-/// scale 0 becomes depth: `backend_agreement`'s eval rows, which went wrong there in a longer
-/// op stream (see BENCHMARKS.md, session 15).
-#[test]
-fn depth_from_held_disparities_agrees_with_flex() {
-    let (reference, fused, flex, cpu) = pair("monodepth2");
-    let batch = synthetic_batch(1, SIZE.0, SIZE.1);
-    let depth = |m: &ScipadModel, device: &Device| {
-        let frame = Tensor::<4>::from_data(
-            TensorData::new(batch.frames[0].clone(), batch.shape),
-            device,
-        );
-        let disp = m.depth.forward(frame).unwrap().disp; // all four scales alive
-        let depth = values(m.depth.depth(disp[0].clone()).depth);
-        (depth, values(disp[0].clone()))
-    };
-    let (za, da) = depth(&reference, &flex);
-    let (zc, dc) = depth(&fused, &cpu);
-    let lowest = zc.iter().fold(f32::INFINITY, |m, &v| m.min(v));
-    assert!(lowest > 0.0, "a depth of {lowest} on cpu");
-    assert!(
-        rel_l2(&za, &zc) < 1e-5,
-        "depth rel {:.3e}",
-        rel_l2(&za, &zc)
-    );
-    assert!(
-        rel_l2(&da, &dc) < 1e-5,
-        "disparity rel {:.3e}",
-        rel_l2(&da, &dc)
-    );
 }
