@@ -9,7 +9,7 @@
 #   the bench binaries of target-cuda/release/deps and xz's them into .device-bin-*/ (git-ignored).
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
-#   benches/gpu.sh check|fast|agree|more|learn|learn16|warm|profile|eval OUT_DIR
+#   benches/gpu.sh check|fast|agree|more|learn|learn16|warm|profile|eval|worker OUT_DIR
 #
 # check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
 #        the PyTorch reference at the same settings (eager, TF32 on and off).
@@ -25,21 +25,24 @@
 #        CUBECL_AUTOTUNE_LEVEL=minimal|balanced|extensive picks the tuning effort.
 # profile: only the step profile (where the time goes), given the whole budget;
 #        PROFILE_ONLY=pose_scipad_caffe times CAFFE's two affinity formulations alone.
+# worker: scipad-worker itself on cuda with its decode processes (shared memory): the
+#        trainer's wait for data per step (issue 7); DECODERS="auto 1" runs each count,
+#        WORKER_STEPS. Needs the scipad-worker and scipad binaries (synth).
 # eval:  CUDA inference (the validation model) against ndarray stage by stage, then the
-#        agreement of the whole training step.
+#        agreement of the whole training step (EVAL_TRAIN=0 skips it).
 # CubeCL's on-disk cache (autotune results, compiled kernels; the `persistence` feature) is
 # written to OUT_DIR/cubecl-env.tgz.NN (15 MiB pieces: the device returns files of 16 MiB at
 # most); carry the pieces back in .cubecl-env/ and the next run starts warm.
 # Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
 set -u
-mode=${1:?check|fast|agree|more|learn|learn16}
+mode=${1:?check|fast|agree|more|learn|learn16|warm|profile|eval|worker}
 out=${2:?OUT_DIR}
 work=/tmp/scipad-gpu
 bin=/tmp/scipad-bin
 mkdir -p "$out" "$work" "$bin"
 here=$(cd "$(dirname "$0")/.." && pwd)
 cd "$here"
-for b in train_step learning backend_agreement step_profile shm_transport scipad-decode; do
+for b in train_step learning backend_agreement step_profile shm_transport scipad-decode scipad-worker scipad; do
   # carried per mode (the 64 MiB limit): .device-bin/ or .device-bin-<mode>/
   src=$(ls .device-bin*/$b.xz 2>/dev/null | head -1)
   [ -n "$src" ] || continue
@@ -51,9 +54,14 @@ if ls .gl/*.deb >/dev/null 2>&1; then
 fi
 export VK_DRIVER_FILES=${VK_DRIVER_FILES:-/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json}
 # CubeCL's cache under the repo's target/environment, and its autotune log in the results.
-if ls .cubecl-env/cubecl-env.tgz* >/dev/null 2>&1; then
-  mkdir -p target && cat .cubecl-env/cubecl-env.tgz* | tar xz -C target
-fi
+# The carried .cubecl-env/ wins over the committed benches/kernel-cache/ (the last cache
+# a session brought back from a GPU, so a fresh clone does not start cold). On a machine
+# kept warm between calls, target/environment is already there and grows.
+for cache in .cubecl-env benches/kernel-cache; do
+  if [ ! -d target/environment ] && ls $cache/cubecl-env.tgz* >/dev/null 2>&1; then
+    mkdir -p target && cat $cache/cubecl-env.tgz* | tar xz -C target && echo "kernel cache from $cache"
+  fi
+done
 [ -f cubecl.toml ] || printf '[autotune.logger]\nlevel = "minimal"\nfile = "%s/autotune.log"\n' "$work" > cubecl.toml
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$work/gpu.txt"
 summary=$work/summary.txt
@@ -146,7 +154,7 @@ case $mode in
     # with the training step's rows too.
     run eval-cuda-192x640-b1 ${EVAL_LIMIT:-200} $bin/backend_agreement --backend cuda --reference ndarray \
       --pose scipad --height 192 --width 640 --batch 1 --eval-only
-    run agree-cuda-scipad-96x320-b2 $budget $bin/backend_agreement --backend cuda --reference ndarray \
+    [ "${EVAL_TRAIN:-1}" = 1 ] && run agree-cuda-scipad-96x320-b2 $budget $bin/backend_agreement --backend cuda --reference ndarray \
       --pose scipad --height 96 --width 320 --batch 2
     ;;
   profile)
@@ -154,6 +162,21 @@ case $mode in
     run profile-scipad-192x640-b8 $budget $bin/step_profile --backend cuda --pose scipad --height 192 \
       --width 640 --batch 8 --warmup 1 --reps ${REPS:-3} --json "$work/profile.full.json" \
       ${PROFILE_ONLY:+--only $PROFILE_ONLY}
+    ;;
+  worker)
+    # The product's own path (issue 7): scipad-worker on cuda, fed by DECODERS decode
+    # processes (default auto: the cores less two, at most 12) through shared memory, on a
+    # KITTI-size synthetic set (1242x375 PNGs) at 192x640, batch 8. Its log lines (every 10
+    # steps) and its summary carry the trainer's wait for data per step.
+    data=$work/synth
+    [ -d "$data" ] || $bin/scipad synth --out "$data" --preset kitti --drives ${WORKER_DRIVES:-4} \
+      --frames ${WORKER_FRAMES:-100} > "$work/synth.log" 2>&1 || tail -3 "$work/synth.log"
+    for k in ${DECODERS:-auto}; do
+      run worker-cuda-decoders-$k $budget $bin/scipad-worker --backend cuda --data "$data" \
+        --store "$work/runs-$k" --max-steps ${WORKER_STEPS:-300} --decoders $k --no-progress \
+        --set data.intrinsics=calibration --set run.log_every=10 --set run.checkpoint_every=0
+      grep -h "data_wait" "$work/worker-cuda-decoders-$k.log" | tail -4 | cut -c1-400 | tee -a "$summary"
+    done
     ;;
   learn)
     steps=${LEARN_STEPS:-600}

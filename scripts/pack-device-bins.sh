@@ -2,8 +2,9 @@
 # Packs the GPU benchmark binaries built as benches/gpu.sh's header says into the git-ignored
 # folders the device tool carries (64 MiB per call): .device-bin-fast (train_step,
 # step_profile), .device-bin-learn (learning), .device-bin-agree (backend_agreement,
-# shm_transport, scipad-decode), and one per folder for gpu.sh's warm, profile and eval modes.
-# Newest build of each wins.
+# shm_transport, scipad-decode), and one per folder for gpu.sh's warm, profile and eval modes
+# (scipad-worker and scipad, for the worker mode, only when named in FOLDER=NAME,NAME).
+# Newest build of each wins. Arguments FOLDER=NAME,NAME pack only those.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 target=${CARGO_TARGET_DIR:-$HOME/.cache/scipad/target-cuda}
@@ -13,7 +14,7 @@ pack() { # FOLDER NAME...
   mkdir -p "$folder"
   for name in "$@"; do
     local bin
-    if [ "$name" = scipad-decode ]; then
+    if [[ $name == scipad || $name == scipad-* ]]; then # the crates' binaries, not benches
       bin=$target/release/scipad-decode
     else
       bin=$(ls -t "$target"/release/deps/"$name"-* 2>/dev/null | grep -v '\.d$' | head -1)
@@ -27,6 +28,15 @@ pack() { # FOLDER NAME...
     echo "$folder/$name.xz $(du -h "$folder/$name.xz" | cut -f1)"
   done
 }
+if [ $# -gt 0 ]; then
+  # FOLDER=NAME,NAME ...: only these (e.g. `.device-bin-s=backend_agreement,learning`),
+  # to save the minutes that xz -9e takes per binary on 2 cores.
+  for spec in "$@"; do
+    IFS=, read -ra names <<< "${spec#*=}"
+    pack "${spec%%=*}" "${names[@]}"
+  done
+  exit 0
+fi
 pack .device-bin-fast train_step step_profile
 pack .device-bin-learn learning
 pack .device-bin-agree backend_agreement shm_transport scipad-decode
