@@ -195,7 +195,8 @@ case $mode in
     run learn-scipad-unfrozen-f32 ${LEARN_TIMEOUT:-250} $bin/learning --pose scipad --unfrozen --precision f32 $common
     ;;
 esac
-tar czf "$out/results.tgz" -C "$work" .
+# Not the worker mode's synthetic set or its runs (hundreds of MB; the device returns 16 MiB files).
+tar czf "$out/results.tgz" --exclude=./synth --exclude='./runs-*' -C "$work" .
 [ -d target/environment ] && tar cz -C target environment | split -b 15m -d - "$out/cubecl-env.tgz."
 du -sh target/environment 2>/dev/null
 cp "$summary" "$out/summary.txt"
