@@ -15,7 +15,7 @@ pack() { # FOLDER NAME...
   for name in "$@"; do
     local bin
     if [[ $name == scipad || $name == scipad-* ]]; then # the crates' binaries, not benches
-      bin=$target/release/scipad-decode
+      bin=$target/release/$name
     else
       bin=$(ls -t "$target"/release/deps/"$name"-* 2>/dev/null | grep -v '\.d$' | head -1)
     fi
