@@ -7,6 +7,8 @@
 #
 # One build stage compiles every binary once, with the CUDA (and wgpu) backends; the binaries
 # open libcuda and NVRTC at run time, so the same files run on CPU-only nodes too (flex).
+# The `cpu` target names the kind of node, not `--backend cpu` (cubecl's CPU JIT, a
+# diagnostics backend that is not compiled in by default: add scipad/cpu to FEATURES).
 
 ARG RUST_IMAGE=rust:1.95-bookworm
 ARG CPU_BASE=debian:bookworm-slim
