@@ -27,7 +27,12 @@
 #        PROFILE_ONLY=pose_scipad_caffe times CAFFE's two affinity formulations alone.
 # worker: scipad-worker itself on cuda with its decode processes (shared memory): the
 #        trainer's wait for data per step (issue 7); DECODERS="auto 1" runs each count,
-#        WORKER_STEPS. Needs the scipad-worker and scipad binaries (synth).
+#        WORKER_STEPS. Needs the scipad-worker and scipad binaries (synth). Pack `scipad`
+#        from a CPU-only release build (it only renders the set: 7.4 MB xz, against 33.6 MB
+#        with CUDA, which with scipad-worker's 35.1 MB is over one call's 64 MiB):
+#          CARGO_TARGET_DIR=~/.cache/scipad/target-rel cargo build --release -p scipad --bin scipad
+#          bash scripts/pack-device-bins.sh .device-bin-worker=scipad-worker
+#          CARGO_TARGET_DIR=~/.cache/scipad/target-rel bash scripts/pack-device-bins.sh .device-bin-worker=scipad
 # eval:  CUDA inference (the validation model) against ndarray stage by stage, then the
 #        agreement of the whole training step (EVAL_TRAIN=0 skips it).
 # CubeCL's on-disk cache (autotune results, compiled kernels; the `persistence` feature) is

@@ -3,7 +3,8 @@
 # folders the device tool carries (64 MiB per call): .device-bin-fast (train_step,
 # step_profile), .device-bin-learn (learning), .device-bin-agree (backend_agreement,
 # shm_transport, scipad-decode), and one per folder for gpu.sh's warm, profile and eval modes
-# (scipad-worker and scipad, for the worker mode, only when named in FOLDER=NAME,NAME).
+# (scipad-worker and scipad, for the worker mode, only when named in FOLDER=NAME,NAME; the
+# header of benches/gpu.sh says why `scipad` comes from a CPU-only build).
 # Newest build of each wins. Arguments FOLDER=NAME,NAME pack only those.
 set -euo pipefail
 cd "$(dirname "$0")/.."
