@@ -41,7 +41,9 @@
 #        agreement of the whole training step (EVAL_TRAIN=0 skips it).
 # CubeCL's on-disk cache (autotune results, compiled kernels; the `persistence` feature) is
 # written to OUT_DIR/cubecl-env.tgz.NN (15 MiB pieces: the device returns files of 16 MiB at
-# most); carry the pieces back in .cubecl-env/ and the next run starts warm.
+# most); carry the pieces back in .cubecl-env/ and the next run starts warm. Commit the newest
+# pieces to benches/kernel-cache/ before the session ends (the VM and .cubecl-env/ may not
+# survive it): a fresh clone then starts from them.
 # Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
 set -u
 mode=${1:?check|fast|agree|more|learn|learn16|warm|profile|eval|worker}
