@@ -5,12 +5,12 @@
 #   CARGO_TARGET_DIR=~/.cache/scipad/target-cuda cargo bench --no-run -p scipad-train -p scipad-dist \
 #     -p scipad-decode --features scipad-train/cuda,scipad-dist/cuda   (+ scipad-*/wgpu for wgpu)
 #   CARGO_TARGET_DIR=~/.cache/scipad/target-cuda cargo build --release -p scipad-decode
-# or, for the eval, learn and worker modes, everything in one build (~40 min cold, session 16):
+#   (about 45 min cold on the 2-core VM), then `bash scripts/pack-device-bins.sh`, which strips
+#   the bench binaries of target-cuda/release/deps and xz's them into .device-bin-*/ (git-ignored).
+# Or, for the eval, learn and worker modes, everything in one build (~40 min cold, session 16):
 #   CARGO_TARGET_DIR=~/.cache/scipad/target-cuda cargo build --release -p scipad -p scipad-train \
 #     -p scipad-dist --bench learning --bench backend_agreement --bench step_profile --bench train_step \
 #     --bin scipad-worker --bin scipad --features scipad/cuda,scipad-train/cuda,scipad-dist/cuda
-#   (about 45 min cold on the 2-core VM), then `bash scripts/pack-device-bins.sh`, which strips
-#   the bench binaries of target-cuda/release/deps and xz's them into .device-bin-*/ (git-ignored).
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
 #   benches/gpu.sh check|fast|agree|more|learn|learn16|warm|profile|eval|worker OUT_DIR
