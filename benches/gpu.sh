@@ -7,7 +7,7 @@
 #   CARGO_TARGET_DIR=~/.cache/scipad/target-cuda cargo build --release -p scipad-decode
 #   (about 45 min cold on the 2-core VM), then `bash scripts/pack-device-bins.sh`, which strips
 #   the bench binaries of target-cuda/release/deps and xz's them into .device-bin-*/ (git-ignored).
-# Or, for the eval, learn and worker modes, everything in one build (~40 min cold, session 16):
+# Or, for the eval, learn and worker modes, everything in one build (30 min cold on the 2-core VM, session 16):
 #   CARGO_TARGET_DIR=~/.cache/scipad/target-cuda cargo build --release -p scipad -p scipad-train \
 #     -p scipad-dist --bench learning --bench backend_agreement --bench step_profile --bench train_step \
 #     --bin scipad-worker --bin scipad --features scipad/cuda,scipad-train/cuda,scipad-dist/cuda
