@@ -32,7 +32,7 @@
 # worker: scipad-worker itself on cuda with its decode processes (shared memory): the
 #        trainer's wait for data per step (issue 7); DECODERS="auto 1" runs each count,
 #        WORKER_STEPS. Needs the scipad-worker and scipad binaries (synth). Pack `scipad`
-#        from a CPU-only release build (it only renders the set: 7.4 MB xz, against 33.6 MB
+#        from a CPU-only release build (it only renders the set: 7.3 MB xz, against 33.6 MB
 #        with CUDA, which with scipad-worker's 35.1 MB is over one call's 64 MiB):
 #          CARGO_TARGET_DIR=~/.cache/scipad/target-rel cargo build --release -p scipad --bin scipad
 #          bash scripts/pack-device-bins.sh .device-bin-worker=scipad-worker
