@@ -240,8 +240,8 @@ fn main() {
             "batchnorm_running_stats",
             compare(&fa.values[fa.gradient_len..], &fc.values[fc.gradient_len..]),
         );
-        a.apply(ga, 1e-4);
-        c.apply(gc, 1e-4);
+        a.apply(ga, 1e-4).unwrap_or_else(|e| panic!("{e}"));
+        c.apply(gc, 1e-4).unwrap_or_else(|e| panic!("{e}"));
         row(
             "weights_after_adam",
             compare(&parameter_values(a.model()), &parameter_values(c.model())),

@@ -144,6 +144,23 @@ pub struct OptimConfig {
     /// again, as ManyDepth's `freeze_teacher` does (`--freeze_teacher_epoch`, 15). 0 = never
     /// (SCIPaD's release trains the teacher throughout).
     pub freeze_teacher_epoch: u32,
+    /// A step whose (averaged) gradients hold NaN or infinity: `skip` it (no update, the
+    /// optimiser state untouched, a warning; the step still counts, so the data order and
+    /// the schedule do not shift), `stop` the run, or `apply` it as Monodepth2 does (one
+    /// such step can turn every weight into NaN).
+    pub non_finite_gradients: NonFiniteGradients,
+    /// `skip`: this many skipped steps in a row end the run (a diverged run, not a rare
+    /// overflow).
+    pub max_consecutive_skips: u32,
+}
+
+/// `optim.non_finite_gradients`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NonFiniteGradients {
+    Skip,
+    Stop,
+    Apply,
 }
 
 /// `[run]`: what runs, for how long, and where it writes.
@@ -492,6 +509,14 @@ impl TrainConfig {
             return bad(
                 "optim.learning_rate",
                 format!("{} must be positive", self.optim.learning_rate),
+            );
+        }
+        if self.optim.non_finite_gradients == NonFiniteGradients::Skip
+            && self.optim.max_consecutive_skips == 0
+        {
+            return bad(
+                "optim.max_consecutive_skips",
+                "must be at least 1 with non_finite_gradients = \"skip\" (use \"stop\" to end at the first)".into(),
             );
         }
         if self.optim.epochs == 0 {

@@ -44,6 +44,15 @@ pub enum TrainError {
         photometric: f32,
         smoothness: f32,
     },
+    /// The step's gradients held NaN or infinity (`optim.non_finite_gradients`): with `stop`
+    /// at the first such step, with `skip` after `optim.max_consecutive_skips` in a row.
+    #[error("step {step}: the gradients hold NaN or infinity ({in_a_row} step(s) in a row, {skipped} skipped in this run); stopping with the weights of step {applied} (resume from a checkpoint, e.g. with a lower learning rate)")]
+    NonFiniteGradients {
+        step: u64,
+        in_a_row: u32,
+        skipped: u64,
+        applied: u64,
+    },
     /// The checkpoint store could not be opened or answered with an error.
     #[error("store: {0}")]
     Store(String),

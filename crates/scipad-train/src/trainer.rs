@@ -22,7 +22,8 @@ use crate::batch::IntoDeviceBatch;
 use crate::batch_source::{BatchSource, SourcePlan, WaitStats};
 use crate::checkpoint::{find_resume, CheckpointSink, MODEL_PART, OPTIMIZER_PART};
 use crate::config::{
-    BatchNormMode, DatasetKindConfig, IntrinsicsConfig, OptimizerKind, TrainConfig,
+    BatchNormMode, DatasetKindConfig, IntrinsicsConfig, NonFiniteGradients, OptimizerKind,
+    TrainConfig,
 };
 use crate::error::{Result, TrainError};
 use crate::model::{build_model, ScipadModel};
@@ -36,8 +37,10 @@ use crate::step::{StepMetrics, TrainStep};
 pub struct TrainerSnapshot {
     model: ScipadModel,
     optim: ModuleOptimizer,
-    /// The step counter (optimiser steps applied) at the snapshot.
+    /// The step counter at the snapshot.
     pub step: u64,
+    /// The skipped-step counters (all, in a row) at the snapshot.
+    skipped: (u64, u32),
     teacher_frozen: bool,
 }
 
@@ -47,8 +50,12 @@ pub struct Trainer {
     model: Option<ScipadModel>,
     optim: ModuleOptimizer,
     step_fn: TrainStep,
-    /// Optimiser steps applied so far.
+    /// Steps taken so far (a skipped one counts too: see [`Trainer::apply`]).
     pub step: u64,
+    /// Steps skipped for NaN or infinite gradients, in this process's run.
+    pub skipped_steps: u64,
+    /// Skipped steps since the last applied one.
+    skipped_in_a_row: u32,
 }
 
 impl Trainer {
@@ -85,6 +92,8 @@ impl Trainer {
                 optim,
                 step_fn,
                 step: 0,
+                skipped_steps: 0,
+                skipped_in_a_row: 0,
             },
             loaded,
         ))
@@ -165,6 +174,7 @@ impl Trainer {
             model: self.model().clone(),
             optim: self.optim.clone(),
             step: self.step,
+            skipped: (self.skipped_steps, self.skipped_in_a_row),
             teacher_frozen: self.teacher_frozen(),
         }
     }
@@ -174,6 +184,7 @@ impl Trainer {
         self.model = Some(snapshot.model.clone());
         self.optim = snapshot.optim.clone();
         self.step = snapshot.step;
+        (self.skipped_steps, self.skipped_in_a_row) = snapshot.skipped;
         self.set_teacher_frozen(snapshot.teacher_frozen);
     }
 
@@ -210,23 +221,55 @@ impl Trainer {
         self.step_fn.gradients(self.model(), &batch, self.step + 1)
     }
 
-    /// Applies `grads` with learning rate `lr` and counts the step.
-    pub fn apply(&mut self, grads: GradientsParams, lr: f64) {
+    /// Applies `grads` with learning rate `lr` and counts the step. Gradients holding NaN
+    /// or infinity are handled as `optim.non_finite_gradients` says: `skip` leaves the
+    /// weights and the optimiser state as they are (the step still counts, as PyTorch's
+    /// `GradScaler` skips an overflowing step); `apply` does not look.
+    ///
+    /// # Errors
+    /// [`TrainError::NonFiniteGradients`] with `stop`, or with `skip` after
+    /// `optim.max_consecutive_skips` skipped steps in a row; the weights are untouched.
+    pub fn apply(&mut self, grads: GradientsParams, lr: f64) -> Result<()> {
+        let policy = self.config.optim.non_finite_gradients;
+        if policy != NonFiniteGradients::Apply && !gradients_are_finite(self.model(), &grads) {
+            let step = self.step + 1;
+            self.skipped_in_a_row += 1;
+            let limit = self.config.optim.max_consecutive_skips;
+            if policy == NonFiniteGradients::Stop || self.skipped_in_a_row >= limit {
+                return Err(TrainError::NonFiniteGradients {
+                    step,
+                    in_a_row: self.skipped_in_a_row,
+                    skipped: self.skipped_steps,
+                    applied: self.step,
+                });
+            }
+            self.skipped_steps += 1;
+            self.step = step;
+            tracing::warn!(
+                step,
+                in_a_row = self.skipped_in_a_row,
+                skipped = self.skipped_steps,
+                "the gradients hold NaN or infinity: step skipped (optim.non_finite_gradients)"
+            );
+            return Ok(());
+        }
+        self.skipped_in_a_row = 0;
         let model = self
             .model
             .take()
             .expect("the model is only taken during a step");
         self.model = Some(self.optim.step(lr, model, grads));
         self.step += 1;
+        Ok(())
     }
 
     /// One whole step: gradients, then the update.
     ///
     /// # Errors
-    /// See [`TrainStep::gradients`]; the weights are untouched on error.
+    /// See [`TrainStep::gradients`] and [`Self::apply`]; the weights are untouched on error.
     pub fn train_step(&mut self, batch: impl IntoDeviceBatch, lr: f64) -> Result<StepMetrics> {
         let (grads, metrics) = self.gradients(batch)?;
-        self.apply(grads, lr);
+        self.apply(grads, lr)?;
         Ok(metrics)
     }
 
@@ -291,6 +334,33 @@ impl Trainer {
         self.step = step;
         Ok(())
     }
+}
+
+/// Whether every gradient of `model`'s trainable parameters in `grads` is finite: one sum
+/// per parameter, added up on the device and read back once (NaN and infinity survive a
+/// sum; a sum that overflows float32 counts as infinite too).
+pub fn gradients_are_finite(model: &ScipadModel, grads: &GradientsParams) -> bool {
+    struct Sums<'a> {
+        grads: &'a GradientsParams,
+        sums: Vec<burn::tensor::Tensor<1>>,
+    }
+    impl burn::module::ModuleVisitor for Sums<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<burn::tensor::Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                self.sums.push(g.sum());
+            }
+        }
+    }
+    let mut v = Sums {
+        grads,
+        sums: Vec::new(),
+    };
+    model.visit(&mut v);
+    if v.sums.is_empty() {
+        return true;
+    }
+    let total: f32 = burn::tensor::Tensor::cat(v.sums, 0).sum().into_scalar();
+    total.is_finite()
 }
 
 /// The optimiser `[optim]` describes, with no state.
@@ -416,6 +486,8 @@ pub struct RunSummary {
     pub seconds: f64,
     /// Time the loop was blocked waiting for batches.
     pub data_wait: WaitStats,
+    /// Steps skipped for NaN or infinite gradients (`optim.non_finite_gradients`).
+    pub skipped_steps: u64,
 }
 
 /// The data layer's options for `[data]` and `run.seed`: what [`open_training_data`] opens
@@ -654,5 +726,6 @@ pub fn train(
         last_checkpoint,
         seconds: started.elapsed().as_secs_f64(),
         data_wait,
+        skipped_steps: trainer.skipped_steps,
     })
 }

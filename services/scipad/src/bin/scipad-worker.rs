@@ -482,6 +482,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         data_wait_s = format!("{:.2}", summary.data_wait.total_seconds),
         data_wait_mean_ms = format!("{:.1}", summary.data_wait.mean_seconds() * 1e3),
         data_wait_max_ms = format!("{:.1}", summary.data_wait.max_seconds * 1e3),
+        skipped_steps = summary.skipped_steps,
         checkpoint = summary.last_checkpoint.as_deref().unwrap_or_default(),
         "training done"
     );
