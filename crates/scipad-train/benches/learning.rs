@@ -205,6 +205,9 @@ fn main() {
     let texture: Texture = arg("--texture", Texture::Rich);
     let depth_kind: String = arg("--depth", "single".to_string());
     let eval_backend: String = arg("--eval-backend", backend.clone());
+    // A progress line every N steps: a run cut off before its next evaluation (the GPU
+    // machine's per-call limit) still shows its step rate and loss.
+    let log_every: u64 = arg("--log-every", 10);
     let preset = match depth_kind.as_str() {
         "single" => "monodepth2",
         "manydepth" => "scipad_release",
@@ -343,6 +346,13 @@ fn main() {
                 .loss;
             loss_sum += last_loss as f64;
             loss_n += 1;
+            if log_every > 0 && trainer.step % log_every == 0 {
+                eprintln!(
+                    "step {} loss {last_loss:.5} at {:.1} s",
+                    trainer.step,
+                    started.elapsed().as_secs_f64()
+                );
+            }
             if trainer.step % eval_every == 0 || trainer.step == steps {
                 let mean = (loss_sum / loss_n as f64) as f32;
                 (loss_sum, loss_n) = (0.0, 0);
@@ -360,7 +370,8 @@ fn main() {
         epoch += 1;
     }
     let summary = format!(
-        "{{\"pose\":\"{pose}\",\"depth\":\"{depth_kind}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"eval_backend\":\"{eval_backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"texture\":\"{texture}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
+        "{{\"pose\":\"{pose}\",\"depth\":\"{depth_kind}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"eval_backend\":\"{eval_backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"texture\":\"{texture}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"skipped_steps\":{},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
+        trainer.skipped_steps,
         rows.join(",")
     );
     println!("{summary}");
