@@ -23,6 +23,10 @@ use crate::camera::small_matmul;
 /// Monodepth2's guard against dividing by a zero angle.
 pub const AXISANGLE_EPS: f64 = 1e-7;
 
+/// The floor of the squared rotation angle (rad²) under its square root; far below any
+/// angle the PoseNet produces (1e-15 rad).
+const ANGLE_SQUARED_FLOOR: f64 = 1e-30;
+
 /// Builds `[B, 4, 4]` matrices from 16 `[B, 1]` entries given in row-major order.
 fn assemble(entries: Vec<Tensor<2>>) -> Tensor<3> {
     let [b, _] = entries[0].dims();
@@ -36,7 +40,14 @@ fn assemble(entries: Vec<Tensor<2>>) -> Tensor<3> {
 /// - returns `[B, 4, 4]`, rotation in the top-left 3×3, `1` at `[3, 3]`, zeros elsewhere
 pub fn rot_from_axisangle(vec: Tensor<2>) -> Tensor<3> {
     let [b, _] = vec.dims();
-    let angle = vec.clone().powi_scalar(2).sum_dim(1).sqrt(); // [B, 1]
+    // Floored under the root: a zero vector would give sqrt an infinite derivative (NaN
+    // gradients); torch.norm's derivative there is 0, and so is clamp's below the floor.
+    let angle = vec
+        .clone()
+        .powi_scalar(2)
+        .sum_dim(1)
+        .clamp_min(ANGLE_SQUARED_FLOOR)
+        .sqrt(); // [B, 1]
     let axis = vec / angle.clone().add_scalar(AXISANGLE_EPS); // [B, 3]
     let ca = angle.clone().cos();
     let sa = angle.sin();

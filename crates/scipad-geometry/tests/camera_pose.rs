@@ -292,3 +292,17 @@ fn small_matmul_equals_matmul_and_broadcasts_the_batch() {
     let expected64: Vec<f64> = expected.iter().map(|&v| v as f64).collect();
     assert_close(&values(got), &expected64, 1e-5, "broadcast lhs");
 }
+
+/// No rotation (a zero axis-angle, where the angle's square root has an infinite
+/// derivative) still gives finite gradients, as torch.norm does in Monodepth2.
+#[test]
+fn a_zero_rotation_has_finite_gradients() {
+    let ad = Device::flex().autodiff();
+    let a = Tensor::<2>::zeros([2, 3], &ad).require_grad();
+    let t = Tensor::<2>::ones([2, 3], &ad).require_grad();
+    let w = Tensor::<3>::random([2, 4, 4], Distribution::Default, &ad);
+    let loss = (transformation_from_parameters(a.clone(), t, false) * w).sum();
+    let grads = loss.backward();
+    let g = values(a.grad(&grads).expect("gradient to the axis-angle"));
+    assert!(g.iter().all(|v| v.is_finite()), "axis-angle gradient {g:?}");
+}

@@ -429,3 +429,22 @@ fn window_affinity_equals_direct_dot_products() {
         }
     }
 }
+
+/// A pixel whose feature vector is all zero (common after a ReLU) gets a finite gradient
+/// from the channel normalisation, as from torch's `F.normalize` (unfrozen flow backbone).
+#[test]
+fn normalising_an_all_zero_feature_vector_has_finite_gradients() {
+    use scipad_model::pose_scipad::caffe::l2_normalize_channels;
+    let device = Device::flex().autodiff();
+    let mut rng = Rng::new(5);
+    let mut x = rng.normals(4 * 6);
+    for c in 0..4 {
+        x[c * 6 + 2] = 0.0; // pixel 2: every channel zero
+    }
+    let x = tensor4(x, [1, 4, 2, 3], &device).require_grad();
+    let w = tensor4(rng.normals(4 * 6), [1, 4, 2, 3], &device);
+    let loss = (l2_normalize_channels(x.clone()) * w).sum();
+    let grads = loss.backward();
+    let g = values(x.grad(&grads).expect("gradient to the features"));
+    assert!(g.iter().all(|v| v.is_finite()), "feature gradient {g:?}");
+}

@@ -113,12 +113,14 @@ impl TripletLossConfig {
         let [_, _, h, w] = features.dims();
         let k = self.kernel_size;
         let p = k / 2;
+        // Floored under the root: the same values, and no NaN gradient where a pixel's
+        // features are all zero (sqrt's derivative at 0 times clamp's zero).
         let norm = features
             .clone()
             .powf_scalar(2.0)
             .sum_dim(1)
-            .sqrt()
-            .clamp_min(NORMALIZE_EPS);
+            .clamp_min(NORMALIZE_EPS * NORMALIZE_EPS)
+            .sqrt();
         let f = features / norm; // [B, C, h, w]
         let f_pad = f.clone().pad([(p, p), (p, p)], PadMode::Constant(0.0));
         let labels = labels.detach();

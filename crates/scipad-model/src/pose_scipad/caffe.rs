@@ -134,12 +134,15 @@ pub fn caffe_with(
 /// # Shapes
 /// `[B, C, H, W]` -> `[B, C, H, W]`
 pub fn l2_normalize_channels(x: Tensor<4>) -> Tensor<4> {
+    // The floor under the square root, not after it: the same values, but where a pixel's
+    // vector is all zero (common after a ReLU) sqrt's derivative at 0 would be infinite,
+    // and times clamp's zero derivative NaN; torch's norm defines that derivative as 0.
     let norm = x
         .clone()
         .powi_scalar(2)
         .sum_dim(1) // [B, 1, H, W]
-        .sqrt()
-        .clamp_min(NORMALIZE_EPS);
+        .clamp_min(NORMALIZE_EPS * NORMALIZE_EPS)
+        .sqrt();
     x / norm
 }
 
