@@ -41,9 +41,14 @@ impl fmt::Display for LogFormat {
     }
 }
 
-/// The filter: `RUST_LOG` if set and valid, else `info`.
+/// The filter when `RUST_LOG` is unset: `info`, except pliron (the IR library of CubeCL's
+/// CUDA compiler), which logs every kernel's IR at `info`: 4.5 GB in a 4-minute worker run
+/// on an H200 (session 17).
+pub const DEFAULT_FILTER: &str = "info,pliron=warn";
+
+/// The filter: `RUST_LOG` if set and valid, else [`DEFAULT_FILTER`].
 pub fn env_filter() -> EnvFilter {
-    EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"))
+    EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(DEFAULT_FILTER))
 }
 
 /// Installs the global subscriber writing to `writer` (e.g. stderr, or a writer that

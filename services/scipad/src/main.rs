@@ -141,8 +141,9 @@ enum SizeArg {
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                tracing_subscriber::EnvFilter::new(scipad_telemetry::logging::DEFAULT_FILTER)
+            }),
         )
         .with_writer(std::io::stderr)
         .init();

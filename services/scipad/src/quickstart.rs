@@ -555,7 +555,7 @@ fn spawn(
         // stops the services in order.
         .process_group(0);
     if std::env::var_os("RUST_LOG").is_none() {
-        cmd.env("RUST_LOG", "info");
+        cmd.env("RUST_LOG", scipad_telemetry::logging::DEFAULT_FILTER);
     }
     // SAFETY: prctl and getppid are async-signal-safe; nothing else runs between fork and exec.
     unsafe {
