@@ -182,11 +182,14 @@ case $mode in
     data=$work/synth
     [ -d "$data" ] || $bin/scipad synth --out "$data" --preset kitti --drives ${WORKER_DRIVES:-4} \
       --frames ${WORKER_FRAMES:-100} > "$work/synth.log" 2>&1 || tail -3 "$work/synth.log"
+    # Per-step `data_wait_ms` and `step_ms` (debug); pliron, CubeCL's IR library, would
+    # log every kernel at info (4.5 GB in 4 minutes, session 17).
+    export RUST_LOG=${RUST_LOG:-warn,scipad=debug}
     for k in ${DECODERS:-auto}; do
       run worker-cuda-decoders-$k $budget $bin/scipad-worker --backend cuda --data "$data" \
         --store "$work/runs-$k" --max-steps ${WORKER_STEPS:-300} --decoders $k --no-progress \
         --set data.intrinsics=calibration --set run.log_every=10 --set run.checkpoint_every=0
-      grep -h "data_wait" "$work/worker-cuda-decoders-$k.log" | tail -4 | cut -c1-400 | tee -a "$summary"
+      grep -h "data_wait" "$work/worker-cuda-decoders-$k.log" | grep -v "step timing" | tail -4 | cut -c1-400 | tee -a "$summary"
     done
     ;;
   learn)
