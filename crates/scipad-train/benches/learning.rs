@@ -33,8 +33,6 @@
 use std::path::Path;
 use std::time::Instant;
 
-use rayon::prelude::*;
-
 use burn::module::Module;
 use burn::tensor::{Tensor, TensorData};
 use scipad_data::dataset::{open_dataset, DatasetOptions, IntrinsicsChoice, MissingNeighbour};
@@ -44,13 +42,14 @@ use scipad_model::pose_scipad::{ScipadPoseInput, SourceFrame};
 use scipad_synth::output::poses_cam2_path;
 use scipad_synth::{generate, SynthOptions, Texture};
 use scipad_train::backend::open_device;
-use scipad_train::batch::{invert_4x4, HostBatch};
+use scipad_train::batch::invert_4x4;
+use scipad_train::batch_source::{BatchSource, SourcePlan};
 use scipad_train::config::BackendKind;
 use scipad_train::model::{build_model, copy_weights, DepthBranch, PoseNet, ScipadModel};
 use scipad_train::probe::depth_errors;
 use scipad_train::sampler::epoch_batches;
 use scipad_train::trainer::{open_training_data, Trainer};
-use scipad_train::TrainConfig;
+use scipad_train::{TrainConfig, TrainError};
 
 type M4 = [[f32; 4]; 4];
 
@@ -285,7 +284,6 @@ fn main() {
 
     let started = Instant::now();
     let mut rows = Vec::new();
-    let mut epoch = 0u64;
     #[allow(unused_assignments)] // every path through the loop assigns it
     let mut last_loss = f32::NAN;
     // The curve's loss: the mean since the previous evaluation.
@@ -335,39 +333,48 @@ fn main() {
         row
     };
     rows.push(evaluate(&trainer, 0, f32::NAN, 0.0));
-    'outer: loop {
-        for group in epoch_batches(loader.len(), seed, epoch, 0, 1, batch_size) {
-            // Decode in parallel: on a GPU one thread cannot keep up at 192x640.
-            let samples: Vec<Sample> = group.par_iter().map(|&i| loader.load(i).unwrap()).collect();
-            let batch = HostBatch::from_samples(&samples).unwrap();
-            last_loss = trainer
-                .train_step(&batch, lr)
-                .unwrap_or_else(|e| panic!("{e}"))
-                .loss;
-            loss_sum += last_loss as f64;
-            loss_n += 1;
-            if log_every > 0 && trainer.step % log_every == 0 {
-                eprintln!(
-                    "step {} loss {last_loss:.5} at {:.1} s",
-                    trainer.step,
-                    started.elapsed().as_secs_f64()
-                );
-            }
-            if trainer.step % eval_every == 0 || trainer.step == steps {
-                let mean = (loss_sum / loss_n as f64) as f32;
-                (loss_sum, loss_n) = (0.0, 0);
-                rows.push(evaluate(
-                    &trainer,
-                    trainer.step,
-                    mean,
-                    started.elapsed().as_secs_f64(),
-                ));
-            }
-            if trainer.step >= steps {
-                break 'outer;
-            }
+    // The trainer's own batch source: loaded on every core, two batches ahead of the step
+    // (decoding in the loop cost a GPU step ~60 % more, session 17).
+    let n = loader.len();
+    let groups = (0u64..).flat_map(move |epoch| {
+        epoch_batches(n, seed, epoch, 0, 1, batch_size)
+            .into_iter()
+            .map(move |g| Ok::<_, TrainError>((epoch, g)))
+    });
+    let plan = SourcePlan::InProcess {
+        loader: loader.clone(),
+        threads: 0,
+    };
+    let mut source = BatchSource::start(plan, groups, 2).unwrap_or_else(|e| panic!("{e}"));
+    loop {
+        let (item, _) = source.next_batch().expect("the epochs never end");
+        let (_, batch) = item.unwrap_or_else(|e| panic!("{e}"));
+        last_loss = trainer
+            .train_step(batch, lr)
+            .unwrap_or_else(|e| panic!("{e}"))
+            .loss;
+        loss_sum += last_loss as f64;
+        loss_n += 1;
+        if log_every > 0 && trainer.step % log_every == 0 {
+            eprintln!(
+                "step {} loss {last_loss:.5} at {:.1} s",
+                trainer.step,
+                started.elapsed().as_secs_f64()
+            );
         }
-        epoch += 1;
+        if trainer.step % eval_every == 0 || trainer.step == steps {
+            let mean = (loss_sum / loss_n as f64) as f32;
+            (loss_sum, loss_n) = (0.0, 0);
+            rows.push(evaluate(
+                &trainer,
+                trainer.step,
+                mean,
+                started.elapsed().as_secs_f64(),
+            ));
+        }
+        if trainer.step >= steps {
+            break;
+        }
     }
     let summary = format!(
         "{{\"pose\":\"{pose}\",\"depth\":\"{depth_kind}\",\"unfrozen\":{unfrozen},\"backend\":\"{backend}\",\"eval_backend\":\"{eval_backend}\",\"size\":\"{size}\",\"precision\":\"{precision}\",\"texture\":\"{texture}\",\"height\":{height},\"width\":{width},\"batch\":{batch_size},\"lr\":{lr},\"steps\":{steps},\"skipped_steps\":{},\"last_loss\":{last_loss:.5},\"curve\":[{}]}}",
