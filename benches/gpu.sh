@@ -31,7 +31,9 @@
 #        PROFILE_ONLY=pose_scipad_caffe times CAFFE's two affinity formulations alone.
 # worker: scipad-worker itself on cuda with its decode processes (shared memory): the
 #        trainer's wait for data per step (issue 7); DECODERS="auto 1" runs each count,
-#        WORKER_STEPS. Needs the scipad-worker and scipad binaries (synth). Pack `scipad`
+#        WORKER_STEPS; WORKER_SET=KEY=VALUE one more setting, e.g.
+#        WORKER_SET='optim.non_finite_gradients="apply"' times the step without the gradient
+#        check. Needs the scipad-worker and scipad binaries (synth). Pack `scipad`
 #        from a CPU-only release build (it only renders the set: 7.3 MB xz, against 33.6 MB
 #        with CUDA, which with scipad-worker's 35.1 MB is over one call's 64 MiB):
 #          CARGO_TARGET_DIR=~/.cache/scipad/target-rel cargo build --release -p scipad --bin scipad
@@ -188,7 +190,8 @@ case $mode in
     for k in ${DECODERS:-auto}; do
       run worker-cuda-decoders-$k $budget $bin/scipad-worker --backend cuda --data "$data" \
         --store "$work/runs-$k" --max-steps ${WORKER_STEPS:-300} --decoders $k --no-progress \
-        --set data.intrinsics=calibration --set run.log_every=10 --set run.checkpoint_every=0
+        --set data.intrinsics=calibration --set run.log_every=10 --set run.checkpoint_every=0 \
+        ${WORKER_SET:+--set $WORKER_SET}
       grep -h "data_wait" "$work/worker-cuda-decoders-$k.log" | grep -v "step timing" | tail -4 | cut -c1-400 | tee -a "$summary"
     done
     ;;
