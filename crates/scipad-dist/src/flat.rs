@@ -63,6 +63,13 @@ impl FlatGradients {
             .for_each(|v| *v *= scale);
     }
 
+    /// Whether every gradient value is finite (the state sections are not looked at).
+    pub fn gradients_are_finite(&self) -> bool {
+        self.values[..self.gradient_len]
+            .iter()
+            .all(|g| g.is_finite())
+    }
+
     /// Adds another data rank's vector of the same model (the sum the all-reduce makes).
     pub fn add(&mut self, other: &FlatGradients) {
         assert_eq!(
@@ -373,4 +380,26 @@ pub fn parameter_values<M: Module>(model: &M) -> Vec<f32> {
     let mut v = Values(Vec::new());
     model.visit(&mut v);
     v.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::FlatGradients;
+
+    #[test]
+    fn only_the_gradient_section_decides_finiteness() {
+        let mut flat = FlatGradients {
+            values: vec![1.0, -2.0, 0.5, 3.0],
+            gradient_len: 2,
+            averaged_len: 1,
+            missing: 0,
+        };
+        assert!(flat.gradients_are_finite());
+        flat.values[2] = f32::NAN; // a running statistic, not a gradient
+        assert!(flat.gradients_are_finite());
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            flat.values[1] = bad;
+            assert!(!flat.gradients_are_finite(), "{bad}");
+        }
+    }
 }

@@ -732,8 +732,10 @@ fn train_generation(
             metrics::worker().allreduce_bytes.inc_by(stats.bytes_sent);
             flat.average(data_world as usize);
             let grads = unflatten(trainer.model(), &flat, &device);
-            // Every replica holds the same averaged gradient, so all skip a non-finite one alike.
-            trainer.apply(grads, lease.learning_rate)?;
+            // Every replica holds the same averaged gradient, so all skip a non-finite one
+            // alike; it is on the host already, so no device check.
+            let finite = flat.gradients_are_finite();
+            trainer.apply_known(grads, lease.learning_rate, finite)?;
             trainer.map_model(|m| set_running_statistics(m, &flat));
             crate::fault::point("applied", step);
             let metrics = mean_metrics(&losses);

@@ -334,7 +334,8 @@ fn main() {
     };
     rows.push(evaluate(&trainer, 0, f32::NAN, 0.0));
     // The trainer's own batch source: loaded on every core, two batches ahead of the step
-    // (decoding in the loop cost a GPU step ~60 % more, session 17).
+    // (session 17: this loop, decoding in place, took ~370 ms a step on an H200 where
+    // scipad-worker, fed ahead, took 233 ms).
     let n = loader.len();
     let groups = (0u64..).flat_map(move |epoch| {
         epoch_batches(n, seed, epoch, 0, 1, batch_size)

@@ -230,8 +230,20 @@ impl Trainer {
     /// [`TrainError::NonFiniteGradients`] with `stop`, or with `skip` after
     /// `optim.max_consecutive_skips` skipped steps in a row; the weights are untouched.
     pub fn apply(&mut self, grads: GradientsParams, lr: f64) -> Result<()> {
+        let finite = self.config.optim.non_finite_gradients == NonFiniteGradients::Apply
+            || gradients_are_finite(self.model(), &grads);
+        self.apply_known(grads, lr, finite)
+    }
+
+    /// [`Self::apply`] for a caller that already knows whether `grads` are finite (a
+    /// data-parallel replica scans the averaged gradient on the host, which saves the
+    /// device reduction and its sync).
+    ///
+    /// # Errors
+    /// As [`Self::apply`].
+    pub fn apply_known(&mut self, grads: GradientsParams, lr: f64, finite: bool) -> Result<()> {
         let policy = self.config.optim.non_finite_gradients;
-        if policy != NonFiniteGradients::Apply && !gradients_are_finite(self.model(), &grads) {
+        if policy != NonFiniteGradients::Apply && !finite {
             let step = self.step + 1;
             self.skipped_in_a_row += 1;
             let limit = self.config.optim.max_consecutive_skips;
