@@ -13,7 +13,7 @@
 #     --bin scipad-worker --bin scipad --features scipad/cuda,scipad-train/cuda,scipad-dist/cuda
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
-#   benches/gpu.sh check|fast|agree|more|learn|learn16|warm|profile|eval|worker OUT_DIR
+#   benches/gpu.sh check|fast|agree|more|learn|learnset|learn16|warm|profile|eval|worker|allreduce OUT_DIR
 #
 # check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
 #        the PyTorch reference at the same settings (eager, TF32 on and off).
@@ -21,6 +21,8 @@
 # more:  batch 12 and 320x1024; torch.compile.
 # learn: the learning benchmark at 192x640, f32: SCIPaD PoseNet + DepthNet, SCIPaD PoseNet in
 #        SCIPaD's multi-frame framework (student and teacher scored), baseline PoseNet.
+# learnset: scipad, baseline and manydepth learning runs at once, resumable across calls
+#        (LEARN_RUNS, LEARN_STATE, LEARN_STEPS).
 # learn16: SCIPaD PoseNet + DepthNet in bf16, and with the unfrozen flow backbone.
 #        LEARN_EVAL_BACKEND=flex scores a CPU copy of the weights (CUDA inference returned
 #        negative depths in session 13); LEARN_STEPS, LEARN_EVAL_EVERY, LEARN_TIMEOUT.
@@ -48,14 +50,14 @@
 # survive it): a fresh clone then starts from them.
 # Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
 set -u
-mode=${1:?check|fast|agree|more|learn|learn16|warm|profile|eval|worker}
+mode=${1:?check|fast|agree|more|learn|learnset|learn16|warm|profile|eval|worker|allreduce}
 out=${2:?OUT_DIR}
 work=/tmp/scipad-gpu
 bin=/tmp/scipad-bin
 mkdir -p "$out" "$work" "$bin"
 here=$(cd "$(dirname "$0")/.." && pwd)
 cd "$here"
-for b in train_step learning backend_agreement step_profile shm_transport scipad-decode scipad-worker scipad; do
+for b in train_step learning backend_agreement step_profile shm_transport allreduce scipad-decode scipad-worker scipad; do
   # carried per mode (the 64 MiB limit): .device-bin/ or .device-bin-<mode>/
   src=$(ls .device-bin*/$b.xz 2>/dev/null | head -1)
   [ -n "$src" ] || continue
@@ -106,6 +108,16 @@ torch() { # NAME ARGS...
   local name=$1
   shift
   run "torch-$name" 150 python3 benches/python/train_step.py --device cuda --json "$work/torch-$name.full.json" "$@"
+}
+
+# The worker mode's KITTI-size synthetic set (minutes to render): rendered aside and moved
+# into place when whole, so a call cut off mid-render leaves no half set behind.
+worker_set() {
+  [ -x $bin/scipad ] || { echo "no scipad binary: no synthetic set" | tee -a "$summary"; return; }
+  rm -rf "$work/synth.partial"
+  timeout $budget $bin/scipad synth --out "$work/synth.partial" --preset kitti --drives ${WORKER_DRIVES:-4} \
+    --frames ${WORKER_FRAMES:-100} > "$work/synth.log" 2>&1 && mv "$work/synth.partial" "$work/synth" \
+    || tail -3 "$work/synth.log"
 }
 
 case $mode in
@@ -182,8 +194,7 @@ case $mode in
     # KITTI-size synthetic set (1242x375 PNGs) at 192x640, batch 8. Its log lines (every 10
     # steps) and its summary carry the trainer's wait for data per step.
     data=$work/synth
-    [ -d "$data" ] || $bin/scipad synth --out "$data" --preset kitti --drives ${WORKER_DRIVES:-4} \
-      --frames ${WORKER_FRAMES:-100} > "$work/synth.log" 2>&1 || tail -3 "$work/synth.log"
+    [ -d "$data" ] || worker_set
     # Per-step `data_wait_ms` and `step_ms` (debug); pliron, CubeCL's IR library, would
     # log every kernel at info (4.5 GB in 4 minutes, session 17).
     export RUST_LOG=${RUST_LOG:-warn,scipad=debug}
@@ -205,6 +216,41 @@ case $mode in
     run learn-baseline-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose baseline --precision f32 $common
     run learn-scipad-manydepth-f32 ${LEARN_TIMEOUT:-170} $bin/learning --pose scipad --depth manydepth --precision f32 $common
     ;;
+  allreduce)
+    # The gradient all-reduce over loopback gRPC next to raw loopback TCP (issue 6) on this
+    # machine's 16 cores, where the ring members do not fight over 2 (a CPU-only binary:
+    # CARGO_TARGET_DIR=~/.cache/scipad/target-rel cargo bench --no-run -p scipad-dist --bench allreduce).
+    timeout ${ALLREDUCE_LIMIT:-120} $bin/allreduce --reps ${REPS:-3} --json "$work/allreduce.json" 2>&1 | tee -a "$summary"
+    lscpu | grep -m2 'Model name\|^CPU(s)' | tee -a "$summary"
+    ;;
+  learnset)
+    # Up to three learning runs at once on the one GPU (192x640, f32), so every curve gets
+    # the same machine time: LEARN_RUNS from scipad (SCIPaD PoseNet + DepthNet), baseline
+    # (baseline PoseNet + DepthNet: issue 12's comparison) and manydepth (SCIPaD PoseNet in
+    # SCIPaD's multi-frame framework, student and teacher scored: issue 14's). Each saves
+    # its state at every evaluation under LEARN_STATE (outside OUT_DIR: ~350 MB a run), and
+    # the next call on the same warm machine goes on from there, so a curve spans calls.
+    steps=${LEARN_STEPS:-3000}
+    state=${LEARN_STATE:-/tmp/scipad-learn-state}
+    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every ${LEARN_EVAL_EVERY:-100} --drives 4 --frames 60 --eval-backend ${LEARN_EVAL_BACKEND:-cuda} --log-every 50 --precision f32"
+    for n in ${LEARN_RUNS:-scipad baseline manydepth}; do
+      case $n in
+        scipad) args="--pose scipad" ;;
+        baseline) args="--pose baseline" ;;
+        manydepth) args="--pose scipad --depth manydepth" ;;
+        *) echo "LEARN_RUNS: unknown run $n" | tee -a "$summary"; continue ;;
+      esac
+      run learn-$n-f32 $budget $bin/learning $args --state $state/$n $common &
+    done
+    # With the scipad binary carried too, the worker mode's set is rendered meanwhile, on
+    # the cores the runs leave idle (on a warm machine /tmp survives to the next call).
+    [ -d "$work/synth" ] || [ ! -x $bin/scipad ] || { (renice -n 19 $BASHPID >/dev/null; worker_set) & }
+    wait
+    for n in ${LEARN_RUNS:-scipad baseline manydepth}; do
+      grep -h '^{"step"\|NaN\|skipped\|resumed\|panicked' "$work/learn-$n-f32.log" | tail -14 | cut -c1-330 | sed "s/^/$n: /" | tee -a "$summary"
+      grep -h '^step ' "$work/learn-$n-f32.log" | tail -1 | sed "s/^/$n: /" | tee -a "$summary"
+    done
+    ;;
   learn16)
     steps=${LEARN_STEPS:-600}
     common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every ${LEARN_EVAL_EVERY:-100} --drives 4 --frames 60 --eval-backend ${LEARN_EVAL_BACKEND:-cuda}"
@@ -213,7 +259,7 @@ case $mode in
     ;;
 esac
 # Not the worker mode's synthetic set or its runs (hundreds of MB; the device returns 16 MiB files).
-tar czf "$out/results.tgz" --exclude=./synth --exclude='./runs-*' -C "$work" .
+tar czf "$out/results.tgz" --exclude=./synth --exclude=./synth.partial --exclude='./runs-*' -C "$work" .
 [ -d target/environment ] && tar cz -C target environment | split -b 15m -d - "$out/cubecl-env.tgz."
 du -sh target/environment 2>/dev/null
 cp "$summary" "$out/summary.txt"

@@ -14,7 +14,7 @@ use crate::precision::conv2d;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::tensor::activation::{elu, sigmoid};
+use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::ops::PadMode;
 use burn::tensor::{Device, Tensor};
 
@@ -67,8 +67,20 @@ impl ConvBlock {
     /// # Shapes
     /// - `x`: `[batch, in, h, w]`; output: `[batch, out, h, w]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        elu(self.conv.forward(x), 1.0)
+        elu(self.conv.forward(x))
     }
+}
+
+/// ELU with α = 1 (PyTorch's `nn.ELU`), written so that its gradient stays finite.
+///
+/// burn 0.22's `activation::elu` computes `exp(x)` everywhere and keeps it only where
+/// `x ≤ 0` (`mask_where`): above x ≈ 88.7 that `exp` is infinite in float32, and although
+/// the forward value is right, the backward pass multiplies the masked-out zero gradient by
+/// it, 0 · ∞ = NaN. One such activation turns the gradient of everything before it into NaN
+/// (session 18: every full-size GPU run, after 100-700 steps). Here the exponential only
+/// ever sees `min(x, 0)`: `relu(x) + exp(min(x, 0)) − 1` is the same function.
+pub fn elu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    relu(x.clone()) + x.clamp_max(0.0).exp().sub_scalar(1.0)
 }
 
 /// Nearest-neighbour ×2 upsampling, each pixel copied into a 2×2 block.

@@ -2,7 +2,7 @@
 //! disparity → depth, nearest upsampling, and gradients on flex and ndarray.
 
 use burn::tensor::{Device, Distribution, Tensor, TensorData, Tolerance};
-use scipad_model::depth_decoder::upsample_nearest_x2;
+use scipad_model::depth_decoder::{elu, upsample_nearest_x2};
 use scipad_model::depth_net::{disp_to_depth, DepthNetConfig};
 use scipad_model::params::gradient_coverage;
 use scipad_model::resnet::{InputSizeError, ModelSize};
@@ -171,4 +171,47 @@ fn frozen_encoder_gets_no_gradient() {
         .trainable_without_grad
         .iter()
         .all(|p| !p.starts_with("encoder")));
+}
+
+/// The decoder's ELU: PyTorch's values, and a finite gradient for large activations, where
+/// burn's `activation::elu` gives NaN (its `exp` overflows in the branch it discards).
+#[test]
+fn elu_matches_pytorch_and_its_gradient_stays_finite() {
+    let device = Device::flex().autodiff();
+    let values = [-30.0f32, -2.0, -0.5, 0.0, 0.5, 3.0, 88.0, 89.0, 200.0, 1e30];
+    let x = Tensor::<1>::from_data(TensorData::new(values.to_vec(), [values.len()]), &device)
+        .require_grad();
+    let y = elu(x.clone());
+    let expected: Vec<f32> = values
+        .iter()
+        .map(|&v| if v > 0.0 { v } else { v.exp_m1() })
+        .collect();
+    y.clone().into_data().assert_approx_eq::<f32>(
+        &TensorData::new(expected, [values.len()]),
+        Tolerance::rel_abs(1e-6, 1e-6),
+    );
+    let grads = y.sum().backward();
+    let g: Vec<f32> = x.grad(&grads).unwrap().into_data().iter::<f32>().collect();
+    let expected: Vec<f32> = values
+        .iter()
+        .map(|&v| if v > 0.0 { 1.0 } else { v.exp() })
+        .collect();
+    for ((v, got), want) in values.iter().zip(&g).zip(&expected) {
+        assert!(
+            (got - want).abs() <= 1e-6,
+            "d elu / dx at {v}: {got}, expected {want}"
+        );
+    }
+
+    // The trap this avoids: burn's own ELU, same input.
+    let x =
+        Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 100.0], [2]), &device).require_grad();
+    let grads = burn::tensor::activation::elu(x.clone(), 1.0)
+        .sum()
+        .backward();
+    let g: Vec<f32> = x.grad(&grads).unwrap().into_data().iter::<f32>().collect();
+    assert!(
+        g[0] == 1.0 && g[1].is_nan(),
+        "burn's activation::elu no longer gives NaN at 100 ({g:?}): its own may be used again"
+    );
 }

@@ -7,8 +7,12 @@
 //!     [--height 64] [--width 192] \
 //!     [--batch 8] [--steps 2000] [--lr 1e-4] [--eval-every 250] [--drives 4] [--frames 60] \
 //!     [--seed 0] [--precision f32|bf16|f16] [--texture rich|smooth] [--eval-backend NAME] \
-//!     [--json FILE]
+//!     [--json FILE] [--state DIR]
 //! ```
+//! `--state DIR` saves the weights, Adam's state and the curve so far at every evaluation
+//! and, when DIR holds them, goes on from there: one curve over several of the GPU
+//! machine's 10-minute calls. The same arguments must be given again (the dataset is
+//! rendered again from the same seed, and the batches of the steps done are skipped).
 //! `--eval-backend` (default: the training backend) scores a copy of the weights on another
 //! backend: `flex` while CUDA inference is in doubt (BENCHMARKS.md, session 13).
 //! The dataset is rendered at the training size (no resize), with the synthetic set's default
@@ -186,6 +190,67 @@ fn pose_errors(
     (t_err / n, r_err / n)
 }
 
+/// `--state`'s files: the step, skipped steps and seconds; the curve's rows; the weights
+/// and the optimiser state as [`Trainer::state_bytes`] gives them.
+const STATE_FILE: &str = "state.txt";
+const ROWS_FILE: &str = "rows.jsonl";
+const MODEL_FILE: &str = "model.bpk";
+const OPTIM_FILE: &str = "optim.bpk";
+
+/// Writes the run's state into `dir`, each file through a temporary name, the state file
+/// last (a run cut off mid-save resumes from the previous evaluation).
+fn save(trainer: &Trainer, dir: &Path, rows: &[String], seconds: f64) {
+    std::fs::create_dir_all(dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    let (model, optim) = trainer.state_bytes().unwrap_or_else(|e| panic!("{e}"));
+    let write = |name: &str, bytes: &[u8]| {
+        let tmp = dir.join(format!("{name}.tmp"));
+        std::fs::write(&tmp, bytes).unwrap_or_else(|e| panic!("{}: {e}", tmp.display()));
+        std::fs::rename(&tmp, dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", tmp.display()));
+    };
+    write(MODEL_FILE, &model);
+    write(OPTIM_FILE, &optim);
+    write(ROWS_FILE, rows.join("\n").as_bytes());
+    let line = format!("{} {} {seconds:.1}\n", trainer.step, trainer.skipped_steps);
+    write(STATE_FILE, line.as_bytes());
+}
+
+/// Loads what [`save`] wrote; returns the seconds trained before.
+fn resume(trainer: &mut Trainer, dir: &Path, rows: &mut Vec<String>) -> f64 {
+    let read = |name: &str| {
+        let path = dir.join(name);
+        std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    };
+    let line = String::from_utf8(read(STATE_FILE)).expect("state.txt is text");
+    let fields: Vec<&str> = line.split_whitespace().collect();
+    let [step, skipped, seconds] = fields[..] else {
+        panic!(
+            "{}: expected `step skipped seconds`, found `{}`",
+            dir.join(STATE_FILE).display(),
+            line.trim()
+        );
+    };
+    let parse = |v: &str| -> f64 {
+        v.parse()
+            .unwrap_or_else(|_| panic!("{}: `{v}` is not a number", dir.join(STATE_FILE).display()))
+    };
+    trainer
+        .restore(
+            &read(MODEL_FILE),
+            &read(OPTIM_FILE),
+            parse(step) as u64,
+            &dir.display().to_string(),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+    trainer.skipped_steps = parse(skipped) as u64;
+    rows.extend(
+        String::from_utf8(read(ROWS_FILE))
+            .expect("rows.jsonl is text")
+            .lines()
+            .map(str::to_string),
+    );
+    parse(seconds)
+}
+
 fn main() {
     let backend: String = arg("--backend", "flex".to_string());
     let pose: String = arg("--pose", "scipad".to_string());
@@ -207,6 +272,7 @@ fn main() {
     // A progress line every N steps: a run cut off before its next evaluation (the GPU
     // machine's per-call limit) still shows its step rate and loss.
     let log_every: u64 = arg("--log-every", 10);
+    let state_dir: String = arg("--state", String::new());
     let preset = match depth_kind.as_str() {
         "single" => "monodepth2",
         "manydepth" => "scipad_release",
@@ -282,8 +348,19 @@ fn main() {
     let (mut trainer, _) = Trainer::new(config.clone(), &device).unwrap_or_else(|e| panic!("{e}"));
     eprintln!("train {} snippets, test {} snippets, {depth_kind} depth, {pose} PoseNet (unfrozen flow backbone: {unfrozen}), {size}, {height}x{width}, batch {batch_size}, lr {lr}, {texture} textures", loader.len(), test.len());
 
-    let started = Instant::now();
     let mut rows = Vec::new();
+    // Seconds of training before this process (a resumed run's curve goes on counting).
+    let mut seconds_before = 0f64;
+    let state = (!state_dir.is_empty()).then(|| Path::new(&state_dir).to_path_buf());
+    if let Some(dir) = state.as_ref().filter(|d| d.join(STATE_FILE).exists()) {
+        seconds_before = resume(&mut trainer, dir, &mut rows);
+        eprintln!(
+            "resumed from {} at step {} ({seconds_before:.0} s trained before)",
+            dir.display(),
+            trainer.step
+        );
+    }
+    let started = Instant::now();
     #[allow(unused_assignments)] // every path through the loop assigns it
     let mut last_loss = f32::NAN;
     // The curve's loss: the mean since the previous evaluation.
@@ -332,22 +409,26 @@ fn main() {
         eprintln!("{row}");
         row
     };
-    rows.push(evaluate(&trainer, 0, f32::NAN, 0.0));
+    if trainer.step == 0 {
+        rows.push(evaluate(&trainer, 0, f32::NAN, 0.0));
+    }
     // The trainer's own batch source: loaded on every core, two batches ahead of the step
     // (session 17: this loop, decoding in place, took ~370 ms a step on an H200 where
     // scipad-worker, fed ahead, took 233 ms).
     let n = loader.len();
-    let groups = (0u64..).flat_map(move |epoch| {
-        epoch_batches(n, seed, epoch, 0, 1, batch_size)
-            .into_iter()
-            .map(move |g| Ok::<_, TrainError>((epoch, g)))
-    });
+    let groups = (0u64..)
+        .flat_map(move |epoch| {
+            epoch_batches(n, seed, epoch, 0, 1, batch_size)
+                .into_iter()
+                .map(move |g| Ok::<_, TrainError>((epoch, g)))
+        })
+        .skip(trainer.step as usize);
     let plan = SourcePlan::InProcess {
         loader: loader.clone(),
         threads: 0,
     };
     let mut source = BatchSource::start(plan, groups, 2).unwrap_or_else(|e| panic!("{e}"));
-    loop {
+    while trainer.step < steps {
         let (item, _) = source.next_batch().expect("the epochs never end");
         let (_, batch) = item.unwrap_or_else(|e| panic!("{e}"));
         last_loss = trainer
@@ -366,15 +447,11 @@ fn main() {
         if trainer.step % eval_every == 0 || trainer.step == steps {
             let mean = (loss_sum / loss_n as f64) as f32;
             (loss_sum, loss_n) = (0.0, 0);
-            rows.push(evaluate(
-                &trainer,
-                trainer.step,
-                mean,
-                started.elapsed().as_secs_f64(),
-            ));
-        }
-        if trainer.step >= steps {
-            break;
+            let secs = seconds_before + started.elapsed().as_secs_f64();
+            rows.push(evaluate(&trainer, trainer.step, mean, secs));
+            if let Some(dir) = &state {
+                save(&trainer, dir, &rows, secs);
+            }
         }
     }
     let summary = format!(

@@ -257,10 +257,15 @@ impl Trainer {
             }
             self.skipped_steps += 1;
             self.step = step;
+            // Rare, so it can afford a read-back of every gradient: which parameters went
+            // bad is the first clue to why.
+            let bad = non_finite_gradient_paths(self.model(), &grads);
             tracing::warn!(
                 step,
                 in_a_row = self.skipped_in_a_row,
                 skipped = self.skipped_steps,
+                parameters = bad.len(),
+                first = %bad.iter().take(8).cloned().collect::<Vec<_>>().join(" "),
                 "the gradients hold NaN or infinity: step skipped (optim.non_finite_gradients)"
             );
             return Ok(());
@@ -373,6 +378,39 @@ pub fn gradients_are_finite(model: &ScipadModel, grads: &GradientsParams) -> boo
     }
     let total: f32 = burn::tensor::Tensor::cat(v.sums, 0).sum().into_scalar();
     total.is_finite()
+}
+
+/// The paths (e.g. `pose.caffe.conv.weight`) of `model`'s parameters whose gradient in
+/// `grads` holds NaN or infinity, in module order. Reads every such gradient's sum back.
+pub fn non_finite_gradient_paths(model: &ScipadModel, grads: &GradientsParams) -> Vec<String> {
+    struct Paths<'a> {
+        grads: &'a GradientsParams,
+        path: Vec<String>,
+        bad: Vec<String>,
+    }
+    impl burn::module::ModuleVisitor for Paths<'_> {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<burn::tensor::Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                let sum: f32 = g.sum().into_scalar();
+                if !sum.is_finite() {
+                    self.bad.push(self.path.join("."));
+                }
+            }
+        }
+    }
+    let mut v = Paths {
+        grads,
+        path: Vec::new(),
+        bad: Vec::new(),
+    };
+    model.visit(&mut v);
+    v.bad
 }
 
 /// The optimiser `[optim]` describes, with no state.

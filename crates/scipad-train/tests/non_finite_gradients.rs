@@ -8,7 +8,7 @@ use scipad_train::backend::open_device;
 use scipad_train::batch::synthetic_batch;
 use scipad_train::config::BackendKind;
 use scipad_train::error::TrainError;
-use scipad_train::trainer::{gradients_are_finite, Trainer};
+use scipad_train::trainer::{gradients_are_finite, non_finite_gradient_paths, Trainer};
 use scipad_train::TrainConfig;
 
 const H: usize = 64;
@@ -106,6 +106,12 @@ fn a_nan_or_infinite_gradient_is_skipped_and_the_run_goes_on() {
         let before = state(&t);
         let grads = gradients(&t, Some(poison));
         assert!(!gradients_are_finite(t.model(), &grads), "{poison} is seen");
+        // The skip's warning names the one poisoned parameter, by its module path.
+        let bad = non_finite_gradient_paths(t.model(), &grads);
+        assert!(
+            bad.len() == 1 && bad[0].contains('.') && bad[0].ends_with("weight"),
+            "{bad:?}"
+        );
         t.apply(grads, 1e-4).unwrap();
         assert_eq!(t.step, 2 + i as u64, "a skipped step still counts");
         assert_eq!(t.skipped_steps, 1 + i as u64);
