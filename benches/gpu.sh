@@ -220,7 +220,7 @@ case $mode in
     # The gradient all-reduce over loopback gRPC next to raw loopback TCP (issue 6) on this
     # machine's 16 cores, where the ring members do not fight over 2 (a CPU-only binary:
     # CARGO_TARGET_DIR=~/.cache/scipad/target-rel cargo bench --no-run -p scipad-dist --bench allreduce).
-    timeout ${ALLREDUCE_LIMIT:-120} $bin/allreduce --reps ${REPS:-3} --json "$work/allreduce.json" 2>&1 | tee -a "$summary"
+    timeout ${ALLREDUCE_LIMIT:-240} $bin/allreduce --reps ${REPS:-3} --stripes ${STRIPES:-1,4} --json "$work/allreduce.json" 2>&1 | tee -a "$summary"
     lscpu | grep -m2 'Model name\|^CPU(s)' | tee -a "$summary"
     ;;
   learnset)

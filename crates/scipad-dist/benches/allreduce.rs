@@ -1,6 +1,6 @@
 //! Ring all-reduce bandwidth over loopback gRPC, next to raw loopback TCP.
 //!
-//! cargo bench -p scipad-dist --bench allreduce -- [--reps 5] [--json FILE]
+//! cargo bench -p scipad-dist --bench allreduce -- [--reps 5] [--stripes 1,4] [--json FILE]
 //!
 //! For the SCIPaD model's gradient (27.0 M float32, 108 MB) and a ResNet-18-sized one
 //! (11.7 M, 47 MB), with 2 and 4 ring members in this process (each with its own gRPC
@@ -137,23 +137,33 @@ async fn ring(world: usize) -> Vec<RingMember> {
     members
 }
 
-/// Mean seconds per all-reduce of `len` floats over `reps` repetitions (after one warm-up).
-async fn time_all_reduce(world: usize, len: usize, reps: usize) -> f64 {
-    let members = ring(world).await;
-    let tasks: Vec<_> = members
+/// Mean seconds per all-reduce of `len` floats over `reps` repetitions (after one warm-up),
+/// the buffer split into `stripes` contiguous parts, each all-reduced by its own ring (its
+/// own servers and connections) at the same time: what striping every link over several
+/// HTTP/2 connections would give (1: today's all-reduce).
+async fn time_all_reduce(world: usize, len: usize, reps: usize, stripes: usize) -> f64 {
+    let mut rings = Vec::new();
+    for _ in 0..stripes {
+        rings.push(ring(world).await);
+    }
+    let tasks: Vec<_> = rings
         .into_iter()
-        .map(|m| {
-            tokio::spawn(async move {
-                let mut data = vec![0.5f32; len];
-                let mut times = Vec::new();
-                for step in 0..=reps as u64 {
-                    let t = Instant::now();
-                    m.all_reduce_sum(step, &mut data).await.unwrap();
-                    if step > 0 {
-                        times.push(t.elapsed().as_secs_f64());
+        .enumerate()
+        .flat_map(|(s, members)| {
+            let part = (s + 1) * len / stripes - s * len / stripes;
+            members.into_iter().map(move |m| {
+                tokio::spawn(async move {
+                    let mut data = vec![0.5f32; part];
+                    let mut times = Vec::new();
+                    for step in 0..=reps as u64 {
+                        let t = Instant::now();
+                        m.all_reduce_sum(step, &mut data).await.unwrap();
+                        if step > 0 {
+                            times.push(t.elapsed().as_secs_f64());
+                        }
                     }
-                }
-                times
+                    times
+                })
             })
         })
         .collect();
@@ -169,6 +179,11 @@ async fn time_all_reduce(world: usize, len: usize, reps: usize) -> f64 {
 fn main() {
     let reps: usize = arg("--reps", 5);
     let json: String = arg("--json", String::new());
+    // `--stripes 1,4`: each row again with the buffer striped over that many rings.
+    let stripes: Vec<usize> = arg("--stripes", "1".to_string())
+        .split(',')
+        .map(|v| v.parse().expect("--stripes: comma-separated counts"))
+        .collect();
     let tcp = raw_tcp_gbps();
     println!("raw loopback TCP (1 stream, 1 MiB writes): {tcp:.2} GB/s");
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -180,13 +195,16 @@ fn main() {
         ("scipad gradient 27.0 M", 27_000_000usize),
         ("resnet-18-sized 11.7 M", 11_700_000),
     ] {
-        for world in [2usize, 4] {
-            let secs = rt.block_on(time_all_reduce(world, len, reps));
+        for (world, stripes) in [2usize, 4]
+            .into_iter()
+            .flat_map(|w| stripes.iter().map(move |&s| (w, s)))
+        {
+            let secs = rt.block_on(time_all_reduce(world, len, reps, stripes));
             let bytes = (len * 4) as f64;
             let bus = bytes * 2.0 * (world - 1) as f64 / world as f64 / secs / 1e9;
             let raw_ring = raw_tcp_ring_bus_gbps(world, len * 4);
             println!(
-                "{name:>24} ({:.0} MB) world {world}: {:.1} ms/all-reduce, bus bandwidth {bus:.2} GB/s \
+                "{name:>24} ({:.0} MB) world {world}, {stripes} stripe(s): {:.1} ms/all-reduce, bus bandwidth {bus:.2} GB/s \
                  = {:.0} % of raw TCP, {:.0} % of a raw TCP ring ({raw_ring:.2} GB/s)",
                 bytes / 1e6,
                 secs * 1e3,
@@ -194,7 +212,7 @@ fn main() {
                 100.0 * bus / raw_ring
             );
             rows.push(serde_json::json!({
-                "buffer": name, "megabytes": bytes / 1e6, "world": world, "ms": secs * 1e3,
+                "buffer": name, "megabytes": bytes / 1e6, "world": world, "stripes": stripes, "ms": secs * 1e3,
                 "bus_gbps": bus, "fraction_of_tcp": bus / tcp,
                 "raw_tcp_ring_bus_gbps": raw_ring, "fraction_of_raw_ring": bus / raw_ring,
             }));

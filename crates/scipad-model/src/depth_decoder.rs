@@ -14,7 +14,7 @@ use crate::precision::conv2d;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::activation::sigmoid;
 use burn::tensor::ops::PadMode;
 use burn::tensor::{Device, Tensor};
 
@@ -77,10 +77,19 @@ impl ConvBlock {
 /// `x ≤ 0` (`mask_where`): above x ≈ 88.7 that `exp` is infinite in float32, and although
 /// the forward value is right, the backward pass multiplies the masked-out zero gradient by
 /// it, 0 · ∞ = NaN. One such activation turns the gradient of everything before it into NaN
-/// (session 18: every full-size GPU run, after 100-700 steps). Here the exponential only
-/// ever sees `min(x, 0)`: `relu(x) + exp(min(x, 0)) − 1` is the same function.
+/// (session 18: every full-size GPU run, after 100–700 steps). Here the exponential only
+/// sees `x` with its positive values zeroed. Only the ops burn's own ELU uses (a
+/// comparison, `exp`, `mask_where`) plus `mask_fill`: session 18's first fix, `relu(x) +
+/// exp(min(x, 0)) − 1`, stopped a CUDA run from learning for a reason not found (it agreed
+/// with flex on cubecl's fused CPU backend), so this one stays as close to burn's as it can.
 pub fn elu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    relu(x.clone()) + x.clamp_max(0.0).exp().sub_scalar(1.0)
+    let positive = x.clone().greater_elem(0.0);
+    let scaled = x
+        .clone()
+        .mask_fill(positive.clone(), 0.0)
+        .exp()
+        .sub_scalar(1.0);
+    scaled.mask_where(positive, x)
 }
 
 /// Nearest-neighbour ×2 upsampling, each pixel copied into a 2×2 block.

@@ -252,6 +252,8 @@ fn resume(trainer: &mut Trainer, dir: &Path, rows: &mut Vec<String>) -> f64 {
 }
 
 fn main() {
+    // The trainer's warnings (a skipped step names its non-finite parameters) go to stderr.
+    scipad_telemetry::logging::init_logging(scipad_telemetry::logging::LogFormat::Human);
     let backend: String = arg("--backend", "flex".to_string());
     let pose: String = arg("--pose", "scipad".to_string());
     let size: String = arg("--size", "tiny".to_string());

@@ -264,8 +264,8 @@ impl Trainer {
                 step,
                 in_a_row = self.skipped_in_a_row,
                 skipped = self.skipped_steps,
-                parameters = bad.len(),
-                first = %bad.iter().take(8).cloned().collect::<Vec<_>>().join(" "),
+                count = bad.len(),
+                parameters = %bad.join(" "),
                 "the gradients hold NaN or infinity: step skipped (optim.non_finite_gradients)"
             );
             return Ok(());
