@@ -80,8 +80,9 @@ impl ConvBlock {
 /// (session 18: every full-size GPU run, after 100–700 steps). Here the exponential only
 /// sees `x` with its positive values zeroed. Only the ops burn's own ELU uses (a
 /// comparison, `exp`, `mask_where`) plus `mask_fill`: session 18's first fix, `relu(x) +
-/// exp(min(x, 0)) − 1`, stopped a CUDA run from learning for a reason not found (it agreed
-/// with flex on cubecl's fused CPU backend), so this one stays as close to burn's as it can.
+/// exp(min(x, 0)) − 1`, stopped a CUDA run from learning for a reason not found (elementwise
+/// it agreed with flex on cubecl's fused CPU backend), so this one stays as close to burn's
+/// as it can.
 pub fn elu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let positive = x.clone().greater_elem(0.0);
     let scaled = x

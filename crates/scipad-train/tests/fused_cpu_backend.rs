@@ -162,7 +162,9 @@ fn decoder_elu_and_its_gradient_agree_with_flex_under_fusion() {
 }
 
 /// The DepthNet in training mode, forward and backward, under fusion: every scale's
-/// disparity and the decoder's and encoder's gradients against flex.
+/// disparity and the decoder's and encoder's gradients against flex. Slow: it had not
+/// finished after 15 minutes on the 2-vCPU VM (session 18; the CPU JIT compiles every
+/// kernel of the backward pass through LLVM), so run it on a machine with more cores.
 #[test]
 fn depth_net_training_gradients_agree_with_flex() {
     let flex = Device::flex().autodiff();
