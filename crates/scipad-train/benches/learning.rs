@@ -196,6 +196,23 @@ const STATE_FILE: &str = "state.txt";
 const ROWS_FILE: &str = "rows.jsonl";
 const MODEL_FILE: &str = "model.bpk";
 const OPTIM_FILE: &str = "optim.bpk";
+/// The arguments the state was made with: a resume with others is refused.
+const ARGS_FILE: &str = "args.txt";
+
+/// This process's arguments, without the program's path and without those a resumed run
+/// may change (`--steps`, to go on further; `--log-every`).
+fn arguments() -> String {
+    let mut kept = Vec::new();
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        if a == "--steps" || a == "--log-every" {
+            args.next();
+        } else {
+            kept.push(a);
+        }
+    }
+    kept.join(" ")
+}
 
 /// Writes the run's state into `dir`, each file through a temporary name, the state file
 /// last (a run cut off mid-save resumes from the previous evaluation).
@@ -207,6 +224,7 @@ fn save(trainer: &Trainer, dir: &Path, rows: &[String], seconds: f64) {
         std::fs::write(&tmp, bytes).unwrap_or_else(|e| panic!("{}: {e}", tmp.display()));
         std::fs::rename(&tmp, dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", tmp.display()));
     };
+    write(ARGS_FILE, arguments().as_bytes());
     write(MODEL_FILE, &model);
     write(OPTIM_FILE, &optim);
     write(ROWS_FILE, rows.join("\n").as_bytes());
@@ -220,6 +238,14 @@ fn resume(trainer: &mut Trainer, dir: &Path, rows: &mut Vec<String>) -> f64 {
         let path = dir.join(name);
         std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
     };
+    let before = String::from_utf8(read(ARGS_FILE)).expect("args.txt is text");
+    if before != arguments() {
+        panic!(
+            "{}: the state was made with `{before}`, not `{}`: resume with the same arguments or another --state",
+            dir.join(ARGS_FILE).display(),
+            arguments()
+        );
+    }
     let line = String::from_utf8(read(STATE_FILE)).expect("state.txt is text");
     let fields: Vec<&str> = line.split_whitespace().collect();
     let [step, skipped, seconds] = fields[..] else {
