@@ -110,6 +110,12 @@ torch() { # NAME ARGS...
   run "torch-$name" 150 python3 benches/python/train_step.py --device cuda --json "$work/torch-$name.full.json" "$@"
 }
 
+# The learning modes' shared arguments for STEPS steps: full-size networks at 192x640,
+# batch 8, on cuda, the synthetic set of 4 drives x 60 frames.
+learn_args() {
+  echo "--backend cuda --size full --height 192 --width 640 --batch 8 --steps $1 --eval-every ${LEARN_EVAL_EVERY:-100} --drives 4 --frames 60 --eval-backend ${LEARN_EVAL_BACKEND:-cuda}"
+}
+
 # The worker mode's KITTI-size synthetic set (minutes to render): rendered aside and moved
 # into place when whole, so a call cut off mid-render leaves no half set behind.
 worker_set() {
@@ -207,8 +213,7 @@ case $mode in
     done
     ;;
   learn)
-    steps=${LEARN_STEPS:-600}
-    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every ${LEARN_EVAL_EVERY:-100} --drives 4 --frames 60 --eval-backend ${LEARN_EVAL_BACKEND:-cuda}"
+    common=$(learn_args ${LEARN_STEPS:-600})
     # SCIPaD's PoseNet and the baseline PoseNet with the single-frame DepthNet (issue 12's
     # comparison) first, then SCIPaD's PoseNet inside SCIPaD's framework (the multi-frame
     # student and its teacher, both scored), which gets what is left of the budget.
@@ -230,9 +235,8 @@ case $mode in
     # SCIPaD's multi-frame framework, student and teacher scored: issue 14's). Each saves
     # its state at every evaluation under LEARN_STATE (outside OUT_DIR: ~350 MB a run), and
     # the next call on the same warm machine goes on from there, so a curve spans calls.
-    steps=${LEARN_STEPS:-3000}
     state=${LEARN_STATE:-/tmp/scipad-learn-state}
-    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every ${LEARN_EVAL_EVERY:-100} --drives 4 --frames 60 --eval-backend ${LEARN_EVAL_BACKEND:-cuda} --log-every 50 --precision f32"
+    common="$(learn_args ${LEARN_STEPS:-3000}) --log-every 50 --precision f32"
     for n in ${LEARN_RUNS:-scipad baseline manydepth}; do
       case $n in
         scipad) args="--pose scipad" ;;
@@ -252,8 +256,7 @@ case $mode in
     done
     ;;
   learn16)
-    steps=${LEARN_STEPS:-600}
-    common="--backend cuda --size full --height 192 --width 640 --batch 8 --steps $steps --eval-every ${LEARN_EVAL_EVERY:-100} --drives 4 --frames 60 --eval-backend ${LEARN_EVAL_BACKEND:-cuda}"
+    common=$(learn_args ${LEARN_STEPS:-600})
     run learn-scipad-bf16 ${LEARN_TIMEOUT:-250} $bin/learning --pose scipad --precision bf16 $common
     run learn-scipad-unfrozen-f32 ${LEARN_TIMEOUT:-250} $bin/learning --pose scipad --unfrozen --precision f32 $common
     ;;
