@@ -1,6 +1,7 @@
 //! Ring all-reduce bandwidth over loopback gRPC, next to raw loopback TCP.
 //!
-//! cargo bench -p scipad-dist --bench allreduce -- [--reps 5] [--stripes 1,4] [--json FILE]
+//! cargo bench -p scipad-dist --bench allreduce -- [--reps 5] [--stripes 1,4]
+//!   [--runtimes shared,per-member] [--json FILE]
 //!
 //! For the SCIPaD model's gradient (27.0 M float32, 108 MB) and a ResNet-18-sized one
 //! (11.7 M, 47 MB), with 2 and 4 ring members in this process (each with its own gRPC
@@ -176,6 +177,79 @@ async fn time_all_reduce(world: usize, len: usize, reps: usize, stripes: usize) 
     worst.iter().sum::<f64>() / reps as f64
 }
 
+/// The same as [`time_all_reduce`] with one stripe, but each member on a runtime of its own
+/// with 2 worker threads, as each `scipad-worker` process has (`run_worker`): the members'
+/// gRPC tasks do not share one scheduler, as they do not across machines.
+fn time_all_reduce_per_member(world: usize, len: usize, reps: usize) -> f64 {
+    let runtimes: Vec<_> = (0..world)
+        .map(|_| {
+            tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .unwrap()
+        })
+        .collect();
+    let mut peers = Vec::new();
+    let mut inboxes = Vec::new();
+    for rt in &runtimes {
+        let (address, rx) = rt.block_on(async {
+            let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+            let address = l.local_addr().unwrap().to_string();
+            let (inbox, rx) = RingInbox::new();
+            tokio::spawn(
+                scipad_dist::ring::server_builder()
+                    .add_service(inbox.into_service())
+                    .serve_with_incoming(TcpListenerStream::new(l)),
+            );
+            (address, rx)
+        });
+        peers.push(address);
+        inboxes.push(rx);
+    }
+    let threads: Vec<_> = runtimes
+        .iter()
+        .zip(inboxes)
+        .enumerate()
+        .map(|(rank, (rt, rx))| {
+            let (handle, peers) = (rt.handle().clone(), peers.clone());
+            std::thread::spawn(move || {
+                handle.block_on(async move {
+                    let security = scipad_dist::security::Security::insecure();
+                    let m = RingMember::connect(
+                        rank,
+                        world,
+                        1,
+                        &peers,
+                        rx,
+                        Duration::from_secs(10),
+                        &security,
+                    )
+                    .await
+                    .unwrap();
+                    let mut data = vec![0.5f32; len];
+                    let mut times = Vec::new();
+                    for step in 0..=reps as u64 {
+                        let t = Instant::now();
+                        m.all_reduce_sum(step, &mut data).await.unwrap();
+                        if step > 0 {
+                            times.push(t.elapsed().as_secs_f64());
+                        }
+                    }
+                    times
+                })
+            })
+        })
+        .collect();
+    let mut worst = vec![0.0f64; reps];
+    for t in threads {
+        for (w, x) in worst.iter_mut().zip(t.join().unwrap()) {
+            *w = w.max(x);
+        }
+    }
+    worst.iter().sum::<f64>() / reps as f64
+}
+
 fn main() {
     let reps: usize = arg("--reps", 5);
     let json: String = arg("--json", String::new());
@@ -183,6 +257,18 @@ fn main() {
     let stripes: Vec<usize> = arg("--stripes", "1".to_string())
         .split(',')
         .map(|v| v.parse().expect("--stripes: comma-separated counts"))
+        .collect();
+    // `--runtimes shared,per-member`: all members on this process's one runtime (its threads
+    // = the cores), or each on its own 2-thread runtime like a scipad-worker process.
+    let runtimes: Vec<String> = arg("--runtimes", "shared".to_string())
+        .split(',')
+        .map(|v| {
+            assert!(
+                v == "shared" || v == "per-member",
+                "--runtimes: shared and/or per-member, not {v}"
+            );
+            v.to_string()
+        })
         .collect();
     let tcp = raw_tcp_gbps();
     println!("raw loopback TCP (1 stream, 1 MiB writes): {tcp:.2} GB/s");
@@ -195,16 +281,29 @@ fn main() {
         ("scipad gradient 27.0 M", 27_000_000usize),
         ("resnet-18-sized 11.7 M", 11_700_000),
     ] {
-        for (world, stripes) in [2usize, 4]
+        let shared = runtimes.iter().any(|r| r == "shared");
+        let per_member = runtimes.iter().any(|r| r == "per-member");
+        let cases: Vec<(usize, usize, &str)> = [2usize, 4]
             .into_iter()
-            .flat_map(|w| stripes.iter().map(move |&s| (w, s)))
-        {
-            let secs = rt.block_on(time_all_reduce(world, len, reps, stripes));
+            .flat_map(|w| {
+                let striped = stripes
+                    .iter()
+                    .filter(move |_| shared)
+                    .map(move |&s| (w, s, "shared"));
+                striped.chain(per_member.then_some((w, 1, "per-member")))
+            })
+            .collect();
+        for (world, stripes, runtime) in cases {
+            let secs = if runtime == "shared" {
+                rt.block_on(time_all_reduce(world, len, reps, stripes))
+            } else {
+                time_all_reduce_per_member(world, len, reps)
+            };
             let bytes = (len * 4) as f64;
             let bus = bytes * 2.0 * (world - 1) as f64 / world as f64 / secs / 1e9;
             let raw_ring = raw_tcp_ring_bus_gbps(world, len * 4);
             println!(
-                "{name:>24} ({:.0} MB) world {world}, {stripes} stripe(s): {:.1} ms/all-reduce, bus bandwidth {bus:.2} GB/s \
+                "{name:>24} ({:.0} MB) world {world}, {stripes} stripe(s), {runtime} runtime: {:.1} ms/all-reduce, bus bandwidth {bus:.2} GB/s \
                  = {:.0} % of raw TCP, {:.0} % of a raw TCP ring ({raw_ring:.2} GB/s)",
                 bytes / 1e6,
                 secs * 1e3,
@@ -212,7 +311,7 @@ fn main() {
                 100.0 * bus / raw_ring
             );
             rows.push(serde_json::json!({
-                "buffer": name, "megabytes": bytes / 1e6, "world": world, "stripes": stripes, "ms": secs * 1e3,
+                "buffer": name, "megabytes": bytes / 1e6, "world": world, "stripes": stripes, "runtime": runtime, "ms": secs * 1e3,
                 "bus_gbps": bus, "fraction_of_tcp": bus / tcp,
                 "raw_tcp_ring_bus_gbps": raw_ring, "fraction_of_raw_ring": bus / raw_ring,
             }));
