@@ -360,13 +360,8 @@ pub fn evaluate_image(
                 ratio = Some(r as f64);
             }
             for v in &mut p {
-                // `pred[pred < MIN] = MIN; pred[pred > MAX] = MAX`
-                if *v < MIN_EVAL_DEPTH {
-                    *v = MIN_EVAL_DEPTH;
-                }
-                if *v > MAX_EVAL_DEPTH {
-                    *v = MAX_EVAL_DEPTH;
-                }
+                // `pred[pred < MIN] = MIN; pred[pred > MAX] = MAX` (NaN stays NaN, as there)
+                *v = v.clamp(MIN_EVAL_DEPTH, MAX_EVAL_DEPTH);
             }
         }
         Protocol::Make3d => {

@@ -76,8 +76,13 @@ fn median_scaling_and_masks_on_a_whole_split() {
     gt.data[7 * 12 + 6] = 0.0;
     gt.data[6 * 12 + 6] = 90.0;
     let pred = constant(4, 6, 0.5);
-    let r =
-        evaluate_depth_predictions(&[pred.clone()], &[gt.clone()], Protocol::Eigen, true).unwrap();
+    let r = evaluate_depth_predictions(
+        std::slice::from_ref(&pred),
+        std::slice::from_ref(&gt),
+        Protocol::Eigen,
+        true,
+    )
+    .unwrap();
     // Eigen crop of 8x12: rows 3..7, columns 0..11; pixel (6,6) = 90 m is out of range.
     assert_eq!(r.per_image[0].valid_pixels, 4 * 11 - 1);
     assert_eq!(r.per_image[0].ratio, Some(5.0));
@@ -90,8 +95,13 @@ fn median_scaling_and_masks_on_a_whole_split() {
         })
     );
     // Benchmark: every gt > 0 counts, 90 m included (the prediction is clamped to 80).
-    let b = evaluate_depth_predictions(&[pred.clone()], &[gt.clone()], Protocol::Benchmark, true)
-        .unwrap();
+    let b = evaluate_depth_predictions(
+        std::slice::from_ref(&pred),
+        std::slice::from_ref(&gt),
+        Protocol::Benchmark,
+        true,
+    )
+    .unwrap();
     assert_eq!(b.per_image[0].valid_pixels, 95);
     // Without median scaling: depth 2 vs 10 -> abs_rel 0.8 on the Eigen crop.
     let n = evaluate_depth_predictions(&[pred], &[gt], Protocol::Eigen, false).unwrap();
@@ -132,7 +142,8 @@ fn make3d_clamps_at_70_and_masks() {
 fn invalid_input_names_the_problem() {
     let gt = constant(8, 12, 10.0);
     let p = constant(4, 6, 0.5);
-    let e = evaluate_depth_predictions(&[p.clone()], &[], Protocol::Eigen, true).unwrap_err();
+    let e = evaluate_depth_predictions(std::slice::from_ref(&p), &[], Protocol::Eigen, true)
+        .unwrap_err();
     assert_eq!(e, DepthEvalError::CountMismatch { pred: 1, gt: 0 });
     let mut nan = p.clone();
     nan.data[7] = f32::NAN;

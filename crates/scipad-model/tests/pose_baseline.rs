@@ -75,7 +75,7 @@ fn decoder_output_is_the_scaled_mean_of_pose_2() {
         .forward(image(&device, [2, 6, 64, 128]))
         .unwrap();
     let deepest = features[4].clone();
-    let pose = net.decoder.forward(&[deepest.clone()]);
+    let pose = net.decoder.forward(std::slice::from_ref(&deepest));
     let d = &net.decoder;
     let x = relu(d.squeeze.forward(deepest));
     let x = relu(d.pose_0.forward(x));

@@ -168,19 +168,19 @@ fn triplet_loss_on_a_hand_computed_case() {
     // Isolated + hardest (released): pixel 0: ε + max(0, 0.35 − √2) = ε;
     // pixel 1: ε + (0.35 − 0.2828).
     let loss = config(true, true)
-        .compute(&[features.clone()], labels.clone())
+        .compute(std::slice::from_ref(&features), labels.clone())
         .unwrap();
     let expected = EPS_DIST + (0.35 - near) / 2.0;
     assert!(close(loss.into_scalar(), expected, 1e-6), "{expected}");
     // Plain triplet + hardest: pixel 0: max(0, 0.35 + ε − √2) = 0; pixel 1: 0.35 + ε − 0.2828.
     let loss = config(false, true)
-        .compute(&[features.clone()], labels.clone())
+        .compute(std::slice::from_ref(&features), labels.clone())
         .unwrap();
     let expected = (0.35 + EPS_DIST - near) / 2.0;
     assert!(close(loss.into_scalar(), expected, 1e-6), "{expected}");
     // Mean negative: pixel 1's is (6√2 + 0.2828) / 7 ≈ 1.25 > margin: only ε remains.
     let loss = config(true, false)
-        .compute(&[features.clone()], labels.clone())
+        .compute(std::slice::from_ref(&features), labels.clone())
         .unwrap();
     assert!(close(loss.into_scalar(), EPS_DIST, 1e-6));
 
@@ -301,7 +301,7 @@ fn triplet_loss_matches_a_direct_window_computation() {
             .with_margin(margin)
             .with_isolated(isolated)
             .with_hardest_negative(hardest)
-            .compute(&[ft.clone()], lt.clone())
+            .compute(std::slice::from_ref(&ft), lt.clone())
             .unwrap();
         let expected = direct_triplet(
             &features,
@@ -330,7 +330,7 @@ fn triplet_loss_has_gradients_and_refuses_bad_inputs() {
     let loss = TripletLossConfig::new()
         .with_scales(vec![0])
         .with_kernel_size(3)
-        .compute(&[features.clone()], labels.clone())
+        .compute(std::slice::from_ref(&features), labels.clone())
         .unwrap();
     let grads = loss.backward();
     let grad = values(features.grad(&grads).unwrap());
@@ -340,7 +340,7 @@ fn triplet_loss_has_gradients_and_refuses_bad_inputs() {
     );
 
     let err = TripletLossConfig::new()
-        .compute(&[features.clone()], labels.clone())
+        .compute(std::slice::from_ref(&features), labels.clone())
         .unwrap_err();
     assert!(err.to_string().contains("scale 3"), "{err}");
     let err = TripletLossConfig::new()

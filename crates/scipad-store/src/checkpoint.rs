@@ -323,7 +323,7 @@ impl Store {
             bad.into_iter()
                 .filter(|b| chosen.is_none() || b.step > floor),
         );
-        skipped.sort_by(|a, b| b.step.cmp(&a.step));
+        skipped.sort_by_key(|b| std::cmp::Reverse(b.step));
         Ok(LatestValid {
             checkpoint: chosen,
             skipped,

@@ -49,7 +49,7 @@ fn gradients(trainer: &Trainer, poison: Option<f32>) -> GradientsParams {
             }
         }
     }
-    let (mut grads, _) = trainer.gradients(&synthetic_batch(2, H, W)).unwrap();
+    let (mut grads, _) = trainer.gradients(synthetic_batch(2, H, W)).unwrap();
     if let Some(value) = poison {
         let mut v = Poison {
             grads: &mut grads,
