@@ -123,14 +123,6 @@ spec:
                           valueFrom:
                             fieldRef:
                               fieldPath: status.podIP
-                        # CubeCL's kernel cache, one folder per job index (no two trainers
-                        # share a cache database: docs/OPERATIONS.md).
-                        - name: SCIPAD_JOB_INDEX
-                          valueFrom:
-                            fieldRef:
-                              fieldPath: metadata.annotations['batch.kubernetes.io/job-completion-index']
-                        - name: XDG_CACHE_HOME
-                          value: /var/cache/scipad/index-$(SCIPAD_JOB_INDEX)
                       envFrom:
                         - configMapRef:
                             name: scipad-env
@@ -150,8 +142,6 @@ spec:
                         - name: data
                           mountPath: /data
                           readOnly: true
-                        - name: kernel-cache
-                          mountPath: /var/cache/scipad
                   tolerations:
                     - key: nvidia.com/gpu
                       operator: Exists
@@ -162,9 +152,6 @@ spec:
                         medium: Memory
                         sizeLimit: 8Gi
                     - name: iceoryx2
-                      emptyDir: {}
-                    # Survives container restarts; a hostPath keeps it for the node's next pods.
-                    - name: kernel-cache
                       emptyDir: {}
                     # The run's token (every RPC carries it): kubectl create secret generic
                     # scipad-auth --from-literal=token="$(openssl rand -hex 32)"

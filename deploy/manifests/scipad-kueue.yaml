@@ -331,17 +331,9 @@ spec:
               valueFrom:
                 fieldRef:
                   fieldPath: status.podIP
-            # CubeCL keeps its autotune results and compiled kernels under $XDG_CACHE_HOME/cubecl,
-            # one folder per job index: a retried pod of that index on the node finds its own
-            # cache warm, and no two trainers open one cache database (CubeCL 0.11 shares it
-            # between processes through Turso's experimental multi-process WAL; GPU runs that
-            # shared one stalled together, docs/OPERATIONS.md).
-            - name: SCIPAD_JOB_INDEX
-              valueFrom:
-                fieldRef:
-                  fieldPath: metadata.annotations['batch.kubernetes.io/job-completion-index']
+            # CubeCL keeps its autotune results and compiled kernels under $XDG_CACHE_HOME/cubecl.
             - name: XDG_CACHE_HOME
-              value: /var/cache/scipad/index-$(SCIPAD_JOB_INDEX)
+              value: /var/cache/scipad
             - name: CUBECL_AUTOTUNE_LEVEL
               value: "minimal"
             - name: RUST_LOG

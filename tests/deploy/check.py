@@ -288,22 +288,6 @@ def check_trainer_pod(rep: Report, pod: dict, where: str, sidecars_expected: int
         rep.ok(len(iox) == 1, f"{where} container {c['name']}: iceoryx2's folder /tmp/iceoryx2 is not a shared volume")
     shm_vols = {m["name"] for c in cs for m in c.get("volumeMounts", []) if m["mountPath"] in ("/dev/shm", "/tmp/iceoryx2")}
     rep.ok(len(shm_vols) == 2, f"{where}: containers do not share one /dev/shm and one iceoryx2 volume: {sorted(shm_vols)}")
-    # Each trainer its own CubeCL cache folder (per job index): trainers sharing one cache
-    # database stalled together on a GPU (BENCHMARKS.md, session 19).
-    for c in cs:
-        if argv(c)[:1] != ["scipad-worker"]:
-            continue
-        env = {e["name"]: e for e in c.get("env", [])}
-        cache = env.get("XDG_CACHE_HOME", {}).get("value", "")
-        index = env.get("SCIPAD_JOB_INDEX", {}).get("valueFrom", {}).get("fieldRef", {}).get("fieldPath", "")
-        names = [e["name"] for e in c.get("env", [])]
-        rep.ok(
-            cache.endswith("$(SCIPAD_JOB_INDEX)")
-            and index == "metadata.annotations['batch.kubernetes.io/job-completion-index']"
-            and "SCIPAD_JOB_INDEX" in names
-            and names.index("SCIPAD_JOB_INDEX") < names.index("XDG_CACHE_HOME"),
-            f"{where}: trainer {c['name']} does not get a kernel cache folder of its own job index (XDG_CACHE_HOME={cache!r})",
-        )
     decoders = [c for c in cs if argv(c)[:1] == ["scipad-decode"]]
     rep.ok(len(decoders) == sidecars_expected, f"{where}: {len(decoders)} decode sidecars, expected {sidecars_expected}")
     if decoders:

@@ -117,9 +117,8 @@ workers:
   # on an H200 at the minimal level: BENCHMARKS.md); with the cache on the node, a retried or
   # replacement pod there starts warm. Mounted at /var/cache/scipad (XDG_CACHE_HOME).
   kernelCache:
-    # A node folder for the trainers on that node, writable by uid 10001 (the image's
-    # user; CubeCL falls back to recompiling when it is not), with one subfolder per job
-    # index (index-N) so no two trainers share a cache; "" = an emptyDir (survives
+    # A node folder shared by the trainers on that node, writable by uid 10001 (the image's
+    # user; CubeCL falls back to recompiling when it is not); "" = an emptyDir (survives
     # container restarts, not a new pod).
     hostPath: ""
     # CUBECL_AUTOTUNE_LEVEL: minimal tunes fewest candidates; balanced is CubeCL's default.
