@@ -123,6 +123,9 @@ spec:
                           valueFrom:
                             fieldRef:
                               fieldPath: status.podIP
+                        # CubeCL's autotune results and compiled kernels (docs/OPERATIONS.md).
+                        - name: XDG_CACHE_HOME
+                          value: /var/cache/scipad
                       envFrom:
                         - configMapRef:
                             name: scipad-env
@@ -142,6 +145,8 @@ spec:
                         - name: data
                           mountPath: /data
                           readOnly: true
+                        - name: kernel-cache
+                          mountPath: /var/cache/scipad
                   tolerations:
                     - key: nvidia.com/gpu
                       operator: Exists
@@ -152,6 +157,9 @@ spec:
                         medium: Memory
                         sizeLimit: 8Gi
                     - name: iceoryx2
+                      emptyDir: {}
+                    # Survives container restarts; a hostPath keeps it for the node's next pods.
+                    - name: kernel-cache
                       emptyDir: {}
                     # The run's token (every RPC carries it): kubectl create secret generic
                     # scipad-auth --from-literal=token="$(openssl rand -hex 32)"
