@@ -237,6 +237,8 @@ case $mode in
     # SCIPaD's multi-frame framework, student and teacher scored: issue 14's). Each saves
     # its state at every evaluation under LEARN_STATE (outside OUT_DIR: ~350 MB a run), and
     # the next call on the same warm machine goes on from there, so a curve spans calls.
+    # Each run first renders and loads its own set (~100 s on the GPU host, session 19)
+    # before its curve's clock starts: its log's `ready after N s` line says how long.
     state=${LEARN_STATE:-/tmp/scipad-learn-state}
     common="$(learn_args ${LEARN_STEPS:-3000}) --log-every 50 --precision f32"
     for n in ${LEARN_RUNS:-scipad baseline manydepth}; do
@@ -246,22 +248,12 @@ case $mode in
         manydepth) args="--pose scipad --depth manydepth" ;;
         *) echo "LEARN_RUNS: unknown run $n" | tee -a "$summary"; continue ;;
       esac
-      # Each run in its own working directory with its own copy of CubeCL's cache: CubeCL
-      # 0.11.4 shares one database between processes through Turso's experimental
-      # multi-process WAL, and runs sharing it all stalled at once (sessions 18 and 19).
-      # A Cargo.toml there makes CubeCL put the cache in that directory's target/.
-      cwd=$work/cwd-$n
-      mkdir -p $cwd/target && : > $cwd/Cargo.toml && cp cubecl.toml $cwd/
-      [ -d $cwd/target/environment ] || [ ! -d target/environment ] || cp -r target/environment $cwd/target/
-      (cd $cwd && run learn-$n-f32 $budget $bin/learning $args --state $state/$n $common) &
+      run learn-$n-f32 $budget $bin/learning $args --state $state/$n $common &
     done
     # With the scipad binary carried too, the worker mode's set is rendered meanwhile, on
     # the cores the runs leave idle (on a warm machine /tmp survives to the next call).
     [ -d "$work/synth" ] || [ ! -x $bin/scipad ] || { (renice -n 19 $BASHPID >/dev/null; worker_set) & }
     wait
-    # The first run's cache (the grown one) is the one returned.
-    first=$(echo ${LEARN_RUNS:-scipad} | cut -d' ' -f1)
-    [ -d $work/cwd-$first/target/environment ] && rm -rf target/environment && cp -r $work/cwd-$first/target/environment target/
     for n in ${LEARN_RUNS:-scipad baseline manydepth}; do
       grep -h '^{"step"\|NaN\|skipped\|resumed\|panicked' "$work/learn-$n-f32.log" | tail -14 | cut -c1-330 | sed "s/^/$n: /" | tee -a "$summary"
       grep -h '^step ' "$work/learn-$n-f32.log" | tail -1 | sed "s/^/$n: /" | tee -a "$summary"

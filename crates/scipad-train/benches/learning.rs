@@ -278,6 +278,10 @@ fn resume(trainer: &mut Trainer, dir: &Path, rows: &mut Vec<String>) -> f64 {
 }
 
 fn main() {
+    // The curve's clock (`at N s`) starts after the set is rendered and loaded and the
+    // networks are built; this one counts that too, so a log cut off by a time limit says
+    // how far the process really got (session 19 misread ~100 s of rendering as a stall).
+    let process_started = Instant::now();
     // The trainer's warnings (a skipped step names its non-finite parameters) go to stderr.
     scipad_telemetry::logging::init_logging(scipad_telemetry::logging::LogFormat::Human);
     let backend: String = arg("--backend", "flex".to_string());
@@ -388,6 +392,10 @@ fn main() {
             trainer.step
         );
     }
+    eprintln!(
+        "ready after {:.1} s (synthetic set rendered and loaded, networks built); the curve's clock starts now",
+        process_started.elapsed().as_secs_f64()
+    );
     let started = Instant::now();
     #[allow(unused_assignments)] // every path through the loop assigns it
     let mut last_loss = f32::NAN;
@@ -467,9 +475,10 @@ fn main() {
         loss_n += 1;
         if log_every > 0 && trainer.step % log_every == 0 {
             eprintln!(
-                "step {} loss {last_loss:.5} at {:.1} s",
+                "step {} loss {last_loss:.5} at {:.1} s ({:.1} s since the process started)",
                 trainer.step,
-                started.elapsed().as_secs_f64()
+                started.elapsed().as_secs_f64(),
+                process_started.elapsed().as_secs_f64()
             );
         }
         if trainer.step % eval_every == 0 || trainer.step == steps {
