@@ -11,8 +11,8 @@
 //! ```
 //! `--state DIR` saves the weights, Adam's state and the curve so far at every evaluation
 //! and, when DIR holds them, goes on from there: one curve over several of the GPU
-//! machine's 10-minute calls. The same arguments must be given again (the dataset is
-//! rendered again from the same seed, and the batches of the steps done are skipped).
+//! machine's 10-minute calls. The same arguments must be given again (the batches of the
+//! steps done are skipped); the rendered set is kept in DIR/set-… and reused.
 //! `--eval-backend` (default: the training backend) scores a copy of the weights on another
 //! backend: `flex` while CUDA inference is in doubt (BENCHMARKS.md, session 13).
 //! The dataset is rendered at the training size (no resize), with the synthetic set's default
@@ -34,7 +34,7 @@
 //! Every network starts from random weights (no ImageNet file here): never compare the
 //! numbers with the paper's.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::module::Module;
@@ -311,15 +311,41 @@ fn main() {
         other => panic!("--depth: `{other}` is not single or manydepth"),
     };
 
-    let dir = tempfile::tempdir().expect("temp dir");
-    let root = dir.path();
-    let mut synth = SynthOptions::new(root);
-    synth.drives = drives;
-    synth.frames_per_drive = frames;
-    synth.size = Some((width as usize, height as usize));
-    synth.seed = seed;
-    synth.texture = texture;
-    generate(&synth, &|_, _| {}).expect("synthetic set");
+    let render = |root: &Path| {
+        let mut synth = SynthOptions::new(root);
+        synth.drives = drives;
+        synth.frames_per_drive = frames;
+        synth.size = Some((width as usize, height as usize));
+        synth.seed = seed;
+        synth.texture = texture;
+        generate(&synth, &|_, _| {}).expect("synthetic set");
+    };
+    // With --state the set is kept in DIR/set-… and reused by a resumed run: the state pins
+    // the arguments the set depends on, and rendering is deterministic, so it is the same
+    // set; rendering it again cost ~100 s of every GPU call (session 19). It is rendered
+    // into DIR/set-….partial and renamed when whole, so a cut-off render is not reused.
+    let (_temp, root): (Option<tempfile::TempDir>, PathBuf) = if state_dir.is_empty() {
+        let temp = tempfile::tempdir().expect("temp dir");
+        render(temp.path());
+        let root = temp.path().to_path_buf();
+        (Some(temp), root)
+    } else {
+        // Named by what it depends on, so other arguments never reuse it.
+        let name = format!("set-{drives}x{frames}-{width}x{height}-seed{seed}-{texture:?}");
+        let set = Path::new(&state_dir).join(&name);
+        if !set.is_dir() {
+            let partial = Path::new(&state_dir).join(format!("{name}.partial"));
+            let _ = std::fs::remove_dir_all(&partial);
+            std::fs::create_dir_all(&partial).expect("--state: cannot create the set folder");
+            render(&partial);
+            std::fs::rename(&partial, &set)
+                .expect("--state: cannot move the rendered set into place");
+        } else {
+            eprintln!("reusing the synthetic set in {}", set.display());
+        }
+        (None, set)
+    };
+    let root = root.as_path();
 
     let base = vec![
         format!("data.path={:?}", root.display().to_string()),
