@@ -237,8 +237,9 @@ case $mode in
     # SCIPaD's multi-frame framework, student and teacher scored: issue 14's). Each saves
     # its state at every evaluation under LEARN_STATE (outside OUT_DIR: ~350 MB a run), and
     # the next call on the same warm machine goes on from there, so a curve spans calls.
-    # Each run first renders and loads its own set (~100 s on the GPU host, session 19)
-    # before its curve's clock starts: its log's `ready after N s` line says how long.
+    # A run's first call renders its set (~100 s on the GPU host, session 19) into its state
+    # folder before its curve's clock starts (`ready after N s` in its log); resumed calls
+    # reuse it.
     state=${LEARN_STATE:-/tmp/scipad-learn-state}
     common="$(learn_args ${LEARN_STEPS:-3000}) --log-every 50 --precision f32"
     for n in ${LEARN_RUNS:-scipad baseline manydepth}; do
