@@ -427,6 +427,37 @@ pub struct SequenceReport {
     pub monodepth2_snippet_ate: SnippetAte,
 }
 
+/// Where [`evaluate_checkpoint`]'s time went, in seconds (the evaluation speed of issue 12).
+/// Frames are loaded and then predicted batch by batch, one after the other.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct EvalTiming {
+    /// Frames whose depth was predicted (KITTI Raw splits; 0 for Make3D and odometry only).
+    pub depth_frames: usize,
+    /// Reading, decoding and resizing those frames (CPU threads).
+    pub load_s: f64,
+    /// The depth forward passes, disparities read back to the host.
+    pub inference_s: f64,
+    /// Reading the ground truth (Velodyne scans projected, or PNGs).
+    pub ground_truth_s: f64,
+    /// Median scaling and the metrics.
+    pub scoring_s: f64,
+    /// The whole evaluation: the checkpoint loaded, the backend checked (on a GPU, with its
+    /// kernels compiled), depth and odometry.
+    pub total_s: f64,
+}
+
+impl EvalTiming {
+    /// Depth frames per second over loading, inference, ground truth and scoring.
+    pub fn depth_frames_per_second(&self) -> f64 {
+        let s = self.load_s + self.inference_s + self.ground_truth_s + self.scoring_s;
+        if s > 0.0 {
+            self.depth_frames as f64 / s
+        } else {
+            0.0
+        }
+    }
+}
+
 /// Everything [`evaluate_checkpoint`] found.
 #[derive(Debug, Clone, Serialize)]
 pub struct CheckpointReport {
@@ -448,6 +479,7 @@ pub struct CheckpointReport {
     pub odometry: Vec<SequenceReport>,
     /// How this run's ground truth differs from KITTI's, and other caveats.
     pub notes: Vec<String>,
+    pub timing: EvalTiming,
 }
 
 impl CheckpointReport {
@@ -480,6 +512,20 @@ impl CheckpointReport {
                 }
             ));
             s.push_str(&d.format_table());
+            let t = &self.timing;
+            if t.depth_frames > 0 {
+                s.push_str(&format!(
+                "  time: {:.2} s for {} frames ({:.1} frames/s): load {:.2} s, inference {:.2} s, \
+                 ground truth {:.2} s, scoring {:.2} s\n",
+                t.load_s + t.inference_s + t.ground_truth_s + t.scoring_s,
+                t.depth_frames,
+                t.depth_frames_per_second(),
+                t.load_s,
+                t.inference_s,
+                t.ground_truth_s,
+                t.scoring_s
+            ));
+            }
         }
         if let Some(p) = &self.predictions {
             s.push_str(&format!("disparities written to {}\n", p.display()));
@@ -498,6 +544,7 @@ impl CheckpointReport {
                 q.monodepth2_snippet_ate.mean, q.monodepth2_snippet_ate.std
             ));
         }
+        s.push_str(&format!("\nevaluation took {:.1} s\n", self.timing.total_s));
         s
     }
 
@@ -788,6 +835,7 @@ pub fn evaluate_checkpoint(
             opts.checkpoint.display()
         )));
     }
+    let started = std::time::Instant::now();
     let cpu = Device::flex();
     let config_only = load_checkpoint_config(&opts.checkpoint)?;
     let backend = opts.backend.unwrap_or(config_only.run.backend);
@@ -846,6 +894,7 @@ pub fn evaluate_checkpoint(
         predictions: None,
         odometry: Vec::new(),
         notes: Vec::new(),
+        timing: EvalTiming::default(),
     };
     if let Some(found) = checked {
         report.notes.push(format!(
@@ -947,10 +996,12 @@ pub fn evaluate_checkpoint(
         let mut without_previous = 0usize;
         for start in (0..loader.len()).step_by(batch) {
             let idx: Vec<usize> = (start..(start + batch).min(loader.len())).collect();
+            let loading = std::time::Instant::now();
             let samples = idx
                 .par_iter()
                 .map(|&i| load(i))
                 .collect::<Result<Vec<_>>>()?;
+            report.timing.load_s += loading.elapsed().as_secs_f64();
             for (s, i) in samples.iter().zip(&idx) {
                 if s.id != lines[*i].to_line() {
                     return Err(EvalError::Invalid(format!(
@@ -973,9 +1024,12 @@ pub fn evaluate_checkpoint(
                 .collect();
             without_previous += previous.iter().filter(|p| p.is_none()).count();
             let k: Vec<[[f32; 4]; 4]> = samples.iter().map(|s| s.k).collect();
+            let inferring = std::time::Instant::now();
             let query = depth_query(&frames, &previous, &k, &device)?;
             preds.extend(scaled_disparities(&model, query, opts.depth_branch)?);
+            report.timing.inference_s += inferring.elapsed().as_secs_f64();
         }
+        report.timing.depth_frames = preds.len();
         if student {
             report.notes.push(format!(
                 "depth from the multi-frame student, matched against frame -1 with the \
@@ -985,7 +1039,10 @@ pub fn evaluate_checkpoint(
                 preds.len()
             ));
         }
+        let reading = std::time::Instant::now();
         let gt = export_ground_truth(source.as_ref(), lines, gt_kind)?;
+        report.timing.ground_truth_s = reading.elapsed().as_secs_f64();
+        let scoring = std::time::Instant::now();
         let depth = evaluate_depth_predictions(&preds, &gt, opts.protocol, opts.median_scaling)
             .map_err(|e| {
                 EvalError::Mismatch(format!(
@@ -994,6 +1051,7 @@ pub fn evaluate_checkpoint(
                     opts.split.display()
                 ))
             })?;
+        report.timing.scoring_s = scoring.elapsed().as_secs_f64();
         let npy = opts.out.join("disp.npy");
         write_npy_images(&npy, &preds)?;
         report.predictions = Some(npy);
@@ -1131,6 +1189,7 @@ pub fn evaluate_checkpoint(
             });
         }
     }
+    report.timing.total_s = started.elapsed().as_secs_f64();
     Ok(report)
 }
 

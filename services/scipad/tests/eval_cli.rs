@@ -437,6 +437,19 @@ fn checkpoint_evaluates_depth_and_odometry_on_the_synthetic_set() {
         let v = r["depth"]["mean"][m].as_f64().unwrap();
         assert!(v.is_finite() && v >= 0.0, "{m}: {r}");
     }
+    // Where the time went: every depth frame counted, each part measured, all within the total.
+    let timing = &r["timing"];
+    assert_eq!(timing["depth_frames"], 6, "{timing}");
+    let part = |k: &str| timing[k].as_f64().unwrap();
+    for k in ["load_s", "inference_s", "ground_truth_s", "scoring_s"] {
+        assert!(part(k) > 0.0, "{k}: {timing}");
+    }
+    let parts = part("load_s") + part("inference_s") + part("ground_truth_s") + part("scoring_s");
+    assert!(parts <= part("total_s"), "{timing}");
+    assert!(
+        t.contains("frames/s") && t.contains("evaluation took"),
+        "{t}"
+    );
     let disp = read_npy_images(d.join("out/disp.npy")).unwrap();
     assert_eq!((disp.len(), disp[0].height, disp[0].width), (6, 64, 192));
     assert!(r["synthetic"].as_bool().unwrap());
