@@ -13,7 +13,7 @@
 #     --bin scipad-worker --bin scipad --features scipad/cuda,scipad-train/cuda,scipad-dist/cuda
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
-#   benches/gpu.sh check|fast|agree|more|learn|learnset|learn16|warm|profile|eval|worker|allreduce OUT_DIR
+#   benches/gpu.sh check|fast|agree|more|learn|learnset|learn16|warm|profile|eval|worker|evalspeed|allreduce OUT_DIR
 #
 # check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
 #        the PyTorch reference at the same settings (eager, TF32 on and off).
@@ -43,6 +43,14 @@
 #          CARGO_TARGET_DIR=~/.cache/scipad/target-rel bash scripts/pack-device-bins.sh .device-bin-worker=scipad
 # eval:  CUDA inference (the validation model) against ndarray stage by stage, then the
 #        agreement of the whole training step (EVAL_TRAIN=0 skips it).
+# evalspeed: `scipad-eval checkpoint --backend cuda` end to end (frames read, decoded and
+#        resized, depth forward passes, Velodyne ground truth, metrics; issue 12) on the worker
+#        set's test drive (KITTI size), for a random-init full-size checkpoint made by one
+#        flex step; EVAL_BATCHES="1 8". Carry scipad-eval (CUDA), and scipad-worker and scipad
+#        from the CPU-only build (they only make the checkpoint and render the set):
+#          bash scripts/pack-device-bins.sh .device-bin-evalspeed=scipad-eval
+#          CARGO_TARGET_DIR=~/.cache/scipad/target-rel bash scripts/pack-device-bins.sh \
+#            .device-bin-evalspeed=scipad-worker,scipad
 # CubeCL's on-disk cache (autotune results, compiled kernels; the `persistence` feature) is
 # written to OUT_DIR/cubecl-env.tgz.NN (15 MiB pieces: the device returns files of 16 MiB at
 # most); carry the pieces back in .cubecl-env/ and the next run starts warm. Commit the newest
@@ -50,14 +58,14 @@
 # survive it): a fresh clone then starts from them.
 # Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
 set -u
-mode=${1:?check|fast|agree|more|learn|learnset|learn16|warm|profile|eval|worker|allreduce}
+mode=${1:?check|fast|agree|more|learn|learnset|learn16|warm|profile|eval|worker|evalspeed|allreduce}
 out=${2:?OUT_DIR}
 work=/tmp/scipad-gpu
 bin=/tmp/scipad-bin
 mkdir -p "$out" "$work" "$bin"
 here=$(cd "$(dirname "$0")/.." && pwd)
 cd "$here"
-for b in train_step learning backend_agreement step_profile shm_transport allreduce scipad-decode scipad-worker scipad; do
+for b in train_step learning backend_agreement step_profile shm_transport allreduce scipad-decode scipad-worker scipad-eval scipad; do
   # carried per mode (the 64 MiB limit): .device-bin/ or .device-bin-<mode>/
   src=$(ls .device-bin*/$b.xz 2>/dev/null | head -1)
   [ -n "$src" ] || continue
@@ -210,6 +218,22 @@ case $mode in
         --set data.intrinsics=calibration --set run.log_every=10 --set run.checkpoint_every=0 \
         ${WORKER_SET:+--set $WORKER_SET}
       grep -h "data_wait" "$work/worker-cuda-decoders-$k.log" | grep -v "step timing" | tail -4 | cut -c1-400 | tee -a "$summary"
+    done
+    ;;
+  evalspeed)
+    data=$work/synth
+    [ -d "$data" ] || worker_set
+    store=$work/evalspeed-store
+    ck=$store/runs/evalspeed/checkpoints/0000000001
+    [ -d "$ck" ] || run evalspeed-checkpoint 300 $bin/scipad-worker --backend flex --data "$data" \
+      --max-steps 1 --store "$store" --name evalspeed --batch-size 1 --decoders 0 --no-progress \
+      --set data.intrinsics=calibration --set run.checkpoint_every=0
+    for b in ${EVAL_BATCHES:-1 8}; do
+      run evalspeed-cuda-b$b $budget $bin/scipad-eval checkpoint --ckpt "$ck" --data "$data" \
+        --split synth --kind depth --backend ${EVAL_BACKEND:-cuda} --batch-size $b --out "$work/evalspeed-out-$b" \
+        --json "$work/evalspeed-cuda-b$b.full.json"
+      python3 -c 'import json, sys; r = json.load(open(sys.argv[1])); t = r["timing"]; print("batch", sys.argv[2], "timing", json.dumps(t), "depth frames/s %.2f" % (t["depth_frames"] / max(1e-9, t["load_s"] + t["inference_s"] + t["ground_truth_s"] + t["scoring_s"])), "abs_rel", r["depth"]["mean"]["abs_rel"])' \
+        "$work/evalspeed-cuda-b$b.full.json" $b 2>&1 | tee -a "$summary"
     done
     ;;
   learn)
