@@ -232,7 +232,7 @@ case $mode in
       run evalspeed-cuda-b$b $budget $bin/scipad-eval checkpoint --ckpt "$ck" --data "$data" \
         --split synth --kind depth --backend ${EVAL_BACKEND:-cuda} --batch-size $b --out "$work/evalspeed-out-$b" \
         --json "$work/evalspeed-cuda-b$b.full.json"
-      python3 -c 'import json, sys; r = json.load(open(sys.argv[1])); t = r["timing"]; print("batch", sys.argv[2], "timing", json.dumps(t), "depth frames/s %.2f" % (t["depth_frames"] / max(1e-9, t["load_s"] + t["inference_s"] + t["ground_truth_s"] + t["scoring_s"])), "abs_rel", r["depth"]["mean"]["abs_rel"])' \
+      python3 -c 'import json, sys; r = json.load(open(sys.argv[1])); t = r["timing"]; print("batch", sys.argv[2], "timing", json.dumps(t), "depth frames/s %.2f" % (t["depth_frames"] / max(1e-9, sum(t[k] for k in ("load_s", "inference_s", "ground_truth_s", "scoring_s")))), "abs_rel", r["depth"]["mean"]["abs_rel"])' \
         "$work/evalspeed-cuda-b$b.full.json" $b 2>&1 | tee -a "$summary"
     done
     ;;

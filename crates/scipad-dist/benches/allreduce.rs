@@ -138,6 +138,32 @@ async fn ring(world: usize) -> Vec<RingMember> {
     members
 }
 
+/// One member's seconds for each of `reps` all-reduces of `len` floats, after one warm-up.
+async fn time_member(m: RingMember, len: usize, reps: usize) -> Vec<f64> {
+    let mut data = vec![0.5f32; len];
+    let mut times = Vec::new();
+    for step in 0..=reps as u64 {
+        let t = Instant::now();
+        m.all_reduce_sum(step, &mut data).await.unwrap();
+        if step > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    times
+}
+
+/// The mean over repetitions of the slowest member's time: an all-reduce ends when its last
+/// member's does.
+fn mean_of_slowest(per_member: impl IntoIterator<Item = Vec<f64>>, reps: usize) -> f64 {
+    let mut worst = vec![0.0f64; reps];
+    for times in per_member {
+        for (w, x) in worst.iter_mut().zip(times) {
+            *w = w.max(x);
+        }
+    }
+    worst.iter().sum::<f64>() / reps as f64
+}
+
 /// Mean seconds per all-reduce of `len` floats over `reps` repetitions (after one warm-up),
 /// the buffer split into `stripes` contiguous parts, each all-reduced by its own ring (its
 /// own servers and connections) at the same time: what striping every link over several
@@ -152,29 +178,16 @@ async fn time_all_reduce(world: usize, len: usize, reps: usize, stripes: usize) 
         .enumerate()
         .flat_map(|(s, members)| {
             let part = (s + 1) * len / stripes - s * len / stripes;
-            members.into_iter().map(move |m| {
-                tokio::spawn(async move {
-                    let mut data = vec![0.5f32; part];
-                    let mut times = Vec::new();
-                    for step in 0..=reps as u64 {
-                        let t = Instant::now();
-                        m.all_reduce_sum(step, &mut data).await.unwrap();
-                        if step > 0 {
-                            times.push(t.elapsed().as_secs_f64());
-                        }
-                    }
-                    times
-                })
-            })
+            members
+                .into_iter()
+                .map(move |m| tokio::spawn(time_member(m, part, reps)))
         })
         .collect();
-    let mut worst = vec![0.0f64; reps];
+    let mut per_member = Vec::new();
     for t in tasks {
-        for (w, x) in worst.iter_mut().zip(t.await.unwrap()) {
-            *w = w.max(x);
-        }
+        per_member.push(t.await.unwrap());
     }
-    worst.iter().sum::<f64>() / reps as f64
+    mean_of_slowest(per_member, reps)
 }
 
 /// The same as [`time_all_reduce`] with one stripe, but each member on a runtime of its own
@@ -227,27 +240,12 @@ fn time_all_reduce_per_member(world: usize, len: usize, reps: usize) -> f64 {
                     )
                     .await
                     .unwrap();
-                    let mut data = vec![0.5f32; len];
-                    let mut times = Vec::new();
-                    for step in 0..=reps as u64 {
-                        let t = Instant::now();
-                        m.all_reduce_sum(step, &mut data).await.unwrap();
-                        if step > 0 {
-                            times.push(t.elapsed().as_secs_f64());
-                        }
-                    }
-                    times
+                    time_member(m, len, reps).await
                 })
             })
         })
         .collect();
-    let mut worst = vec![0.0f64; reps];
-    for t in threads {
-        for (w, x) in worst.iter_mut().zip(t.join().unwrap()) {
-            *w = w.max(x);
-        }
-    }
-    worst.iter().sum::<f64>() / reps as f64
+    mean_of_slowest(threads.into_iter().map(|t| t.join().unwrap()), reps)
 }
 
 fn main() {

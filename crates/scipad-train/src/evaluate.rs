@@ -447,9 +447,14 @@ pub struct EvalTiming {
 }
 
 impl EvalTiming {
-    /// Depth frames per second over loading, inference, ground truth and scoring.
+    /// Seconds of the depth evaluation: loading, inference, ground truth and scoring.
+    pub fn depth_s(&self) -> f64 {
+        self.load_s + self.inference_s + self.ground_truth_s + self.scoring_s
+    }
+
+    /// Depth frames per second over [`EvalTiming::depth_s`].
     pub fn depth_frames_per_second(&self) -> f64 {
-        let s = self.load_s + self.inference_s + self.ground_truth_s + self.scoring_s;
+        let s = self.depth_s();
         if s > 0.0 {
             self.depth_frames as f64 / s
         } else {
@@ -515,16 +520,16 @@ impl CheckpointReport {
             let t = &self.timing;
             if t.depth_frames > 0 {
                 s.push_str(&format!(
-                "  time: {:.2} s for {} frames ({:.1} frames/s): load {:.2} s, inference {:.2} s, \
-                 ground truth {:.2} s, scoring {:.2} s\n",
-                t.load_s + t.inference_s + t.ground_truth_s + t.scoring_s,
-                t.depth_frames,
-                t.depth_frames_per_second(),
-                t.load_s,
-                t.inference_s,
-                t.ground_truth_s,
-                t.scoring_s
-            ));
+                    "  time: {:.2} s for {} frames ({:.1} frames/s): load {:.2} s, \
+                     inference {:.2} s, ground truth {:.2} s, scoring {:.2} s\n",
+                    t.depth_s(),
+                    t.depth_frames,
+                    t.depth_frames_per_second(),
+                    t.load_s,
+                    t.inference_s,
+                    t.ground_truth_s,
+                    t.scoring_s
+                ));
             }
         }
         if let Some(p) = &self.predictions {
