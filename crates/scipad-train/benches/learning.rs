@@ -7,8 +7,11 @@
 //!     [--height 64] [--width 192] \
 //!     [--batch 8] [--steps 2000] [--lr 1e-4] [--eval-every 250] [--drives 4] [--frames 60] \
 //!     [--seed 0] [--precision f32|bf16|f16] [--texture rich|smooth] [--eval-backend NAME] \
-//!     [--json FILE] [--state DIR]
+//!     [--json FILE] [--state DIR] [--set KEY=VALUE ...]
 //! ```
+//! `--set` overrides one configuration key after the bench's own (the same syntax as
+//! scipad-worker's `--set`), e.g. `--set loss.triplet_weight=0` to switch off one part of
+//! the framework's objective.
 //! `--state DIR` saves the weights, Adam's state and the curve so far at every evaluation
 //! and, when DIR holds them, goes on from there: one curve over several of the GPU
 //! machine's 10-minute calls. The same arguments must be given again (the batches of the
@@ -67,6 +70,15 @@ fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
                 .unwrap_or_else(|_| panic!("{name}: cannot parse {v}"))
         })
         .unwrap_or(default)
+}
+
+/// Every value of a repeatable option (`--set KEY=VALUE --set ...`).
+fn args_all(name: &str) -> Vec<String> {
+    let args: Vec<String> = std::env::args().collect();
+    args.windows(2)
+        .filter(|w| w[0] == name)
+        .map(|w| w[1].clone())
+        .collect()
 }
 
 fn flag(name: &str) -> bool {
@@ -366,6 +378,7 @@ fn main() {
         format!("data.semantic_labels={}", depth_kind == "manydepth"),
     ];
     let mut train_cfg = base;
+    train_cfg.extend(args_all("--set"));
     train_cfg.push(format!(
         "data.split={:?}",
         root.join("splits/synth/train_files.txt")
@@ -493,15 +506,27 @@ fn main() {
     while trainer.step < steps {
         let (item, _) = source.next_batch().expect("the epochs never end");
         let (_, batch) = item.unwrap_or_else(|e| panic!("{e}"));
-        last_loss = trainer
+        let m = trainer
             .train_step(batch, lr)
-            .unwrap_or_else(|e| panic!("{e}"))
-            .loss;
+            .unwrap_or_else(|e| panic!("{e}"));
+        last_loss = m.loss;
         loss_sum += last_loss as f64;
         loss_n += 1;
         if log_every > 0 && trainer.step % log_every == 0 {
+            // The terms too: which one moves is what a diverging run needs to show.
+            let terms = if depth_kind == "manydepth" {
+                format!(
+                    " (photometric {:.4}, consistency {:.4}, triplet {:.4}, smoothness {:.4}, automasked {:.3}, multi-frame share {:.3})",
+                    m.photometric, m.consistency, m.triplet, m.smoothness, m.automask_fraction, m.multi_frame_fraction
+                )
+            } else {
+                format!(
+                    " (photometric {:.4}, smoothness {:.5}, automasked {:.3})",
+                    m.photometric, m.smoothness, m.automask_fraction
+                )
+            };
             eprintln!(
-                "step {} loss {last_loss:.5} at {:.1} s ({:.1} s since the process started)",
+                "step {} loss {last_loss:.5}{terms} at {:.1} s ({:.1} s since the process started)",
                 trainer.step,
                 started.elapsed().as_secs_f64(),
                 process_started.elapsed().as_secs_f64()
