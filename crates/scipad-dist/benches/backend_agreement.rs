@@ -6,6 +6,9 @@
 //!     [--backend cuda] [--reference ndarray] [--pose scipad|baseline] [--size full|tiny] \
 //!     [--height 96] [--width 320] [--batch 2] [--set key=value]... [--eval-only] [--json FILE]
 //! ```
+//! SCIPaD's multi-frame framework: `--set model.depth="manydepth" --set
+//! loss.preset="scipad_release" --set loss.matching_augmentation=false` (the augmentations
+//! draw from each backend's own random stream).
 //! The reference trainer builds the weights (seeded); the other loads them byte for byte.
 //! Auto-masking's tie-breaking noise is turned off (each backend has its own random stream).
 //! Reports, per quantity, the relative error `‖a − b‖₂ / ‖a‖₂` and the largest element-wise
@@ -180,6 +183,14 @@ fn main() {
                 ma.automask_fraction,
                 mc.automask_fraction,
             ),
+            // The multi-frame framework's terms (0 on both for the Monodepth2 objective).
+            ("consistency", ma.consistency, mc.consistency),
+            ("triplet", ma.triplet, mc.triplet),
+            (
+                "multi_frame_fraction",
+                ma.multi_frame_fraction,
+                mc.multi_frame_fraction,
+            ),
         ] {
             row(name, compare(&[x], &[y]));
         }
@@ -210,6 +221,9 @@ fn main() {
                 grad_only(&mc_.depth.decoder, &gc),
                 &mut row,
             );
+            if let (Some(x), Some(y)) = (&ma_.multi, &mc_.multi) {
+                part("multi", grad_only(x, &ga), grad_only(y, &gc), &mut row);
+            }
             match (&ma_.pose, &mc_.pose) {
                 (PoseNet::Scipad(x), PoseNet::Scipad(y)) => {
                     if let (Some(p), Some(q)) = (&x.semantic, &y.semantic) {
