@@ -22,7 +22,9 @@
 # learn: the learning benchmark at 192x640, f32: SCIPaD PoseNet + DepthNet, SCIPaD PoseNet in
 #        SCIPaD's multi-frame framework (student and teacher scored), baseline PoseNet.
 # learnset: scipad, baseline and manydepth learning runs at once, resumable across calls
-#        (LEARN_RUNS, LEARN_STATE, LEARN_STEPS).
+#        (LEARN_RUNS, LEARN_STATE, LEARN_STEPS); manydepth-notriplet, manydepth-noautomask and
+#        manydepth-md are the framework without the triplet loss, without auto-masking and
+#        with ManyDepth's own objective.
 # learn16: SCIPaD PoseNet + DepthNet in bf16, and with the unfrozen flow backbone.
 #        LEARN_EVAL_BACKEND=flex scores a CPU copy of the weights (CUDA inference returned
 #        negative depths in session 13); LEARN_STEPS, LEARN_EVAL_EVERY, LEARN_TIMEOUT.
@@ -271,6 +273,13 @@ case $mode in
         scipad) args="--pose scipad" ;;
         baseline) args="--pose baseline" ;;
         manydepth) args="--pose scipad --depth manydepth" ;;
+        # The framework without TriDepth's triplet term, or with ManyDepth's own objective:
+        # which part makes the framework diverge on CUDA (session 20).
+        manydepth-notriplet) args="--pose scipad --depth manydepth --set loss.triplet_weight=0 --set data.semantic_labels=false" ;;
+        # Without auto-masking: on the CPU (64x192, full size) the framework learnt only so
+        # (BENCHMARKS.md, session 20).
+        manydepth-noautomask) args="--pose scipad --depth manydepth --set loss.automask=false" ;;
+        manydepth-md) args="--pose scipad --depth manydepth --set loss.preset=\"manydepth\" --set data.semantic_labels=false" ;;
         *) echo "LEARN_RUNS: unknown run $n" | tee -a "$summary"; continue ;;
       esac
       run learn-$n-f32 $budget $bin/learning $args --state $state/$n $common &

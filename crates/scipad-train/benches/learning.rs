@@ -514,10 +514,12 @@ fn main() {
         loss_n += 1;
         if log_every > 0 && trainer.step % log_every == 0 {
             // The terms too: which one moves is what a diverging run needs to show.
-            let terms = if depth_kind == "manydepth" {
+            let terms = if let Some(multi) = &trainer.model().multi {
+                // The cost volume's range follows the teacher's depth: where its scale goes.
+                let bins = multi.depth_bin_tracker();
                 format!(
-                    " (photometric {:.4}, consistency {:.4}, triplet {:.4}, smoothness {:.4}, automasked {:.3}, multi-frame share {:.3})",
-                    m.photometric, m.consistency, m.triplet, m.smoothness, m.automask_fraction, m.multi_frame_fraction
+                    " (photometric {:.4}, consistency {:.4}, triplet {:.4}, smoothness {:.4}, automasked {:.3}, multi-frame share {:.3}, depth bins {:.2}-{:.1} m)",
+                    m.photometric, m.consistency, m.triplet, m.smoothness, m.automask_fraction, m.multi_frame_fraction, bins.min_depth, bins.max_depth
                 )
             } else {
                 format!(
