@@ -24,7 +24,7 @@
 # learnset: scipad, baseline and manydepth learning runs at once, resumable across calls
 #        (LEARN_RUNS, LEARN_STATE, LEARN_STEPS); manydepth-notriplet, manydepth-noautomask and
 #        manydepth-md are the framework without the triplet loss, without auto-masking and
-#        with ManyDepth's own objective.
+#        with ManyDepth's own objective; scipad-noautomask the single DepthNet without it.
 # learn16: SCIPaD PoseNet + DepthNet in bf16, and with the unfrozen flow backbone.
 #        LEARN_EVAL_BACKEND=flex scores a CPU copy of the weights (CUDA inference returned
 #        negative depths in session 13); LEARN_STEPS, LEARN_EVAL_EVERY, LEARN_TIMEOUT.
@@ -273,12 +273,15 @@ case $mode in
         scipad) args="--pose scipad" ;;
         baseline) args="--pose baseline" ;;
         manydepth) args="--pose scipad --depth manydepth" ;;
-        # The framework without TriDepth's triplet term, or with ManyDepth's own objective:
-        # which part makes the framework diverge on CUDA (session 20).
+        # The framework's parts switched off one at a time: it diverged on CUDA with all of
+        # them (session 20). Without TriDepth's triplet term:
         manydepth-notriplet) args="--pose scipad --depth manydepth --set loss.triplet_weight=0 --set data.semantic_labels=false" ;;
         # Without auto-masking: on the CPU (64x192, full size) the framework learnt only so
         # (BENCHMARKS.md, session 20).
         manydepth-noautomask) args="--pose scipad --depth manydepth --set loss.automask=false" ;;
+        # ... and the single DepthNet likewise, for issue 14's comparison on equal terms.
+        scipad-noautomask) args="--pose scipad --set loss.automask=false" ;;
+        # With ManyDepth's own objective (smoothness, mean over scales, no triplet loss):
         manydepth-md) args="--pose scipad --depth manydepth --set loss.preset=\"manydepth\" --set data.semantic_labels=false" ;;
         *) echo "LEARN_RUNS: unknown run $n" | tee -a "$summary"; continue ;;
       esac
