@@ -267,8 +267,11 @@ case $mode in
     # folder before its curve's clock starts (`ready after N s` in its log); resumed calls
     # reuse it.
     state=${LEARN_STATE:-/tmp/scipad-learn-state}
-    common="$(learn_args ${LEARN_STEPS:-3000}) --log-every 50 --precision f32"
+    common="$(learn_args ${LEARN_STEPS:-3000}) --log-every 50"
     for n in ${LEARN_RUNS:-scipad baseline manydepth}; do
+      # NAME-bf16 is run NAME in bf16 mixed precision (issue 4: does its curve follow f32?).
+      prec=f32
+      case $n in *-bf16) prec=bf16; n=${n%-bf16} ;; esac
       case $n in
         scipad) args="--pose scipad" ;;
         baseline) args="--pose baseline" ;;
@@ -285,15 +288,16 @@ case $mode in
         manydepth-md) args="--pose scipad --depth manydepth --set loss.preset=\"manydepth\" --set data.semantic_labels=false" ;;
         *) echo "LEARN_RUNS: unknown run $n" | tee -a "$summary"; continue ;;
       esac
-      run learn-$n-f32 $budget $bin/learning $args --state $state/$n $common &
+      [ $prec = f32 ] || n=$n-$prec
+      run learn-$n $budget $bin/learning $args --precision $prec --state $state/$n $common &
     done
     # With the scipad binary carried too, the worker mode's set is rendered meanwhile, on
     # the cores the runs leave idle (on a warm machine /tmp survives to the next call).
     [ -d "$work/synth" ] || [ ! -x $bin/scipad ] || { (renice -n 19 $BASHPID >/dev/null; worker_set) & }
     wait
     for n in ${LEARN_RUNS:-scipad baseline manydepth}; do
-      grep -h '^{"step"\|NaN\|skipped\|resumed\|panicked' "$work/learn-$n-f32.log" | tail -14 | cut -c1-330 | sed "s/^/$n: /" | tee -a "$summary"
-      grep -h '^step ' "$work/learn-$n-f32.log" | tail -1 | sed "s/^/$n: /" | tee -a "$summary"
+      grep -h '^{"step"\|NaN\|skipped\|resumed\|panicked' "$work/learn-$n.log" | tail -14 | cut -c1-330 | sed "s/^/$n: /" | tee -a "$summary"
+      grep -h '^step ' "$work/learn-$n.log" | tail -1 | sed "s/^/$n: /" | tee -a "$summary"
     done
     ;;
   learn16)
