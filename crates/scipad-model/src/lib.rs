@@ -15,3 +15,4 @@ pub mod pose_scipad;
 pub mod precision;
 pub mod pretrained;
 pub mod resnet;
+pub mod sync_bn;

@@ -14,6 +14,7 @@
 //! β = 0, as torchvision and Monodepth2 do.
 
 use crate::precision::conv2d;
+use crate::sync_bn::batch_norm;
 use burn::config::Config;
 use burn::module::{Initializer, Module};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -369,13 +370,13 @@ impl ResidualBlock {
     /// frozen branch does this on each layer's last block).
     pub fn forward(&self, x: Tensor<4>, final_relu: bool) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some((conv, bn)) => bn.forward(conv2d(conv, x.clone())),
+            Some((conv, bn)) => batch_norm(bn, conv2d(conv, x.clone())),
             None => x.clone(),
         };
-        let out = relu(self.bn1.forward(conv2d(&self.conv1, x)));
-        let out = self.bn2.forward(conv2d(&self.conv2, out));
+        let out = relu(batch_norm(&self.bn1, conv2d(&self.conv1, x)));
+        let out = batch_norm(&self.bn2, conv2d(&self.conv2, out));
         let out = match (&self.conv3, &self.bn3) {
-            (Some(conv3), Some(bn3)) => bn3.forward(conv2d(conv3, relu(out))),
+            (Some(conv3), Some(bn3)) => batch_norm(bn3, conv2d(conv3, relu(out))),
             _ => out,
         };
         let out = out + identity;
@@ -495,7 +496,7 @@ impl ResnetEncoder {
         } else {
             x
         };
-        relu(self.bn1.forward(conv2d(&self.conv1, x)))
+        relu(batch_norm(&self.bn1, conv2d(&self.conv1, x)))
     }
 
     /// Residual layer `layer` (1..=4) alone; layer 1 expects the max-pooled stem.

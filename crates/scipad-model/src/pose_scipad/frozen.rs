@@ -24,6 +24,7 @@
 //!   ResNet is unchanged.
 
 use crate::precision::conv2d;
+use crate::sync_bn::batch_norm;
 use burn::module::Module;
 use burn::tensor::activation::relu;
 use burn::tensor::Tensor;
@@ -148,7 +149,7 @@ impl FrozenFeatureBranch {
         } else {
             image
         };
-        let x = relu(encoder.bn1.forward(conv2d(&encoder.conv1, x))); // [B, w, H/2, W/2]
+        let x = relu(batch_norm(&encoder.bn1, conv2d(&encoder.conv1, x))); // [B, w, H/2, W/2]
         let mut x = encoder.maxpool.forward(x); // [B, w, H/4, W/4]
         let layers: [&[ResidualBlock]; 3] = [
             &encoder.layer1,
@@ -187,13 +188,13 @@ impl FrozenFeatureBranch {
 /// `[B, in, h, w]` -> `[B, out, h / stride, w / stride]`
 fn block_without_relus(block: &ResidualBlock, x: Tensor<4>) -> Tensor<4> {
     let identity = match &block.downsample {
-        Some((conv, bn)) => bn.forward(conv2d(conv, x.clone())),
+        Some((conv, bn)) => batch_norm(bn, conv2d(conv, x.clone())),
         None => x.clone(),
     };
-    let out = block.bn1.forward(conv2d(&block.conv1, x));
-    let out = block.bn2.forward(conv2d(&block.conv2, out));
+    let out = batch_norm(&block.bn1, conv2d(&block.conv1, x));
+    let out = batch_norm(&block.bn2, conv2d(&block.conv2, out));
     let out = match (&block.conv3, &block.bn3) {
-        (Some(conv3), Some(bn3)) => bn3.forward(conv2d(conv3, out)),
+        (Some(conv3), Some(bn3)) => batch_norm(bn3, conv2d(conv3, out)),
         _ => out,
     };
     out + identity
