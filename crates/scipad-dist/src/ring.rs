@@ -356,6 +356,27 @@ impl RingMember {
     /// Sums `data` over all ranks in place (every rank passes a buffer of the same length).
     /// `step` tags the traffic, so chunks of another step are an error, never mixed in.
     pub async fn all_reduce_sum(&self, step: u64, data: &mut [f32]) -> Result<AllReduceStats> {
+        self.all_reduce(step, data, true).await
+    }
+
+    /// [`Self::all_reduce_sum`] of a step's synchronised-BatchNorm statistics: `tag` must
+    /// differ from every step number and from the step's other tags. These do not end the
+    /// first all-reduce's patience: the first step's later layers may still be compiling
+    /// their kernels on another replica.
+    pub async fn all_reduce_statistics(
+        &self,
+        tag: u64,
+        data: &mut [f32],
+    ) -> Result<AllReduceStats> {
+        self.all_reduce(tag, data, false).await
+    }
+
+    async fn all_reduce(
+        &self,
+        step: u64,
+        data: &mut [f32],
+        gradient: bool,
+    ) -> Result<AllReduceStats> {
         let started = Instant::now();
         let n = self.world;
         if n == 1 {
@@ -458,7 +479,9 @@ impl RingMember {
             Ok(Ok(_)) => {}
             other => return Err(self.send_failed(other)),
         }
-        self.reduced.store(true, Ordering::SeqCst);
+        if gradient {
+            self.reduced.store(true, Ordering::SeqCst);
+        }
         Ok(AllReduceStats {
             seconds: started.elapsed().as_secs_f64(),
             bytes_sent,
@@ -509,5 +532,80 @@ impl RingMember {
             (self.rank + 1) % self.world,
             self.next_address
         ))
+    }
+}
+
+/// Synchronised BatchNorm's statistics summed over the ring (`model.batch_norm = "sync"`):
+/// the [`ReplicaSum`] a worker opens its step's [`scipad_model::sync_bn::scope`] with.
+///
+/// Each call is one small all-reduce, tagged with the step and its place in the step (the
+/// top bit keeps the tags apart from the gradients' step numbers), so a replica whose layers
+/// came in another order fails with the tags in the error instead of mixing two layers'
+/// sums. A failure is kept and the step's later calls return at once;
+/// [`RingStatistics::finish_step`] reports it.
+pub struct RingStatistics {
+    ring: Arc<RingMember>,
+    runtime: tokio::runtime::Handle,
+    step: AtomicU64,
+    calls: AtomicU64,
+    seconds: std::sync::Mutex<f64>,
+    failure: std::sync::Mutex<Option<DistError>>,
+}
+
+/// Marks a statistics tag: `STATISTICS_TAG | step << 20 | call`.
+pub const STATISTICS_TAG: u64 = 1 << 63;
+
+impl RingStatistics {
+    pub fn new(ring: Arc<RingMember>, runtime: tokio::runtime::Handle) -> Arc<Self> {
+        Arc::new(RingStatistics {
+            ring,
+            runtime,
+            step: AtomicU64::new(0),
+            calls: AtomicU64::new(0),
+            seconds: std::sync::Mutex::new(0.0),
+            failure: std::sync::Mutex::new(None),
+        })
+    }
+
+    /// Starts counting the calls of `step` (before its forward pass).
+    pub fn begin_step(&self, step: u64) {
+        self.step.store(step, Ordering::SeqCst);
+        self.calls.store(0, Ordering::SeqCst);
+        *self.seconds.lock().unwrap() = 0.0;
+        *self.failure.lock().unwrap() = None;
+    }
+
+    /// After the step's backward pass: its number of all-reduces and their time, or the
+    /// first failure.
+    pub fn finish_step(&self) -> Result<(u64, f64)> {
+        if let Some(e) = self.failure.lock().unwrap().take() {
+            return Err(e);
+        }
+        Ok((
+            self.calls.load(Ordering::SeqCst),
+            *self.seconds.lock().unwrap(),
+        ))
+    }
+}
+
+impl scipad_model::sync_bn::ReplicaSum for RingStatistics {
+    fn sum(&self, values: &mut [f32]) {
+        if self.failure.lock().unwrap().is_some() {
+            return;
+        }
+        let call = self.calls.fetch_add(1, Ordering::SeqCst);
+        let step = self.step.load(Ordering::SeqCst);
+        let tag = STATISTICS_TAG | (step << 20) | (call & ((1 << 20) - 1));
+        match self
+            .runtime
+            .block_on(self.ring.all_reduce_statistics(tag, values))
+        {
+            Ok(stats) => *self.seconds.lock().unwrap() += stats.seconds,
+            Err(e) => {
+                *self.failure.lock().unwrap() = Some(DistError::Ring(format!(
+                    "synchronised BatchNorm, step {step}, all-reduce {call} of the step: {e}"
+                )))
+            }
+        }
     }
 }

@@ -24,7 +24,7 @@ use scipad_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use scipad_train::backend::open_device;
 use scipad_train::batch_source::{BatchSource, Decoders, SourcePlan, WaitStats};
 use scipad_train::checkpoint::{CheckpointFailures, CheckpointSink};
-use scipad_train::config::{BackendKind, TrainConfig};
+use scipad_train::config::{BackendKind, BatchNormMode, TrainConfig};
 use scipad_train::trainer::{
     open_training_data, CheckpointState, RunInfo, StepReport, TrainObserver, Trainer,
     TrainerSnapshot,
@@ -37,7 +37,7 @@ use crate::flat::{
     flatten, gradient_device, parameter_checksum, running_statistics, set_running_statistics,
     sync_running_statistics, unflatten, FlatGradients,
 };
-use crate::ring::{connect_channel, RingInbox, RingMember};
+use crate::ring::{connect_channel, RingInbox, RingMember, RingStatistics};
 use crate::security::{AuthChannel, Security};
 use crate::CODE_VERSION;
 use scipad_telemetry::metrics;
@@ -617,6 +617,17 @@ fn train_generation(
     ring.newest_generation = newest.clone();
     ring.receive_timeout = options.allreduce_timeout;
     ring.first_receive_timeout = options.first_allreduce_timeout;
+    let ring = Arc::new(ring);
+    // Synchronised BatchNorm sums each layer's statistics over the ring inside the forward
+    // and backward passes, so every replica must run its one batch at the same time: a
+    // worker holding a lost worker's data ranks computes them one after another and cannot.
+    let statistics = (config.model.batch_norm == BatchNormMode::Sync && world > 1)
+        .then(|| RingStatistics::new(ring.clone(), rt.handle().clone()));
+    if statistics.is_some() && data_ranks.len() > 1 {
+        return Err(DistError::RunFailed(format!(
+            "model.batch_norm = \"sync\" needs one data rank per worker, and rank {rank} was handed data ranks {data_ranks:?} after a worker was lost: restart the run from its last checkpoint (--resume) with all {data_world} workers, or train with model.batch_norm = \"batch\""
+        )));
+    }
 
     // Rank 0 writes the checkpoints (its --store), with retention after each.
     let sink = if rank == 0 {
@@ -686,6 +697,7 @@ fn train_generation(
             let mut snippets = 0;
             let mut losses = Vec::with_capacity(data_ranks.len());
             let mut device = None;
+            let mut statistics_seconds = 0.0;
             for (i, &data_rank) in data_ranks.iter().enumerate() {
                 if i > 0 {
                     // Each data rank starts from the step's running state, as its own replica
@@ -703,7 +715,24 @@ fn train_generation(
                 }
                 waited += wait.as_secs_f64();
                 snippets += batch.indices.len();
-                let (grads, metrics) = trainer.gradients(batch)?;
+                let (grads, metrics) = match &statistics {
+                    None => trainer.gradients(batch)?,
+                    Some(sync) => {
+                        sync.begin_step(lease.step);
+                        let scope = scipad_model::sync_bn::scope(sync.clone());
+                        let out = trainer.gradients(batch);
+                        drop(scope);
+                        let (calls, seconds) = sync.finish_step()?;
+                        statistics_seconds += seconds;
+                        tracing::debug!(
+                            step = lease.step,
+                            calls,
+                            seconds,
+                            "BatchNorm statistics synchronised"
+                        );
+                        out?
+                    }
+                };
                 let model = trainer.model();
                 sync_running_statistics(model);
                 device = Some(gradient_device(model, &grads).ok_or_else(|| {
@@ -755,7 +784,7 @@ fn train_generation(
                         smoothness: metrics.smoothness as f64,
                     }),
                     step_seconds: secs,
-                    allreduce_seconds: stats.seconds,
+                    allreduce_seconds: stats.seconds + statistics_seconds,
                     data_wait_seconds: waited,
                     images_per_second,
                     parameter_checksum: checksum.clone(),

@@ -242,6 +242,10 @@ pub enum BatchNormMode {
     /// Normalise with the running statistics and leave them alone (evaluation mode);
     /// gamma and beta still train.
     Running,
+    /// Synchronised BatchNorm: the batch statistics of every replica's batch together
+    /// (PyTorch's `SyncBatchNorm`), two small all-reduces per layer and step. One process
+    /// alone trains as `batch`.
+    Sync,
 }
 
 /// Which dataset reader (`auto` detects it from the folder).

@@ -306,9 +306,42 @@ fn two_workers_with_batch_b_match_one_worker_with_batch_2b_in_the_multi_frame_fr
     );
 }
 
+/// Synchronised BatchNorm in training mode: the two replicas' statistics are the whole
+/// batch's, so 2 × batch 2 must match 1 × batch 4 with BatchNorm on batch statistics (which
+/// per-replica statistics, `batch`, do not: see ARCHITECTURE.md for the measured gap).
+#[test]
+fn two_workers_with_synchronised_batch_norm_match_one_worker_with_the_whole_batch() {
+    let (differ, moved) = split_against_whole(&["--set", "model.batch_norm=\"sync\""]);
+    // Measured 5.6e-4 of a step (session 21).
+    assert!(
+        differ < 1e-2 * moved,
+        "synchronised: split differs by {differ:e}, one step moves {moved:e}"
+    );
+    // Not vacuous: with per-replica statistics the same split is 0.38 of a step off.
+    let (differ, moved) = split_against_whole(&["--set", "model.batch_norm=\"batch\""]);
+    assert!(
+        differ > 0.1 * moved,
+        "per-replica statistics: split differs by only {differ:e}, one step moves {moved:e}"
+    );
+}
+
 /// Runs 3 SGD steps as 2 workers × batch 2 and as 1 worker × batch 4 and compares the
 /// weights, relative to one step's size, against `bound`.
 fn batch_split_matches_whole(extra: &[&str], bound: f64) {
+    let (differ, moved) = split_against_whole(extra);
+    // A wrongly scaled or missing gradient part differs by the order of a step (ratio ~1).
+    // float32 summation order (and per-pixel minimum / auto-mask ties it can flip) stay far
+    // below: measured 1.8e-3 of a step with the rich synthetic textures (session 5), 100x
+    // under this bound and 500x under a real fault.
+    assert!(
+        differ < bound * moved,
+        "split differs by {differ:e}, one step moves {moved:e}"
+    );
+}
+
+/// 3 SGD steps as 2 workers × batch 2 and as 1 worker × batch 4: how far apart the weights
+/// (and buffers) end, and how far one step moves them.
+fn split_against_whole(extra: &[&str]) -> (f64, f64) {
     let dir = tempfile::tempdir().unwrap();
     synth(dir.path(), 10);
     // SGD (Adam would hide a wrongly scaled gradient), BatchNorm on its running statistics,
@@ -378,14 +411,6 @@ fn batch_split_matches_whole(extra: &[&str], bound: f64) {
         moved > 1e-4,
         "SGD barely moved the weights ({moved:e}): the check would be vacuous"
     );
-    // A wrongly scaled or missing gradient part differs by the order of a step (ratio ~1).
-    // float32 summation order (and per-pixel minimum / auto-mask ties it can flip) stay far
-    // below: measured 1.8e-3 of a step with the rich synthetic textures (session 5), 100x
-    // under this bound and 500x under a real fault.
-    assert!(
-        differ < bound * moved,
-        "split differs by {differ:e}, one step moves {moved:e}"
-    );
     let range = |name: &str| {
         checkpoint_model(&store, name, 3)
             .multi
@@ -400,6 +425,7 @@ fn batch_split_matches_whole(extra: &[&str], bound: f64) {
             "the replicas' range {s:?} is not the whole batch's {w:?}"
         );
     }
+    (differ, moved)
 }
 
 #[test]
