@@ -4,6 +4,9 @@
 # workers, mean of the committed steps after the first two) from each run's coordinator.json.
 #
 #   crates/scipad-dist/benches/run_e2e.sh [STEPS] [PROFILE: dev|release]
+#
+# E2E_WORKERS="1 2" picks the world sizes; E2E_SET=KEY=VALUE adds one setting to every run,
+# e.g. E2E_SET='model.batch_norm="sync"' (the all-reduce figure then includes BatchNorm's).
 set -euo pipefail
 steps=${1:-12}; profile=${2:-dev}
 root=$(cd "$(dirname "$0")/../../.." && pwd)
@@ -15,7 +18,8 @@ work=$(mktemp -d); trap 'rm -rf "$work"' EXIT
 common=(--data "$work/synth" --store "$work/store" --max-steps "$steps" --set model.size=tiny
         --set data.height=96 --set data.width=320 --set data.intrinsics=calibration
         --set optim.batch_size=2 --set run.log_every=1000)
-for n in 1 2; do
+[ -n "${E2E_SET:-}" ] && common+=(--set "$E2E_SET")
+for n in ${E2E_WORKERS:-1 2}; do
   port=$((29500 + n))
   "$dir/scipad-coord" --workers $n --listen 127.0.0.1:$port --insecure "${common[@]}" --set run.name=\"e2e-$n\" 2>"$work/coord-$n.log" &
   coord=$!

@@ -355,3 +355,65 @@ mod averaged_state {
         }
     }
 }
+
+/// Synchronised BatchNorm's sums over a real ring, called from the trainer's (non-async)
+/// threads as the forward and backward passes do.
+mod batch_norm_statistics {
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use scipad_dist::ring::RingStatistics;
+    use scipad_model::sync_bn::ReplicaSum;
+
+    /// Runs `calls(rank)` sums on each of two ring members' own threads; returns each
+    /// rank's buffers and `finish_step` outcome.
+    #[allow(clippy::type_complexity)]
+    fn run(calls: fn(usize) -> Vec<Vec<f32>>) -> Vec<(Vec<Vec<f32>>, Result<(u64, f64), String>)> {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let members = rt.block_on(super::ring(2));
+        let threads: Vec<_> = members
+            .into_iter()
+            .enumerate()
+            .map(|(rank, mut m)| {
+                m.first_receive_timeout = Duration::from_secs(5);
+                m.receive_timeout = Duration::from_secs(5);
+                let stats = RingStatistics::new(Arc::new(m), rt.handle().clone());
+                std::thread::spawn(move || {
+                    stats.begin_step(3);
+                    let mut out = calls(rank);
+                    for v in out.iter_mut() {
+                        stats.sum(v);
+                    }
+                    (out, stats.finish_step().map_err(|e| e.to_string()))
+                })
+            })
+            .collect();
+        threads.into_iter().map(|t| t.join().unwrap()).collect()
+    }
+
+    #[test]
+    fn each_call_is_summed_over_the_replicas() {
+        let out = run(|rank| vec![vec![1.0 + rank as f32; 7], vec![10.0 * rank as f32; 3]]);
+        for (bufs, result) in &out {
+            assert_eq!(bufs, &vec![vec![3.0; 7], vec![10.0; 3]]);
+            assert_eq!(result.as_ref().unwrap().0, 2);
+        }
+    }
+
+    #[test]
+    fn replicas_whose_layers_disagree_fail_the_step_with_a_clear_error() {
+        // Rank 1's first layer has another width: a graph that differs between replicas.
+        let out = run(|rank| vec![vec![1.0; 5 + rank], vec![2.0; 4]]);
+        for (rank, (_, result)) in out.iter().enumerate() {
+            let e = result.as_ref().expect_err("mismatched layers must fail");
+            assert!(
+                e.contains("synchronised BatchNorm, step 3, all-reduce 0"),
+                "rank {rank}: {e}"
+            );
+        }
+    }
+}
