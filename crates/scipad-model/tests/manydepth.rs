@@ -173,7 +173,26 @@ fn direct_cost_volume(
 
 #[test]
 fn cost_volume_matches_a_direct_per_pixel_computation() {
-    let device = Device::flex();
+    cost_volume_matches_direct(Device::flex());
+}
+
+#[test]
+#[allow(deprecated)]
+fn cost_volume_matches_a_direct_per_pixel_computation_on_ndarray() {
+    cost_volume_matches_direct(Device::ndarray());
+}
+
+/// cubecl's CPU runtime runs CUDA's fusion compiler and kernel IR: the framework diverged on
+/// CUDA (BENCHMARKS.md, session 21) with the student's reprojection mask empty, and the mask
+/// is the cost volume's confidence. Not in CI (a second burn build):
+/// `cargo test --profile dev -p scipad-model --features cpu --test manydepth`.
+#[cfg(feature = "cpu")]
+#[test]
+fn cost_volume_matches_a_direct_per_pixel_computation_on_the_fused_cpu_backend() {
+    cost_volume_matches_direct(Device::cpu());
+}
+
+fn cost_volume_matches_direct(device: Device) {
     let (b, c, h, w) = (2, 3, 8, 10);
     let mut rng = Rng::new(11);
     let current = randn4(&mut rng, [b, c, h, w], &device);
