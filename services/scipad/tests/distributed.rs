@@ -325,6 +325,25 @@ fn two_workers_with_synchronised_batch_norm_match_one_worker_with_the_whole_batc
     );
 }
 
+/// The same in ManyDepth's framework, whose lookup frames also pass the encoder's BatchNorms
+/// (outside autodiff: forward-only sums).
+#[test]
+fn synchronised_batch_norm_in_the_multi_frame_framework_matches_the_whole_batch() {
+    batch_split_matches_whole(
+        &[
+            "--set",
+            "loss.preset=\"manydepth\"",
+            "--set",
+            "loss.matching_augmentation=false",
+            "--set",
+            "optim.epochs=30",
+            "--set",
+            "model.batch_norm=\"sync\"",
+        ],
+        5e-2,
+    );
+}
+
 /// Runs 3 SGD steps as 2 workers × batch 2 and as 1 worker × batch 4 and compares the
 /// weights, relative to one step's size, against `bound`.
 fn batch_split_matches_whole(extra: &[&str], bound: f64) {
