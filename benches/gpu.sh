@@ -13,12 +13,13 @@
 #     --bin scipad-worker --bin scipad --features scipad/cuda,scipad-train/cuda,scipad-dist/cuda
 # Vulkan loader for wgpu: .gl/*.deb (see the device notes); carried with .device-bin.
 #
-#   benches/gpu.sh check|fast|agree|more|learn|learnset|learn16|warm|profile|eval|worker|evalspeed|allreduce OUT_DIR
+#   benches/gpu.sh check|fast|agree|agreeframework|more|learn|learnset|learn16|warm|profile|eval|worker|evalspeed|allreduce OUT_DIR
 #
 # check: CUDA (and wgpu) against ndarray; the training step at 192x640 b8, f32 and bf16;
 #        the PyTorch reference at the same settings (eager, TF32 on and off).
 # fast:  the step profile, the step at every size, agreement, PyTorch eager b8.
 # more:  batch 12 and 320x1024; torch.compile.
+# agreeframework: the multi-frame framework's step on CUDA against ndarray (carry backend_agreement).
 # learn: the learning benchmark at 192x640, f32: SCIPaD PoseNet + DepthNet, SCIPaD PoseNet in
 #        SCIPaD's multi-frame framework (student and teacher scored), baseline PoseNet.
 # learnset: scipad, baseline and manydepth learning runs at once, resumable across calls
@@ -60,7 +61,7 @@
 # survive it): a fresh clone then starts from them.
 # Results: OUT_DIR/results.tgz (one JSON and one log per run) and OUT_DIR/summary.txt.
 set -u
-mode=${1:?check|fast|agree|more|learn|learnset|learn16|warm|profile|eval|worker|evalspeed|allreduce}
+mode=${1:?check|fast|agree|agreeframework|more|learn|learnset|learn16|warm|profile|eval|worker|evalspeed|allreduce}
 out=${2:?OUT_DIR}
 work=/tmp/scipad-gpu
 bin=/tmp/scipad-bin
@@ -173,6 +174,17 @@ case $mode in
     agree="--reference ndarray --height 96 --width 320 --batch 2"
     run agree-cuda-scipad 190 $bin/backend_agreement --backend cuda --pose scipad $agree
     run agree-cuda-baseline 190 $bin/backend_agreement --backend cuda --pose baseline $agree
+    ;;
+  agreeframework)
+    # SCIPaD's multi-frame framework on CUDA against ndarray (issue 14): on CUDA at 192x640 it
+    # diverged with the student's reprojection mask empty, on flex it did not (session 21).
+    # The terms, the multi-frame share and the student's and teacher's gradients, at the
+    # training size and at 96x320; full-size networks (the GPU runs' setting).
+    fw="--set model.depth=\"manydepth\" --set loss.preset=\"scipad_release\" --set loss.matching_augmentation=false --set loss.automask=false"
+    run agree-cuda-framework-192x640 250 $bin/backend_agreement --backend cuda --pose scipad \
+      --reference ndarray --size full --height 192 --width 640 --batch 2 $fw
+    run agree-cuda-framework-96x320 200 $bin/backend_agreement --backend cuda --pose scipad \
+      --reference ndarray --size full --height 96 --width 320 --batch 2 $fw
     ;;
   more)
     step scipad-192x640-b12-f32 scipad 192 640 12 f32
