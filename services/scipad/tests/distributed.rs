@@ -1484,6 +1484,37 @@ fn a_standby_worker_takes_over_the_first_loss() {
     assert_eq!(report["ledger"], reference_run(dir.path(), &[])["ledger"]);
 }
 
+/// Synchronised BatchNorm cannot run a lost worker's data rank beside a survivor's own (they
+/// are computed one after another), so after a loss the run stops with a message that says
+/// what to do, instead of training on other statistics or hanging in a collective.
+#[test]
+fn synchronised_batch_norm_stops_the_run_with_a_clear_error_when_a_worker_is_lost() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path(), 14);
+    let (outs, oc) = run_three_with(
+        dir.path(),
+        "sync-lost",
+        &["--set", "model.batch_norm=\"sync\""],
+        Some((2, "step:3")),
+    );
+    assert_eq!(outs[2].status.signal(), Some(9), "{}", text(&outs[2]));
+    let said = outs[..2]
+        .iter()
+        .any(|o| !o.status.success() && text(o).contains("needs one data rank per worker"));
+    assert!(
+        said,
+        "no survivor named the reason:\n{}\n{}",
+        text(&outs[0]),
+        text(&outs[1])
+    );
+    assert!(
+        !oc.status.success(),
+        "the coordinator reported success:\n{}",
+        text(&oc)
+    );
+}
+
 /// A world's first all-reduce waits for its slowest member's first step (on a GPU it tunes
 /// and compiles every kernel, for minutes), later ones only `--allreduce-timeout`: with that
 /// at 2 s, rank 1 held 4 s in step 1 changes nothing, rank 2 held 4 s in step 3 voids the
