@@ -270,7 +270,11 @@ fn direct_triplet(
 
 #[test]
 fn triplet_loss_matches_a_direct_window_computation() {
-    let device = Device::flex();
+    triplet_matches_direct(Device::flex());
+}
+
+/// The triplet case's inputs: features `[2, 4, 6, 7]` and three regions of labels.
+fn triplet_case() -> (Vec<f32>, Vec<f32>, [usize; 4]) {
     let (b, c, h, w) = (2, 4, 6, 7);
     // Deterministic pseudo-random features and three regions of labels.
     let features: Vec<f32> = (0..b * c * h * w)
@@ -288,6 +292,11 @@ fn triplet_loss_matches_a_direct_window_computation() {
             }
         })
         .collect();
+    (features, labels, [b, c, h, w])
+}
+
+fn triplet_matches_direct(device: Device) {
+    let (features, labels, [b, c, h, w]) = triplet_case();
     let ft = t4(features.clone(), [b, c, h, w], &device);
     let lt = t4(labels.clone(), [b, 1, h, w], &device);
     for (isolated, hardest, margin) in [
@@ -522,5 +531,63 @@ mod framework {
         assert!(t
             .grad(&grads)
             .is_none_or(|g| g.into_data().iter::<f32>().all(|v| v == 0.0)));
+    }
+}
+
+/// cubecl's CPU runtime runs CUDA's fusion compiler and kernel IR: SCIPaD's framework, whose
+/// teacher also trains on the triplet loss, diverged on CUDA and not on flex (BENCHMARKS.md,
+/// session 21). Not in CI (a second burn build):
+/// `cargo test --profile dev -p scipad-objective --features cpu --test multiframe fused`.
+#[cfg(feature = "cpu")]
+mod fused {
+    use super::*;
+
+    #[test]
+    fn triplet_loss_matches_a_direct_window_computation_on_the_fused_cpu_backend() {
+        triplet_matches_direct(Device::cpu());
+    }
+
+    /// The gradient of the triplet loss (3 scales) and the consistency loss to their inputs.
+    fn gradients(device: Device) -> Vec<f32> {
+        let (features, labels, shape) = triplet_case();
+        let [b, c, h, w] = shape;
+        let ft = t4(features.clone(), shape, &device).require_grad();
+        let lt = t4(labels, [b, 1, h, w], &device);
+        let triplet = TripletLossConfig::new()
+            .with_scales(vec![0])
+            .compute(std::slice::from_ref(&ft), lt)
+            .unwrap();
+        let multi = t4(features[..b * h * w].to_vec(), [b, 1, h, w], &device)
+            .abs()
+            .add_scalar(0.5)
+            .require_grad();
+        let mono = t4(
+            features[b * h * w..2 * b * h * w].to_vec(),
+            [b, 1, h, w],
+            &device,
+        )
+        .abs()
+        .add_scalar(0.5);
+        let mask = mono.clone().greater_elem(0.7).float();
+        let cons = consistency_loss(multi.clone(), mono, mask).unwrap();
+        let grads = (triplet + cons).backward();
+        let mut out = values(ft.grad(&grads).unwrap());
+        out.extend(values(multi.grad(&grads).unwrap()));
+        out
+    }
+
+    #[test]
+    fn triplet_and_consistency_gradients_agree_with_flex_under_fusion() {
+        let reference = gradients(Device::flex().autodiff());
+        let fused = gradients(Device::cpu().autodiff());
+        let norm = reference.iter().map(|v| v * v).sum::<f32>().sqrt();
+        let diff = reference
+            .iter()
+            .zip(&fused)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f32>()
+            .sqrt();
+        eprintln!("gradients: |flex| {norm:e}, |fused - flex| {diff:e}");
+        assert!(norm > 0.0 && diff <= 1e-4 * norm, "{diff:e} of {norm:e}");
     }
 }
