@@ -275,9 +275,9 @@ case $mode in
     # SCIPaD's multi-frame framework, student and teacher scored: issue 14's). Each saves
     # its state at every evaluation under LEARN_STATE (outside OUT_DIR: ~350 MB a run), and
     # the next call on the same warm machine goes on from there, so a curve spans calls.
-    # A run's first call renders its set (~100 s on the GPU host, session 19) into its state
-    # folder before its curve's clock starts (`ready after N s` in its log); resumed calls
-    # reuse it.
+    # The first call renders the set (~100 s on the GPU host, session 19) once into
+    # LEARN_STATE/sets, the runs that start with it waiting for that render, before their
+    # curves' clocks start (`ready after N s` in their logs); later calls reuse it.
     state=${LEARN_STATE:-/tmp/scipad-learn-state}
     common="$(learn_args ${LEARN_STEPS:-3000}) --log-every 50"
     for n in ${LEARN_RUNS:-scipad baseline manydepth}; do
@@ -301,7 +301,7 @@ case $mode in
         *) echo "LEARN_RUNS: unknown run $n" | tee -a "$summary"; continue ;;
       esac
       [ $prec = f32 ] || n=$n-$prec
-      run learn-$n $budget $bin/learning $args --precision $prec --state $state/$n $common &
+      run learn-$n $budget $bin/learning $args --precision $prec --state $state/$n --sets $state/sets $common &
     done
     # With the scipad binary carried too, the worker mode's set is rendered meanwhile, on
     # the cores the runs leave idle (on a warm machine /tmp survives to the next call).

@@ -7,7 +7,7 @@
 //!     [--height 64] [--width 192] \
 //!     [--batch 8] [--steps 2000] [--lr 1e-4] [--eval-every 250] [--drives 4] [--frames 60] \
 //!     [--seed 0] [--precision f32|bf16|f16] [--texture rich|smooth] [--eval-backend NAME] \
-//!     [--json FILE] [--state DIR] [--set KEY=VALUE ...]
+//!     [--json FILE] [--state DIR] [--sets DIR] [--set KEY=VALUE ...]
 //! ```
 //! `--set` overrides one configuration key after the bench's own (the same syntax as
 //! scipad-worker's `--set`), e.g. `--set loss.triplet_weight=0` to switch off one part of
@@ -59,6 +59,56 @@ use scipad_train::trainer::{open_training_data, Trainer};
 use scipad_train::{TrainConfig, TrainError};
 
 type M4 = [[f32; 4]; 4];
+
+/// Makes sure the rendered set `set` exists: renders it into `partial` and renames it when
+/// whole, unless another process is rendering it already (its `partial` holds an `owner`
+/// file with its pid), in which case this one waits for it. A partial whose owner is gone
+/// (a call cut off mid-render) is removed and rendered again.
+fn shared_set(set: &Path, partial: &Path, render: &dyn Fn(&Path)) {
+    loop {
+        if set.is_dir() {
+            eprintln!("reusing the synthetic set in {}", set.display());
+            return;
+        }
+        match std::fs::create_dir(partial) {
+            Ok(()) => {
+                std::fs::write(partial.join("owner"), std::process::id().to_string())
+                    .expect("--sets: cannot write the render's owner file");
+                render(partial);
+                // The owner file goes with the rename, so a waiter never sees an ownerless
+                // partial that is about to become the set.
+                std::fs::rename(partial, set)
+                    .expect("--sets: cannot move the rendered set into place");
+                let _ = std::fs::remove_file(set.join("owner"));
+                return;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                // The owner file is written just after the folder: give it a moment.
+                std::thread::sleep(std::time::Duration::from_secs(1));
+                let owner = || std::fs::read_to_string(partial.join("owner")).ok();
+                let alive = |pid: &str| Path::new("/proc").join(pid.trim()).exists();
+                match owner() {
+                    Some(pid) if alive(&pid) => {
+                        eprintln!(
+                            "waiting for process {} to render {}",
+                            pid.trim(),
+                            set.display()
+                        );
+                        while !set.is_dir() && owner().is_some_and(|p| alive(&p)) {
+                            std::thread::sleep(std::time::Duration::from_secs(2));
+                        }
+                    }
+                    // No owner file a second later, or a dead owner: a stale partial.
+                    _ if !set.is_dir() => {
+                        let _ = std::fs::remove_dir_all(partial);
+                    }
+                    _ => {}
+                }
+            }
+            Err(e) => panic!("--sets: cannot create {}: {e}", partial.display()),
+        }
+    }
+}
 
 fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
     let args: Vec<String> = std::env::args().collect();
@@ -342,19 +392,15 @@ fn main() {
         let root = temp.path().to_path_buf();
         (Some(temp), root)
     } else {
-        // Named by what it depends on, so other arguments never reuse it.
+        // Named by what it depends on, so other arguments never reuse it. `--sets DIR`
+        // (default: the state folder) is where sets are kept; runs started together with
+        // the same one render a set once (the first to create its `.partial` folder) and
+        // the others wait for it (four renders at once took 210 s of a GPU call, session 21).
+        let sets = PathBuf::from(arg("--sets", state_dir.clone()));
         let name = format!("set-{drives}x{frames}-{width}x{height}-seed{seed}-{texture:?}");
-        let set = Path::new(&state_dir).join(&name);
-        if !set.is_dir() {
-            let partial = Path::new(&state_dir).join(format!("{name}.partial"));
-            let _ = std::fs::remove_dir_all(&partial);
-            std::fs::create_dir_all(&partial).expect("--state: cannot create the set folder");
-            render(&partial);
-            std::fs::rename(&partial, &set)
-                .expect("--state: cannot move the rendered set into place");
-        } else {
-            eprintln!("reusing the synthetic set in {}", set.display());
-        }
+        let set = sets.join(&name);
+        std::fs::create_dir_all(&sets).expect("--sets: cannot create the folder");
+        shared_set(&set, &sets.join(format!("{name}.partial")), &render);
         (None, set)
     };
     let root = root.as_path();
