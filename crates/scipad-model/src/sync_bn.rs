@@ -117,18 +117,17 @@ fn synchronised<const D: usize>(bn: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
     let shifted_mean = total.clone().slice(0..c) / n.clone();
     let variance =
         (total.slice(c..2 * c) / n - shifted_mean.clone() * shifted_mean.clone()).clamp_min(0.0);
-    let mean = shifted_mean + shift;
+    let mean = shifted_mean + shift.clone();
 
     let inv_std = (variance.clone() + bn.epsilon).sqrt().recip();
     let output = (x - per_channel(mean.clone())) * per_channel(inv_std * bn.gamma.val())
         + per_channel(bn.beta.val());
 
     let momentum = bn.momentum;
-    let running_mean = bn.running_mean.value_sync().to_device(&device);
     let running_var = bn.running_var.value_sync().to_device(&device);
-    bn.running_mean.update(
-        (running_mean.mul_scalar(1.0 - momentum) + mean.detach().mul_scalar(momentum)).detach(),
-    );
+    // `shift` is the running mean, read once.
+    bn.running_mean
+        .update((shift.mul_scalar(1.0 - momentum) + mean.detach().mul_scalar(momentum)).detach());
     bn.running_var.update(
         (running_var.mul_scalar(1.0 - momentum) + variance.detach().mul_scalar(momentum)).detach(),
     );

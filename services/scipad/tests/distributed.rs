@@ -293,18 +293,19 @@ fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
 /// step, session 8; a wrongly scaled or missing gradient part is of the order of a step).
 #[test]
 fn two_workers_with_batch_b_match_one_worker_with_batch_2b_in_the_multi_frame_framework() {
-    batch_split_matches_whole(
-        &[
-            "--set",
-            "loss.preset=\"manydepth\"",
-            "--set",
-            "loss.matching_augmentation=false",
-            "--set",
-            "optim.epochs=30",
-        ],
-        5e-2,
-    );
+    batch_split_matches_whole(&MULTI_FRAME, 5e-2);
 }
+
+/// ManyDepth's framework for the split-against-whole checks (the matching augmentation draws
+/// per sample, so it is off; 30 epochs keep the teacher unfrozen).
+const MULTI_FRAME: [&str; 6] = [
+    "--set",
+    "loss.preset=\"manydepth\"",
+    "--set",
+    "loss.matching_augmentation=false",
+    "--set",
+    "optim.epochs=30",
+];
 
 /// Synchronised BatchNorm in training mode: the two replicas' statistics are the whole
 /// batch's, so 2 × batch 2 must match 1 × batch 4 with BatchNorm on batch statistics (which
@@ -329,19 +330,8 @@ fn two_workers_with_synchronised_batch_norm_match_one_worker_with_the_whole_batc
 /// (outside autodiff: forward-only sums).
 #[test]
 fn synchronised_batch_norm_in_the_multi_frame_framework_matches_the_whole_batch() {
-    batch_split_matches_whole(
-        &[
-            "--set",
-            "loss.preset=\"manydepth\"",
-            "--set",
-            "loss.matching_augmentation=false",
-            "--set",
-            "optim.epochs=30",
-            "--set",
-            "model.batch_norm=\"sync\"",
-        ],
-        5e-2,
-    );
+    let sync = [&MULTI_FRAME[..], &["--set", "model.batch_norm=\"sync\""]].concat();
+    batch_split_matches_whole(&sync, 5e-2);
 }
 
 /// Runs 3 SGD steps as 2 workers × batch 2 and as 1 worker × batch 4 and compares the
