@@ -14,7 +14,7 @@
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};
 
-use scipad_dist::ring::{RingInbox, RingMember};
+use scipad_dist::ring::{RingInbox, RingMember, RingPlace};
 use tokio_stream::wrappers::TcpListenerStream;
 
 fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
@@ -101,7 +101,7 @@ fn raw_tcp_ring_bus_gbps(world: usize, bytes: usize) -> f64 {
     per_rank as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
-async fn ring(world: usize) -> Vec<RingMember> {
+async fn ring(world: usize, stripes: usize) -> Vec<RingMember> {
     let mut listeners = Vec::new();
     let mut peers = Vec::new();
     for _ in 0..world {
@@ -123,10 +123,13 @@ async fn ring(world: usize) -> Vec<RingMember> {
     for (rank, rx) in rxs.into_iter().enumerate() {
         members.push(
             RingMember::connect(
-                rank,
-                world,
-                1,
-                &peers,
+                RingPlace {
+                    rank,
+                    world,
+                    generation: 1,
+                    peers: &peers,
+                    stripes,
+                },
                 rx,
                 Duration::from_secs(10),
                 &scipad_dist::security::Security::insecure(),
@@ -165,23 +168,12 @@ fn mean_of_slowest(per_member: impl IntoIterator<Item = Vec<f64>>, reps: usize) 
 }
 
 /// Mean seconds per all-reduce of `len` floats over `reps` repetitions (after one warm-up),
-/// the buffer split into `stripes` contiguous parts, each all-reduced by its own ring (its
-/// own servers and connections) at the same time: what striping every link over several
-/// HTTP/2 connections would give (1: today's all-reduce).
+/// each link striped over `stripes` HTTP/2 connections (`scipad-coord --ring-stripes`).
 async fn time_all_reduce(world: usize, len: usize, reps: usize, stripes: usize) -> f64 {
-    let mut rings = Vec::new();
-    for _ in 0..stripes {
-        rings.push(ring(world).await);
-    }
-    let tasks: Vec<_> = rings
+    let tasks: Vec<_> = ring(world, stripes)
+        .await
         .into_iter()
-        .enumerate()
-        .flat_map(|(s, members)| {
-            let part = (s + 1) * len / stripes - s * len / stripes;
-            members
-                .into_iter()
-                .map(move |m| tokio::spawn(time_member(m, part, reps)))
-        })
+        .map(|m| tokio::spawn(time_member(m, len, reps)))
         .collect();
     let mut per_member = Vec::new();
     for t in tasks {
@@ -190,10 +182,10 @@ async fn time_all_reduce(world: usize, len: usize, reps: usize, stripes: usize) 
     mean_of_slowest(per_member, reps)
 }
 
-/// The same as [`time_all_reduce`] with one stripe, but each member on a runtime of its own
-/// with 2 worker threads, as each `scipad-worker` process has (`run_worker`): the members'
-/// gRPC tasks do not share one scheduler, as they do not across machines.
-fn time_all_reduce_per_member(world: usize, len: usize, reps: usize) -> f64 {
+/// The same as [`time_all_reduce`], but each member on a runtime of its own with 2 worker
+/// threads, as each `scipad-worker` process has (`run_worker`): the members' gRPC tasks do
+/// not share one scheduler, as they do not across machines.
+fn time_all_reduce_per_member(world: usize, len: usize, reps: usize, stripes: usize) -> f64 {
     let runtimes: Vec<_> = (0..world)
         .map(|_| {
             tokio::runtime::Builder::new_multi_thread()
@@ -230,10 +222,13 @@ fn time_all_reduce_per_member(world: usize, len: usize, reps: usize) -> f64 {
                 handle.block_on(async move {
                     let security = scipad_dist::security::Security::insecure();
                     let m = RingMember::connect(
-                        rank,
-                        world,
-                        1,
-                        &peers,
+                        RingPlace {
+                            rank,
+                            world,
+                            generation: 1,
+                            peers: &peers,
+                            stripes,
+                        },
                         rx,
                         Duration::from_secs(10),
                         &security,
@@ -251,7 +246,7 @@ fn time_all_reduce_per_member(world: usize, len: usize, reps: usize) -> f64 {
 fn main() {
     let reps: usize = arg("--reps", 5);
     let json: String = arg("--json", String::new());
-    // `--stripes 1,4`: each row again with the buffer striped over that many rings.
+    // `--stripes 1,4`: each row again with every link striped over that many connections.
     let stripes: Vec<usize> = arg("--stripes", "1".to_string())
         .split(',')
         .map(|v| v.parse().expect("--stripes: comma-separated counts"))
@@ -284,18 +279,19 @@ fn main() {
         let cases: Vec<(usize, usize, &str)> = [2usize, 4]
             .into_iter()
             .flat_map(|w| {
-                let striped = stripes
-                    .iter()
-                    .filter(move |_| shared)
-                    .map(move |&s| (w, s, "shared"));
-                striped.chain(per_member.then_some((w, 1, "per-member")))
+                let stripes = stripes.clone();
+                stripes.into_iter().flat_map(move |s| {
+                    let a = shared.then_some((w, s, "shared"));
+                    a.into_iter()
+                        .chain(per_member.then_some((w, s, "per-member")))
+                })
             })
             .collect();
         for (world, stripes, runtime) in cases {
             let secs = if runtime == "shared" {
                 rt.block_on(time_all_reduce(world, len, reps, stripes))
             } else {
-                time_all_reduce_per_member(world, len, reps)
+                time_all_reduce_per_member(world, len, reps, stripes)
             };
             let bytes = (len * 4) as f64;
             let bus = bytes * 2.0 * (world - 1) as f64 / world as f64 / secs / 1e9;

@@ -60,6 +60,9 @@ pub struct CoordinatorOptions {
     pub linger: Duration,
     /// Who may call: the token checked on every RPC, TLS, or loopback-only plaintext.
     pub security: crate::security::Security,
+    /// Connections per ring link the workers all-reduce over (`--ring-stripes`, 1 ..=
+    /// [`crate::ring::MAX_RING_STRIPES`]): the same for every rank, so it is the run's.
+    pub ring_stripes: usize,
 }
 
 /// One committed step, as the coordinator aggregated it.
@@ -225,6 +228,7 @@ pub(crate) struct Shared {
     /// The generation of the first world this coordinator forms (its start time in ms).
     first_generation: u64,
     min_workers: usize,
+    ring_stripes: usize,
     config: TrainConfig,
     config_toml: String,
     digest: String,
@@ -529,6 +533,7 @@ impl Shared {
             steps_per_epoch: self.per_epoch,
             data_ranks: vec![rank as u32],
             data_world: self.world as u32,
+            ring_stripes: self.ring_stripes as u32,
         }
     }
 
@@ -1470,6 +1475,13 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
             "--workers must be at least 1".into(),
         ));
     }
+    let stripes = options.ring_stripes;
+    if !(1..=crate::ring::MAX_RING_STRIPES).contains(&stripes) {
+        return Err(DistError::Environment(format!(
+            "--ring-stripes {stripes}: between 1 and {} connections per ring link",
+            crate::ring::MAX_RING_STRIPES
+        )));
+    }
     let batch = config.optim.batch_size;
     let per_epoch = steps_per_epoch(snippets, world, batch);
     if per_epoch == 0 {
@@ -1562,6 +1574,7 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         changed: Notify::new(),
         started: Instant::now(),
         heartbeat_timeout: options.heartbeat_timeout,
+        ring_stripes: stripes,
         run: sink.run().to_string(),
         store_url: sink.store().store().url().to_string(),
         eval_store,

@@ -12,6 +12,13 @@
 //!
 //! Segments travel in chunks of [`CHUNK_ELEMENTS`] (1 MiB), interleaved send / receive, so a
 //! chunk is on the wire while the previous one is being added.
+//!
+//! Stripes: one HTTP/2 connection per link has one serial path (framing, encoding and
+//! decoding in one task each), which held the ring to about a fifth of loopback TCP on the
+//! 16-core GPU host (BENCHMARKS.md, session 18). With `stripes` = S > 1 the buffer is cut into
+//! S contiguous stripes, each reduced by the ring above over a connection of its own, all at
+//! once. The stripe boundaries depend only on the length and S, so every replica sums the
+//! same elements in the same order.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -31,6 +38,10 @@ use crate::security::{AuthChannel, Security};
 
 /// Elements per chunk: 1 MiB of float32.
 pub const CHUNK_ELEMENTS: usize = 1 << 18;
+
+/// The most stripes (connections per ring link) a ring may use; every inbox has this many
+/// queues, so a worker can receive any striping the coordinator picks.
+pub const MAX_RING_STRIPES: usize = 16;
 
 /// HTTP/2 flow-control windows. The 64 KiB default caps a stream at one window per round
 /// trip (~30 MB/s on loopback); megabytes in flight keep the link busy.
@@ -66,6 +77,7 @@ struct Expected {
     generation: u64,
     world: usize,
     rank: usize,
+    stripes: usize,
 }
 
 /// The receiving half: the gRPC service that puts the previous rank's chunks in an inbox.
@@ -73,14 +85,28 @@ struct Expected {
 /// Each chunk is checked before it reaches the inbox, so hostile or confused traffic ends the
 /// sender's stream with a clear status and never reaches the reducer: `data` must be a
 /// non-empty whole number of float32 values (INVALID_ARGUMENT) of at most [`CHUNK_ELEMENTS`]
-/// (OUT_OF_RANGE); once [`RingInbox::expect`] has been called, `generation` must be this
-/// ring's (FAILED_PRECONDITION), `from_rank` the previous rank (INVALID_ARGUMENT) and `phase`
-/// below 2·(world − 1) (OUT_OF_RANGE). Step, offset and the exact length are checked by the
+/// (OUT_OF_RANGE), and `stripe` below [`MAX_RING_STRIPES`] (OUT_OF_RANGE); once
+/// [`RingInbox::expect`] has been called, `generation` must be this ring's
+/// (FAILED_PRECONDITION), `from_rank` the previous rank (INVALID_ARGUMENT), and `phase` below
+/// 2·(world − 1) and `stripe` below the ring's stripes (OUT_OF_RANGE). Step, offset and the exact length are checked by the
 /// receiving [`RingMember`] against the segment it expects, with an error naming the peer.
 #[derive(Clone)]
 pub struct RingInbox {
-    tx: mpsc::UnboundedSender<RingChunk>,
+    /// One queue per stripe.
+    tx: Vec<mpsc::UnboundedSender<RingChunk>>,
     expected: Arc<std::sync::RwLock<Option<Expected>>>,
+}
+
+/// The receiving ends of a [`RingInbox`]'s queues, one per stripe, which the ring member
+/// reads (shared with the rings of later generations after a re-formed world).
+pub struct RingReceivers(Vec<Mutex<mpsc::UnboundedReceiver<RingChunk>>>);
+
+impl RingReceivers {
+    /// A chunk waiting in `stripe`'s queue, if there is one and no ring member is reading it
+    /// (for probes of the service).
+    pub fn try_recv(&self, stripe: usize) -> Option<RingChunk> {
+        self.0[stripe].try_lock().ok()?.try_recv().ok()
+    }
 }
 
 /// The stateless and (once known) membership checks of one incoming chunk.
@@ -97,6 +123,13 @@ fn validate_chunk(c: &RingChunk, expected: Option<&Expected>) -> std::result::Re
             "ring chunk from rank {}: data is {bytes} bytes, at most {} expected ({CHUNK_ELEMENTS} float32)",
             c.from_rank,
             CHUNK_ELEMENTS * 4
+        )));
+    }
+    let stripes = expected.map_or(MAX_RING_STRIPES, |e| e.stripes);
+    if c.stripe as usize >= stripes {
+        return Err(Status::out_of_range(format!(
+            "ring chunk from rank {}: stripe {} is outside 0..{stripes}",
+            c.from_rank, c.stripe
         )));
     }
     if let Some(e) = expected {
@@ -159,7 +192,7 @@ impl Collective for RingInbox {
             chunks += 1;
             // The inbox is unbounded so the sender is never blocked by a slow reducer: a
             // step's traffic is at most twice the buffer.
-            if self.tx.send(chunk).is_err() {
+            if self.tx[chunk.stripe as usize].send(chunk).is_err() {
                 return Err(Status::unavailable("this worker is shutting down"));
             }
         }
@@ -168,26 +201,29 @@ impl Collective for RingInbox {
 }
 
 impl RingInbox {
-    /// A new inbox and the receiver the ring member reads from.
-    pub fn new() -> (Self, mpsc::UnboundedReceiver<RingChunk>) {
-        let (tx, rx) = mpsc::unbounded_channel();
+    /// A new inbox and the receivers the ring member reads from.
+    pub fn new() -> (Self, RingReceivers) {
+        let (tx, rx): (Vec<_>, Vec<_>) = (0..MAX_RING_STRIPES)
+            .map(|_| mpsc::unbounded_channel())
+            .unzip();
         (
             RingInbox {
                 tx,
                 expected: Arc::new(std::sync::RwLock::new(None)),
             },
-            rx,
+            RingReceivers(rx.into_iter().map(Mutex::new).collect()),
         )
     }
 
     /// From now on, refuse chunks of another generation, from another rank than the previous
-    /// one, or of a phase the ring of `world` does not have (set after joining, and again
-    /// each time the world is re-formed). Clones share the setting.
-    pub fn expect(&self, generation: u64, world: usize, rank: usize) {
+    /// one, or of a phase or stripe the ring of `world` and `stripes` does not have (set
+    /// after joining, and again each time the world is re-formed). Clones share the setting.
+    pub fn expect(&self, generation: u64, world: usize, rank: usize, stripes: usize) {
         *self.expected.write().unwrap() = Some(Expected {
             generation,
             world,
             rank,
+            stripes,
         });
     }
 
@@ -217,9 +253,10 @@ pub struct RingMember {
     pub rank: usize,
     pub world: usize,
     pub generation: u64,
-    next: Option<CollectiveClient<AuthChannel>>,
+    /// One client per stripe, each on a connection of its own (empty when alone).
+    next: Vec<CollectiveClient<AuthChannel>>,
     next_address: String,
-    inbox: Arc<Mutex<mpsc::UnboundedReceiver<RingChunk>>>,
+    inbox: Arc<RingReceivers>,
     /// How long to wait for the previous rank's next chunk before giving up.
     pub receive_timeout: Duration,
     /// The same for this ring's first all-reduce, which waits for every member's first step
@@ -292,52 +329,62 @@ pub async fn connect_channel(
     }
 }
 
+/// Where a ring joins: this rank, the world, its generation, every rank's collective
+/// address and the stripes per link.
+#[derive(Debug, Clone)]
+pub struct RingPlace<'a> {
+    pub rank: usize,
+    pub world: usize,
+    pub generation: u64,
+    pub peers: &'a [String],
+    /// Connections per link, 1 ..= [`MAX_RING_STRIPES`]; the same on every rank.
+    pub stripes: usize,
+}
+
 impl RingMember {
-    /// Joins the ring: connects to the next rank's Collective service (`peers[rank + 1]`).
+    /// Joins the ring: connects to the next rank's Collective service (`peers[rank + 1]`),
+    /// once per stripe.
     pub async fn connect(
-        rank: usize,
-        world: usize,
-        generation: u64,
-        peers: &[String],
-        inbox: mpsc::UnboundedReceiver<RingChunk>,
+        place: RingPlace<'_>,
+        inbox: RingReceivers,
         patience: Duration,
         security: &Security,
     ) -> Result<Self> {
-        Self::connect_with_inbox(
-            rank,
-            world,
-            generation,
-            peers,
-            Arc::new(Mutex::new(inbox)),
-            patience,
-            security,
-        )
-        .await
+        Self::connect_with_inbox(place, Arc::new(inbox), patience, security).await
     }
 
     /// Joins the ring with an inbox shared with the rings of earlier generations (a
     /// re-formed world): chunks of older generations still in it are dropped.
     pub async fn connect_with_inbox(
-        rank: usize,
-        world: usize,
-        generation: u64,
-        peers: &[String],
-        inbox: Arc<Mutex<mpsc::UnboundedReceiver<RingChunk>>>,
+        place: RingPlace<'_>,
+        inbox: Arc<RingReceivers>,
         patience: Duration,
         security: &Security,
     ) -> Result<Self> {
+        let RingPlace {
+            rank,
+            world,
+            generation,
+            peers,
+            stripes,
+        } = place;
         assert_eq!(peers.len(), world, "one collective address per rank");
+        if !(1..=MAX_RING_STRIPES).contains(&stripes) {
+            return Err(DistError::Ring(format!(
+                "{stripes} ring stripes: between 1 and {MAX_RING_STRIPES} are possible"
+            )));
+        }
         let next_address = peers[(rank + 1) % world].clone();
-        let next = if world > 1 {
+        let mut next = Vec::new();
+        // A channel per stripe is a connection per stripe: tonic's channels share none.
+        for _ in 0..if world > 1 { stripes } else { 0 } {
             let ch = connect_channel(&next_address, patience, security).await?;
-            Some(
+            next.push(
                 CollectiveClient::new(ch)
                     .max_decoding_message_size(RING_MAX_MESSAGE_BYTES)
                     .max_encoding_message_size(RING_MAX_MESSAGE_BYTES),
-            )
-        } else {
-            None
-        };
+            );
+        }
         Ok(RingMember {
             rank,
             world,
@@ -371,6 +418,13 @@ impl RingMember {
         self.all_reduce(tag, data, false).await
     }
 
+    /// The stripes a buffer of `len` elements is cut into: the ring's, but never a stripe of
+    /// less than one chunk (a BatchNorm layer's statistics travel as one), so it depends only
+    /// on `len` and is the same on every replica.
+    pub fn stripes_for(&self, len: usize) -> usize {
+        self.next.len().min(len / CHUNK_ELEMENTS).max(1)
+    }
+
     async fn all_reduce(
         &self,
         step: u64,
@@ -378,24 +432,60 @@ impl RingMember {
         gradient: bool,
     ) -> Result<AllReduceStats> {
         let started = Instant::now();
-        let n = self.world;
-        if n == 1 {
+        if self.world == 1 {
             return Ok(AllReduceStats::default());
         }
-        let r = self.rank;
-        let len = data.len();
-        let segment = |j: usize| (j * len / n)..((j + 1) * len / n);
-        let (tx, rx) = mpsc::channel::<RingChunk>(4);
-        let mut client = self.next.clone().expect("world > 1 has a next rank");
-        let call = tokio::spawn(async move { client.ring(ReceiverStream::new(rx)).await });
-        let mut inbox = self.inbox.lock().await;
-        let mut bytes_sent = 0u64;
-        let prev = (r + n - 1) % n;
         let (limit, flag) = if self.reduced.load(Ordering::SeqCst) {
             (self.receive_timeout, "--allreduce-timeout")
         } else {
             (self.first_receive_timeout, "--first-allreduce-timeout")
         };
+        // Stripe s is data[s·len/S .. (s+1)·len/S]; all S rings run at once, on this task
+        // (their connections' framing and coding run in tonic's and hyper's own tasks).
+        let len = data.len();
+        let stripes = self.stripes_for(len);
+        let mut rest = data;
+        let mut rings = Vec::with_capacity(stripes);
+        for s in 0..stripes {
+            let (start, end) = (s * len / stripes, (s + 1) * len / stripes);
+            let (part, tail) = std::mem::take(&mut rest).split_at_mut(end - start);
+            rest = tail;
+            rings.push(self.reduce_stripe(s, start, step, part, limit, flag));
+        }
+        let bytes_sent = futures_util::future::try_join_all(rings)
+            .await?
+            .iter()
+            .sum();
+        if gradient {
+            self.reduced.store(true, Ordering::SeqCst);
+        }
+        Ok(AllReduceStats {
+            seconds: started.elapsed().as_secs_f64(),
+            bytes_sent,
+        })
+    }
+
+    /// The ring all-reduce of one stripe, `data`, which starts at element `base` of the
+    /// buffer (the chunks' offsets are the buffer's); returns the bytes sent.
+    async fn reduce_stripe(
+        &self,
+        stripe: usize,
+        base: usize,
+        step: u64,
+        data: &mut [f32],
+        limit: Duration,
+        flag: &str,
+    ) -> Result<u64> {
+        let n = self.world;
+        let r = self.rank;
+        let len = data.len();
+        let segment = |j: usize| (j * len / n)..((j + 1) * len / n);
+        let (tx, rx) = mpsc::channel::<RingChunk>(4);
+        let mut client = self.next[stripe].clone();
+        let call = tokio::spawn(async move { client.ring(ReceiverStream::new(rx)).await });
+        let mut inbox = self.inbox.0[stripe].lock().await;
+        let mut bytes_sent = 0u64;
+        let prev = (r + n - 1) % n;
         for phase in 0..2 * (n - 1) {
             let reduce = phase < n - 1;
             // Reduce-scatter sends (r − p), all-gather sends (r + 1 − p'), p' = phase − (n − 1).
@@ -421,13 +511,14 @@ impl RingMember {
                         from_rank: r as u32,
                         step,
                         phase: phase as u32,
-                        offset: lo as u64,
+                        offset: (base + lo) as u64,
                         data: payload,
+                        stripe: stripe as u32,
                     };
                     if tx.send(chunk).await.is_err() {
                         return Err(self.send_failed(call.await));
                     }
-                    if phase == 0 && c == 0 {
+                    if phase == 0 && c == 0 && stripe == 0 {
                         crate::fault::point("allreduce", step);
                     }
                 }
@@ -453,14 +544,14 @@ impl RingMember {
                             }
                             Err(_) if waiting.elapsed() >= limit => {
                                 return Err(DistError::Ring(format!(
-                                    "rank {r}: no ring traffic from rank {prev} for {} s (step {step}, phase {phase}; the worker's {flag})",
+                                    "rank {r}: no ring traffic from rank {prev} for {} s (step {step}, phase {phase}, stripe {stripe}; the worker's {flag})",
                                     limit.as_secs()
                                 )))
                             }
                             Err(_) => {}
                         }
                     };
-                    self.check(&chunk, step, phase, lo, hi - lo, prev)?;
+                    self.check(&chunk, step, phase, base + lo, hi - lo, prev)?;
                     let dst = &mut data[lo..hi];
                     if reduce {
                         for (d, b) in dst.iter_mut().zip(chunk.data.chunks_exact(4)) {
@@ -479,13 +570,7 @@ impl RingMember {
             Ok(Ok(_)) => {}
             other => return Err(self.send_failed(other)),
         }
-        if gradient {
-            self.reduced.store(true, Ordering::SeqCst);
-        }
-        Ok(AllReduceStats {
-            seconds: started.elapsed().as_secs_f64(),
-            bytes_sent,
-        })
+        Ok(bytes_sent)
     }
 
     fn check(

@@ -37,7 +37,9 @@ use crate::flat::{
     flatten, gradient_device, parameter_checksum, running_statistics, set_running_statistics,
     sync_running_statistics, unflatten, FlatGradients,
 };
-use crate::ring::{connect_channel, RingInbox, RingMember, RingStatistics};
+use crate::ring::{
+    connect_channel, RingInbox, RingMember, RingPlace, RingReceivers, RingStatistics,
+};
 use crate::security::{AuthChannel, Security};
 use crate::CODE_VERSION;
 use scipad_telemetry::metrics;
@@ -107,6 +109,11 @@ pub struct WorkerSummary {
     pub last_checksum: String,
     /// Time the loop was blocked waiting for batches.
     pub data_wait: WaitStats,
+}
+
+/// The ring's stripes as the coordinator set them (0, from an older coordinator: 1).
+fn ring_stripes(joined: &JoinReply) -> usize {
+    (joined.ring_stripes as usize).max(1)
 }
 
 fn hostname() -> String {
@@ -181,7 +188,7 @@ pub fn run_worker(
         rejoin_generation: 0,
         rejoin_rank: 0,
     };
-    let inbox = Arc::new(tokio::sync::Mutex::new(inbox_rx));
+    let inbox = Arc::new(inbox_rx);
     // A coordinator that goes away mid-run (a crash, a rescheduled pod) is waited for: the
     // worker reconnects with back-off for up to `connect_patience` and joins the restarted
     // coordinator's run, which resumes from its last checkpoint.
@@ -226,7 +233,7 @@ pub fn run_worker(
                 });
             }
         };
-        tracing::info!(rank = joined.rank, world = joined.world_size, generation = joined.generation, collective = %advertise, "joined the run");
+        tracing::info!(rank = joined.rank, world = joined.world_size, generation = joined.generation, collective = %advertise, ring_stripes = ring_stripes(&joined), "joined the run");
         let mut current = (joined.generation, joined.rank);
         let result = train_under_coordinator(
             &rt,
@@ -380,7 +387,7 @@ fn train_under_coordinator(
     mut joined: JoinReply,
     request: &JoinRequest,
     ring_checks: &RingInbox,
-    inbox: &Arc<tokio::sync::Mutex<tokio::sync::mpsc::UnboundedReceiver<RingChunk>>>,
+    inbox: &Arc<RingReceivers>,
     current: &mut (u64, u32),
     observer: &mut dyn TrainObserver,
 ) -> Result<WorkerSummary> {
@@ -490,6 +497,7 @@ fn train_under_coordinator(
             joined.generation,
             joined.world_size as usize,
             joined.rank as usize,
+            ring_stripes(&joined),
         );
         let m = metrics::worker();
         m.rank.set(joined.rank as f64);
@@ -582,7 +590,7 @@ fn train_generation(
     options: &WorkerOptions,
     config: &TrainConfig,
     joined: &JoinReply,
-    inbox: &Arc<tokio::sync::Mutex<tokio::sync::mpsc::UnboundedReceiver<RingChunk>>>,
+    inbox: &Arc<RingReceivers>,
     stopped: &Arc<AtomicBool>,
     newest: &Arc<AtomicU64>,
     loader: &Arc<scipad_data::snippet::SnippetLoader>,
@@ -604,10 +612,13 @@ fn train_generation(
     };
     let mut ring = rt
         .block_on(RingMember::connect_with_inbox(
-            rank as usize,
-            world as usize,
-            generation,
-            &joined.peers,
+            RingPlace {
+                rank: rank as usize,
+                world: world as usize,
+                generation,
+                peers: &joined.peers,
+                stripes: ring_stripes(joined),
+            },
             inbox.clone(),
             options.connect_patience,
             &options.security,

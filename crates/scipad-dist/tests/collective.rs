@@ -4,12 +4,13 @@
 use std::time::Duration;
 
 use scipad_dist::env::read_launch_env;
-use scipad_dist::ring::{RingInbox, RingMember, CHUNK_ELEMENTS};
+use scipad_dist::ring::{RingInbox, RingMember, RingPlace, CHUNK_ELEMENTS};
 use scipad_dist::security::Security;
 use tokio_stream::wrappers::TcpListenerStream;
 
-/// Starts `world` ring members on loopback, each with its own gRPC server.
-async fn ring(world: usize) -> Vec<RingMember> {
+/// Starts `world` ring members on loopback, each with its own gRPC server, `stripes`
+/// connections per link.
+async fn ring(world: usize, stripes: usize) -> Vec<RingMember> {
     let mut listeners = Vec::new();
     let mut peers = Vec::new();
     for _ in 0..world {
@@ -31,10 +32,13 @@ async fn ring(world: usize) -> Vec<RingMember> {
     for (rank, rx) in inboxes.into_iter().enumerate() {
         members.push(
             RingMember::connect(
-                rank,
-                world,
-                7,
-                &peers,
+                RingPlace {
+                    rank,
+                    world,
+                    generation: 7,
+                    peers: &peers,
+                    stripes,
+                },
                 rx,
                 Duration::from_secs(10),
                 &Security::insecure(),
@@ -74,8 +78,26 @@ async fn reduce_all(members: Vec<RingMember>, len: usize, step: u64) -> Vec<Vec<
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn ring_all_reduce_sums_and_every_replica_gets_the_same_bits() {
     // Lengths that do not divide by the world or the chunk size, and one smaller than the world.
-    for (world, len) in [(2, 2 * CHUNK_ELEMENTS + 13), (3, 100_003), (4, 3), (1, 10)] {
-        let members = ring(world).await;
+    // Striped: 4 stripes of a buffer of 4 chunks and a bit, 2 of one of 2 (a stripe is never
+    // under a chunk), and one stripe of a buffer under a chunk.
+    for (world, len, stripes) in [
+        (2, 2 * CHUNK_ELEMENTS + 13, 1),
+        (3, 100_003, 1),
+        (4, 3, 1),
+        (1, 10, 1),
+        (2, 4 * CHUNK_ELEMENTS + 5, 4),
+        (3, 2 * CHUNK_ELEMENTS + 13, 4),
+        (2, 1000, 4),
+    ] {
+        let members = ring(world, stripes).await;
+        if world > 1 {
+            let used = stripes.min(len / CHUNK_ELEMENTS).max(1);
+            assert_eq!(
+                members[0].stripes_for(len),
+                used,
+                "world {world}, {len} elements"
+            );
+        }
         let out = reduce_all(members, len, 1).await;
         let inputs: Vec<Vec<f32>> = (0..world).map(|r| input(r, len)).collect();
         let expected: Vec<f64> = (0..len)
@@ -104,7 +126,7 @@ async fn ring_all_reduce_sums_and_every_replica_gets_the_same_bits() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn ring_refuses_traffic_of_another_step() {
-    let members = ring(2).await;
+    let members = ring(2, 1).await;
     let mut it = members.into_iter();
     let (a, b) = (it.next().unwrap(), it.next().unwrap());
     let ta = tokio::spawn(async move {
@@ -132,10 +154,13 @@ async fn an_unreachable_peer_is_a_clear_error() {
     let (_inbox, rx) = RingInbox::new();
     let peers = vec!["127.0.0.1:1".to_string(), dead.clone()];
     let err = RingMember::connect(
-        0,
-        2,
-        1,
-        &peers,
+        RingPlace {
+            rank: 0,
+            world: 2,
+            generation: 1,
+            peers: &peers,
+            stripes: 1,
+        },
         rx,
         Duration::from_millis(500),
         &Security::insecure(),
@@ -374,7 +399,7 @@ mod batch_norm_statistics {
             .enable_all()
             .build()
             .unwrap();
-        let members = rt.block_on(super::ring(2));
+        let members = rt.block_on(super::ring(2, 1));
         let threads: Vec<_> = members
             .into_iter()
             .enumerate()

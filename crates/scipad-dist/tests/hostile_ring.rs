@@ -10,11 +10,12 @@ use std::io::Write;
 use std::time::Duration;
 
 use bytes::Bytes;
-use scipad_dist::ring::{RingInbox, RingMember, CHUNK_ELEMENTS, RING_MAX_MESSAGE_BYTES};
+use scipad_dist::ring::{
+    RingInbox, RingMember, RingPlace, RingReceivers, CHUNK_ELEMENTS, RING_MAX_MESSAGE_BYTES,
+};
 use scipad_dist::security::Security;
 use scipad_proto::v1::collective_client::CollectiveClient;
 use scipad_proto::v1::RingChunk;
-use tokio::sync::mpsc::UnboundedReceiver;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic::transport::Channel;
 use tonic::Code;
@@ -23,11 +24,11 @@ const GENERATION: u64 = 7;
 
 /// A ring service on loopback that checks chunks for rank `rank` of `world`: its address and
 /// its inbox's receiving end.
-async fn server(rank: usize, world: usize) -> (String, UnboundedReceiver<RingChunk>) {
+async fn server(rank: usize, world: usize) -> (String, RingReceivers) {
     let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = l.local_addr().unwrap().to_string();
     let (inbox, rx) = RingInbox::new();
-    inbox.expect(GENERATION, world, rank);
+    inbox.expect(GENERATION, world, rank, 1);
     tokio::spawn(
         scipad_dist::ring::server_builder()
             .add_service(inbox.into_service())
@@ -36,12 +37,15 @@ async fn server(rank: usize, world: usize) -> (String, UnboundedReceiver<RingChu
     (addr, rx)
 }
 
-async fn member(rank: usize, peers: &[String], rx: UnboundedReceiver<RingChunk>) -> RingMember {
+async fn member(rank: usize, peers: &[String], rx: RingReceivers) -> RingMember {
     let mut m = RingMember::connect(
-        rank,
-        peers.len(),
-        GENERATION,
-        peers,
+        RingPlace {
+            rank,
+            world: peers.len(),
+            generation: GENERATION,
+            peers,
+            stripes: 1,
+        },
         rx,
         Duration::from_secs(10),
         &Security::insecure(),
@@ -68,6 +72,7 @@ fn chunk(from_rank: u32, step: u64, phase: u32, offset: u64, elements: usize) ->
         phase,
         offset,
         data: Bytes::from(vec![0u8; elements * 4]),
+        stripe: 0,
     }
 }
 
@@ -171,11 +176,22 @@ async fn ring_service_refuses_malformed_chunks_and_stays_usable() {
         &["phase 2", "0..2"],
         "phase",
     );
+    // A stripe the ring of one stripe does not have.
+    let mut st = chunk(0, 1, 0, 0, 10);
+    st.stripe = 1;
+    assert_status(
+        send(&mut c, vec![st]).await,
+        Code::OutOfRange,
+        &["stripe 1", "0..1"],
+        "stripe",
+    );
     // Only the one well-formed chunk reached the inbox; drain it, then the ring works.
-    let mut rx1 = rx1;
-    let first = rx1.try_recv().expect("the good chunk of the mixed stream");
+    let first = rx1.try_recv(0).expect("the good chunk of the mixed stream");
     assert_eq!(first.data.len(), 40);
-    assert!(rx1.try_recv().is_err(), "a refused chunk reached the inbox");
+    assert!(
+        rx1.try_recv(0).is_none(),
+        "a refused chunk reached the inbox"
+    );
     let m0 = member(0, &peers, rx0).await;
     let m1 = member(1, &peers, rx1).await;
     sums_correctly(m0, m1, 1).await;
@@ -241,7 +257,7 @@ async fn a_chunk_that_does_not_fit_the_segment_fails_the_receiver_naming_the_pee
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_oversized_ring_message_is_resource_exhausted_and_the_server_keeps_serving() {
-    let (a1, mut rx1) = server(1, 2).await;
+    let (a1, rx1) = server(1, 2).await;
     let mut c = raw(&a1).await;
     let mut big = chunk(0, 1, 0, 0, 0);
     big.data = Bytes::from(vec![0u8; RING_MAX_MESSAGE_BYTES + 1]);
@@ -253,7 +269,7 @@ async fn an_oversized_ring_message_is_resource_exhausted_and_the_server_keeps_se
     );
     // The same connection still serves a well-formed request.
     assert_eq!(send(&mut c, vec![chunk(0, 1, 0, 0, 10)]).await.unwrap(), 1);
-    assert_eq!(rx1.try_recv().unwrap().data.len(), 40);
+    assert_eq!(rx1.try_recv(0).unwrap().data.len(), 40);
     // A fresh connection works too.
     let mut c2 = raw(&a1).await;
     assert_eq!(send(&mut c2, vec![chunk(0, 1, 0, 0, 3)]).await.unwrap(), 1);
@@ -291,7 +307,7 @@ fn http2_ring_call(body: &[u8], end: bool) -> Vec<u8> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn garbage_and_truncated_http2_leave_the_ring_server_serving() {
-    let (a1, mut rx1) = server(1, 2).await;
+    let (a1, rx1) = server(1, 2).await;
     let write_and_close = |bytes: Vec<u8>| {
         let mut s = std::net::TcpStream::connect(&a1).unwrap();
         let _ = s.write_all(&bytes);
@@ -307,7 +323,7 @@ async fn garbage_and_truncated_http2_leave_the_ring_server_serving() {
     write_and_close(http2_ring_call(&framed, true));
     let mut got = None;
     for _ in 0..100 {
-        if let Ok(c) = rx1.try_recv() {
+        if let Some(c) = rx1.try_recv(0) {
             got = Some(c);
             break;
         }
@@ -335,11 +351,11 @@ async fn garbage_and_truncated_http2_leave_the_ring_server_serving() {
     write_and_close(http2_ring_call(&[7u8, 0, 0, 0, 1, 0], true));
     tokio::time::sleep(Duration::from_millis(100)).await;
     assert!(
-        rx1.try_recv().is_err(),
+        rx1.try_recv(0).is_none(),
         "a broken message reached the inbox"
     );
     // Still serving a well-formed request.
     let mut c = raw(&a1).await;
     assert_eq!(send(&mut c, vec![chunk(0, 1, 0, 0, 10)]).await.unwrap(), 1);
-    assert_eq!(rx1.try_recv().unwrap().data.len(), 40);
+    assert_eq!(rx1.try_recv(0).unwrap().data.len(), 40);
 }

@@ -281,9 +281,16 @@ fn two_workers_train_the_multi_frame_framework_and_freeze_its_teacher_together()
     );
 }
 
+/// Over a ring striped three ways (`--ring-stripes 3`: three connections per link, each
+/// all-reducing a third of the gradient); the other split checks use one.
 #[test]
 fn two_workers_with_batch_b_match_one_worker_with_batch_2b() {
-    batch_split_matches_whole(&[], 1e-2);
+    let parameters = batch_split_matches_whole(&["--ring-stripes", "3"], 1e-2);
+    // Not vacuous: a stripe is never under a chunk, so the gradient must span 3 chunks.
+    assert!(
+        parameters > 3 * scipad_dist::ring::CHUNK_ELEMENTS,
+        "{parameters} values: too few to be striped three ways"
+    );
 }
 
 /// The same with ManyDepth's framework, whose depth-bin range, averaged over the replicas,
@@ -312,14 +319,14 @@ const MULTI_FRAME: [&str; 6] = [
 /// per-replica statistics, `batch`, do not: see ARCHITECTURE.md for the measured gap).
 #[test]
 fn two_workers_with_synchronised_batch_norm_match_one_worker_with_the_whole_batch() {
-    let (differ, moved) = split_against_whole(&["--set", "model.batch_norm=\"sync\""]);
+    let (differ, moved, _) = split_against_whole(&["--set", "model.batch_norm=\"sync\""]);
     // Measured 5.6e-4 of a step (session 21).
     assert!(
         differ < 1e-2 * moved,
         "synchronised: split differs by {differ:e}, one step moves {moved:e}"
     );
     // Not vacuous: with per-replica statistics the same split is 0.38 of a step off.
-    let (differ, moved) = split_against_whole(&["--set", "model.batch_norm=\"batch\""]);
+    let (differ, moved, _) = split_against_whole(&["--set", "model.batch_norm=\"batch\""]);
     assert!(
         differ > 0.1 * moved,
         "per-replica statistics: split differs by only {differ:e}, one step moves {moved:e}"
@@ -335,9 +342,10 @@ fn synchronised_batch_norm_in_the_multi_frame_framework_matches_the_whole_batch(
 }
 
 /// Runs 3 SGD steps as 2 workers × batch 2 and as 1 worker × batch 4 and compares the
-/// weights, relative to one step's size, against `bound`.
-fn batch_split_matches_whole(extra: &[&str], bound: f64) {
-    let (differ, moved) = split_against_whole(extra);
+/// weights, relative to one step's size, against `bound`; returns the model's number of
+/// checkpointed values.
+fn batch_split_matches_whole(extra: &[&str], bound: f64) -> usize {
+    let (differ, moved, parameters) = split_against_whole(extra);
     // A wrongly scaled or missing gradient part differs by the order of a step (ratio ~1).
     // float32 summation order (and per-pixel minimum / auto-mask ties it can flip) stay far
     // below: measured 1.8e-3 of a step with the rich synthetic textures (session 5), 100x
@@ -346,11 +354,12 @@ fn batch_split_matches_whole(extra: &[&str], bound: f64) {
         differ < bound * moved,
         "split differs by {differ:e}, one step moves {moved:e}"
     );
+    parameters
 }
 
 /// 3 SGD steps as 2 workers × batch 2 and as 1 worker × batch 4: how far apart the weights
-/// (and buffers) end, and how far one step moves them.
-fn split_against_whole(extra: &[&str]) -> (f64, f64) {
+/// (and buffers) end, how far one step moves them, and how many values they are.
+fn split_against_whole(extra: &[&str]) -> (f64, f64, usize) {
     let dir = tempfile::tempdir().unwrap();
     synth(dir.path(), 10);
     // SGD (Adam would hide a wrongly scaled gradient), BatchNorm on its running statistics,
@@ -434,7 +443,7 @@ fn split_against_whole(extra: &[&str]) -> (f64, f64) {
             "the replicas' range {s:?} is not the whole batch's {w:?}"
         );
     }
-    (differ, moved)
+    (differ, moved, split.len())
 }
 
 #[test]

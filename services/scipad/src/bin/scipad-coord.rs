@@ -59,6 +59,11 @@ struct Args {
     /// Seconds to wait for all workers to join before giving up.
     #[arg(long, default_value_t = 600)]
     join_timeout: u64,
+    /// HTTP/2 connections per ring link, each all-reducing its own stripe of the gradient at
+    /// the same time (1-16). More connections use more cores: on 2 cores 4 were slower than
+    /// 1 (BENCHMARKS.md).
+    #[arg(long, default_value_t = 1)]
+    ring_stripes: usize,
     /// Log format on stderr: human or json (one object per line, with the `rpc` span of
     /// each gRPC call); levels from RUST_LOG (default info).
     #[arg(long, default_value = "human")]
@@ -125,6 +130,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         metrics: args.metrics,
         linger: Duration::from_secs_f64(args.linger),
         security,
+        ring_stripes: args.ring_stripes,
     };
     let rt = tokio::runtime::Runtime::new()?;
     let report = rt.block_on(scipad_dist::coordinator::run_coordinator(options))?;
