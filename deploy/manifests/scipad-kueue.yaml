@@ -121,6 +121,7 @@ spec:
             - --heartbeat-timeout=30
             - --min-workers=1
             - --join-timeout=3600
+            - --ring-stripes=1
             - --log-format=json
             - --auth-token-file=/etc/scipad-auth/token
           ports:

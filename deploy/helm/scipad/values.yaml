@@ -75,6 +75,9 @@ coordinator:
   minWorkers: 1
   # Seconds to wait for every trainer to join (queues and image pulls take time).
   joinTimeout: 3600
+  # HTTP/2 connections per ring link (scipad-coord --ring-stripes): more use more cores per
+  # trainer for the all-reduce; 1 unless measured faster on your nodes (BENCHMARKS.md).
+  ringStripes: 1
   resources:
     requests: {cpu: "2", memory: 8Gi}
     limits: {memory: 8Gi}

@@ -66,6 +66,7 @@ spec:
             - --heartbeat-timeout={{ .Values.coordinator.heartbeatTimeout }}
             - --min-workers={{ .Values.coordinator.minWorkers }}
             - --join-timeout={{ .Values.coordinator.joinTimeout }}
+            - --ring-stripes={{ .Values.coordinator.ringStripes }}
             - --log-format=json
             {{- include "scipad.authArg" . | nindent 12 }}
           ports:
