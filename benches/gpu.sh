@@ -267,10 +267,11 @@ case $mode in
     # The gradient all-reduce over loopback gRPC next to raw loopback TCP (issue 6) on this
     # machine's 16 cores, where the ring members do not fight over 2 (a CPU-only binary:
     # CARGO_TARGET_DIR=~/.cache/scipad/target-rel cargo bench --no-run -p scipad-dist --bench allreduce).
-    # per-member: each ring member on its own 2-thread runtime, as in a scipad-worker process;
+    # per-member: each ring member on its own 2-thread runtime, as in a scipad-worker process
+    # (per-member-4: 4 threads, for the striped rows);
     # STRIPES: connections per link (scipad-coord --ring-stripes), each row per count.
     timeout ${ALLREDUCE_LIMIT:-240} $bin/allreduce --reps ${REPS:-3} --stripes ${STRIPES:-1,4} \
-      --runtimes ${RUNTIMES:-shared,per-member} --json "$work/allreduce.json" 2>&1 | tee -a "$summary"
+      --runtimes ${RUNTIMES:-shared,per-member,per-member-4} --json "$work/allreduce.json" 2>&1 | tee -a "$summary"
     lscpu | grep -m2 'Model name\|^CPU(s)' | tee -a "$summary"
     ;;
   learnset)

@@ -1,7 +1,7 @@
 //! Ring all-reduce bandwidth over loopback gRPC, next to raw loopback TCP.
 //!
 //! cargo bench -p scipad-dist --bench allreduce -- [--reps 5] [--stripes 1,4]
-//!   [--runtimes shared,per-member] [--json FILE]
+//!   [--runtimes shared,per-member,per-member-4] [--json FILE]
 //!
 //! For the SCIPaD model's gradient (27.0 M float32, 108 MB) and a ResNet-18-sized one
 //! (11.7 M, 47 MB), with 2 and 4 ring members in this process (each with its own gRPC
@@ -182,14 +182,21 @@ async fn time_all_reduce(world: usize, len: usize, reps: usize, stripes: usize) 
     mean_of_slowest(per_member, reps)
 }
 
-/// The same as [`time_all_reduce`], but each member on a runtime of its own with 2 worker
-/// threads, as each `scipad-worker` process has (`run_worker`): the members' gRPC tasks do
-/// not share one scheduler, as they do not across machines.
-fn time_all_reduce_per_member(world: usize, len: usize, reps: usize, stripes: usize) -> f64 {
+/// The same as [`time_all_reduce`], but each member on a runtime of its own with `threads`
+/// worker threads (a `scipad-worker` process has 2, `run_worker`), driven from a thread of
+/// its own as the worker's trainer thread drives it: the members' gRPC tasks do not share
+/// one scheduler, as they do not across machines.
+fn time_all_reduce_per_member(
+    world: usize,
+    len: usize,
+    reps: usize,
+    stripes: usize,
+    threads: usize,
+) -> f64 {
     let runtimes: Vec<_> = (0..world)
         .map(|_| {
             tokio::runtime::Builder::new_multi_thread()
-                .worker_threads(2)
+                .worker_threads(threads)
                 .enable_all()
                 .build()
                 .unwrap()
@@ -251,16 +258,22 @@ fn main() {
         .split(',')
         .map(|v| v.parse().expect("--stripes: comma-separated counts"))
         .collect();
-    // `--runtimes shared,per-member`: all members on this process's one runtime (its threads
-    // = the cores), or each on its own 2-thread runtime like a scipad-worker process.
-    let runtimes: Vec<String> = arg("--runtimes", "shared".to_string())
+    // `--runtimes shared,per-member,per-member-4`: all members on this process's one runtime
+    // (its threads = the cores: None), or each on its own runtime of 2 threads like a
+    // scipad-worker process (`per-member`), or of N (`per-member-N`).
+    let runtimes: Vec<Option<usize>> = arg("--runtimes", "shared".to_string())
         .split(',')
-        .map(|v| {
-            assert!(
-                v == "shared" || v == "per-member",
-                "--runtimes: shared and/or per-member, not {v}"
-            );
-            v.to_string()
+        .map(|v| match v {
+            "shared" => None,
+            "per-member" => Some(2),
+            _ => Some(
+                v.strip_prefix("per-member-")
+                    .and_then(|n| n.parse().ok())
+                    .filter(|&n| n > 0)
+                    .unwrap_or_else(|| {
+                        panic!("--runtimes: shared, per-member or per-member-N, not {v}")
+                    }),
+            ),
         })
         .collect();
     let tcp = raw_tcp_gbps();
@@ -274,24 +287,24 @@ fn main() {
         ("scipad gradient 27.0 M", 27_000_000usize),
         ("resnet-18-sized 11.7 M", 11_700_000),
     ] {
-        let shared = runtimes.iter().any(|r| r == "shared");
-        let per_member = runtimes.iter().any(|r| r == "per-member");
-        let cases: Vec<(usize, usize, &str)> = [2usize, 4]
-            .into_iter()
-            .flat_map(|w| {
-                let stripes = stripes.clone();
-                stripes.into_iter().flat_map(move |s| {
-                    let a = shared.then_some((w, s, "shared"));
-                    a.into_iter()
-                        .chain(per_member.then_some((w, s, "per-member")))
-                })
-            })
-            .collect();
-        for (world, stripes, runtime) in cases {
-            let secs = if runtime == "shared" {
-                rt.block_on(time_all_reduce(world, len, reps, stripes))
-            } else {
-                time_all_reduce_per_member(world, len, reps, stripes)
+        let mut cases = Vec::new();
+        for world in [2usize, 4] {
+            for &s in &stripes {
+                for &r in &runtimes {
+                    cases.push((world, s, r));
+                }
+            }
+        }
+        for (world, stripes, threads) in cases {
+            let (secs, runtime) = match threads {
+                None => (
+                    rt.block_on(time_all_reduce(world, len, reps, stripes)),
+                    "shared".to_string(),
+                ),
+                Some(t) => (
+                    time_all_reduce_per_member(world, len, reps, stripes, t),
+                    format!("per-member-{t}"),
+                ),
             };
             let bytes = (len * 4) as f64;
             let bus = bytes * 2.0 * (world - 1) as f64 / world as f64 / secs / 1e9;
