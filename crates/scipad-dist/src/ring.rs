@@ -125,7 +125,8 @@ fn validate_chunk(c: &RingChunk, expected: Option<&Expected>) -> std::result::Re
             CHUNK_ELEMENTS * 4
         )));
     }
-    let stripes = expected.map_or(MAX_RING_STRIPES, |e| e.stripes);
+    // Never above the inbox's queues, whatever the coordinator said (the ring refuses that).
+    let stripes = expected.map_or(MAX_RING_STRIPES, |e| e.stripes.min(MAX_RING_STRIPES));
     if c.stripe as usize >= stripes {
         return Err(Status::out_of_range(format!(
             "ring chunk from rank {}: stripe {} is outside 0..{stripes}",

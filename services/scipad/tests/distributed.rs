@@ -467,6 +467,34 @@ fn bad_joins_are_refused_with_clear_errors() {
         log.contains(&format!("127.0.0.1:{port}")) && log.contains("cannot reach"),
         "{log}"
     );
+    // A striping the ring cannot have: the coordinator refuses to start, naming the flag.
+    for stripes in ["0", "17"] {
+        let o = finish(
+            coord(
+                &args(&[
+                    "--workers",
+                    "2",
+                    "--data",
+                    "synth",
+                    "--ring-stripes",
+                    stripes,
+                ]),
+                free_port(),
+                dir.path(),
+            ),
+            "coordinator",
+            LIMIT,
+        );
+        let log = text(&o);
+        assert!(
+            !o.status.success(),
+            "--ring-stripes {stripes} was accepted:\n{log}"
+        );
+        assert!(
+            log.contains(&format!("--ring-stripes {stripes}")) && log.contains("between 1 and 16"),
+            "{log}"
+        );
+    }
 
     // A worker given its own, different configuration; then a rank collision.
     let port = free_port();
