@@ -9,7 +9,11 @@
 //! ```
 //! Phases (median ms over `--reps`, after `--warmup` untimed runs; the first run's time is
 //! reported too, since it holds JIT compilation and autotuning):
-//! - `upload`: the host batch copied to the device (what `Trainer::gradients` does each step);
+//! - `upload`: the host batch copied to the device (what `Trainer::gradients` does each step,
+//!   plus a host copy of the batch); `upload_frames_f32`: its six frame tensors alone, moved
+//!   as the training loop moves them (no host copy timed); `upload_frames_u8`: the same
+//!   frames as u8, converted on the device (`x / 255`, the loaders' arithmetic): a 4x smaller
+//!   copy, the candidate if the upload shows in the step;
 //! - `depth_fwd`, `depth_fwd_bwd`: DepthNet on frame 0 (backward of the sum of the 4 means);
 //! - `pose_scipad_fwd`, `pose_baseline_fwd` (and `_fwd_bwd`): both sources, as the step does;
 //!   `pose_scipad_frozen_r50_fwd` (one frame through the frozen ResNet-50 branch) and
@@ -37,7 +41,7 @@ use flags::Flags;
 use burn::nn::conv::Conv2dConfig;
 use burn::nn::PaddingConfig2d;
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode, PadMode};
-use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use burn::tensor::{DType, Device, Distribution, Int, Tensor, TensorCreationOptions, TensorData};
 use scipad_geometry::pose::transformation_from_parameters;
 use scipad_geometry::resize::resize_bilinear;
 use scipad_model::pose_baseline::BaselinePoseNetConfig;
@@ -273,6 +277,40 @@ fn main() {
     report.time("upload", &ad, || {
         let _ = host.to_device(&ad);
     });
+    {
+        // One prepared set of host buffers per run, so that no host copy is timed.
+        let planes: Vec<&Vec<f32>> = host.frames.iter().chain(&host.frames_aug).collect();
+        let shape = host.shape;
+        let runs = a.warmup + a.reps;
+        let mut as_f32: Vec<Vec<TensorData>> = (0..runs)
+            .map(|_| {
+                let data = |p: &&Vec<f32>| TensorData::new(p.to_vec(), shape);
+                planes.iter().map(data).collect()
+            })
+            .collect();
+        report.time("upload_frames_f32", &ad, || {
+            for d in as_f32.pop().expect("a set per run") {
+                let _ = Tensor::<4>::from_data(d, &ad);
+            }
+        });
+        drop(as_f32);
+        let bytes: Vec<Vec<u8>> = planes
+            .iter()
+            .map(|p| p.iter().map(|&x| (x * 255.0).round() as u8).collect())
+            .collect();
+        let mut as_u8: Vec<Vec<TensorData>> = (0..runs)
+            .map(|_| {
+                let data = |q: &Vec<u8>| TensorData::new(q.clone(), shape);
+                bytes.iter().map(data).collect()
+            })
+            .collect();
+        let u8_options = TensorCreationOptions::new(ad.clone()).with_dtype(DType::U8);
+        report.time("upload_frames_u8", &ad, || {
+            for d in as_u8.pop().expect("a set per run") {
+                let _ = Tensor::<4, Int>::from_data(d, u8_options.clone()).float() / 255.0;
+            }
+        });
+    }
 
     // Isolated ops at the step's shapes.
     {
