@@ -25,7 +25,9 @@
 # learnset: scipad, baseline and manydepth learning runs at once, resumable across calls
 #        (LEARN_RUNS, LEARN_STATE, LEARN_STEPS); manydepth-notriplet, manydepth-noautomask and
 #        manydepth-md are the framework without the triplet loss, without auto-masking and
-#        with ManyDepth's own objective; scipad-noautomask the single DepthNet without it.
+#        with ManyDepth's own objective; scipad-noautomask the single DepthNet without it;
+#        manydepth-smooth the framework with Monodepth2's smoothness term, scipad-nosmooth the
+#        single DepthNet without it.
 # learn16: SCIPaD PoseNet + DepthNet in bf16, and with the unfrozen flow backbone.
 #        LEARN_EVAL_BACKEND=flex scores a CPU copy of the weights (CUDA inference returned
 #        negative depths in session 13); LEARN_STEPS, LEARN_EVAL_EVERY, LEARN_TIMEOUT.
@@ -304,6 +306,12 @@ case $mode in
         scipad-noautomask) args="--pose scipad --set loss.automask=false" ;;
         # With ManyDepth's own objective (smoothness, mean over scales, no triplet loss):
         manydepth-md) args="--pose scipad --depth manydepth --set loss.preset=\"manydepth\" --set data.semantic_labels=false" ;;
+        # Session 23: after the grid fix the framework learnt for 400 steps on CUDA, then its
+        # student (or, without auto-masking, its teacher) collapsed; scipad_release drops
+        # Monodepth2's smoothness term, which the stable single-DepthNet runs had. The
+        # framework with it, and the single DepthNet without it:
+        manydepth-smooth) args="--pose scipad --depth manydepth --set loss.smoothness_weight=0.001" ;;
+        scipad-nosmooth) args="--pose scipad --set loss.smoothness_weight=0" ;;
         *) echo "LEARN_RUNS: unknown run $n" | tee -a "$summary"; continue ;;
       esac
       [ $prec = f32 ] || n=$n-$prec
