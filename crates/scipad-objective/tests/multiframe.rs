@@ -532,6 +532,46 @@ mod framework {
             .grad(&grads)
             .is_none_or(|g| g.into_data().iter::<f32>().all(|v| v == 0.0)));
     }
+
+    /// The student's terms (reprojection, consistency) do not reach the teacher: the
+    /// teacher's disparities get no gradient from the student's loss alone, for a sample
+    /// with the reprojection term and for an augmented one (consistency only, the depths
+    /// apart), with and without auto-masking.
+    #[test]
+    fn the_student_does_not_move_the_teacher() {
+        let device = Device::flex().autodiff();
+        for (automask, augmented) in [(true, false), (false, false), (true, true), (false, true)] {
+            let config = FrameworkLossConfig::scipad_release()
+                .with_automask(automask)
+                .with_train_teacher(false);
+            let mut inputs = inputs(0.3, 0.5, augmented, &config, &device);
+            let teacher: Vec<Tensor<4>> = inputs
+                .teacher
+                .disparities
+                .iter()
+                .map(|d| d.clone().require_grad())
+                .collect();
+            inputs.teacher.disparities = teacher.clone();
+            let student = inputs.student.disparities[0].clone().require_grad();
+            inputs.student.disparities[0] = student.clone();
+            let out = config.compute(inputs).unwrap();
+            if augmented {
+                assert!(
+                    scalar(out.consistency.clone()) > 0.0,
+                    "the consistency term is on"
+                );
+            }
+            let grads = out.student.backward();
+            assert!(student.grad(&grads).is_some(), "the student is trained");
+            for (s, d) in teacher.iter().enumerate() {
+                assert!(
+                    d.grad(&grads)
+                        .is_none_or(|g| g.into_data().iter::<f32>().all(|v| v == 0.0)),
+                    "automask {automask}, augmented {augmented}: the student's loss moved the teacher's scale {s}"
+                );
+            }
+        }
+    }
 }
 
 /// cubecl's CPU runtime runs CUDA's fusion compiler and kernel IR: SCIPaD's framework, whose
