@@ -14,7 +14,7 @@
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};
 
-use scipad_dist::ring::{RingInbox, RingMember, RingPlace};
+use scipad_dist::ring::{RingInbox, RingMember, RingPlace, RingReceivers};
 use tokio_stream::wrappers::TcpListenerStream;
 
 fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
@@ -121,24 +121,24 @@ async fn ring(world: usize, stripes: usize) -> Vec<RingMember> {
     }
     let mut members = Vec::new();
     for (rank, rx) in rxs.into_iter().enumerate() {
-        members.push(
-            RingMember::connect(
-                RingPlace {
-                    rank,
-                    world,
-                    generation: 1,
-                    peers: &peers,
-                    stripes,
-                },
-                rx,
-                Duration::from_secs(10),
-                &scipad_dist::security::Security::insecure(),
-            )
-            .await
-            .unwrap(),
-        );
+        members.push(join(rank, &peers, stripes, rx).await);
     }
     members
+}
+
+/// Rank `rank`'s member of the ring over `peers` (loopback, no TLS).
+async fn join(rank: usize, peers: &[String], stripes: usize, rx: RingReceivers) -> RingMember {
+    let place = RingPlace {
+        rank,
+        world: peers.len(),
+        generation: 1,
+        peers,
+        stripes,
+    };
+    let security = scipad_dist::security::Security::insecure();
+    RingMember::connect(place, rx, Duration::from_secs(10), &security)
+        .await
+        .unwrap()
 }
 
 /// One member's seconds for each of `reps` all-reduces of `len` floats, after one warm-up.
@@ -227,21 +227,7 @@ fn time_all_reduce_per_member(
             let (handle, peers) = (rt.handle().clone(), peers.clone());
             std::thread::spawn(move || {
                 handle.block_on(async move {
-                    let security = scipad_dist::security::Security::insecure();
-                    let m = RingMember::connect(
-                        RingPlace {
-                            rank,
-                            world,
-                            generation: 1,
-                            peers: &peers,
-                            stripes,
-                        },
-                        rx,
-                        Duration::from_secs(10),
-                        &security,
-                    )
-                    .await
-                    .unwrap();
+                    let m = join(rank, &peers, stripes, rx).await;
                     time_member(m, len, reps).await
                 })
             })
