@@ -189,8 +189,9 @@ case $mode in
     run agree-cuda-cost-volume-stages 90 $bin/backend_agreement --cost-volume-stages --backend cuda \
       --reference ndarray
     size=${AGREE_SIZE:-96x320}
+    # --no-eval: the inference rows (session 22's, known) would take minutes of the budget.
     run agree-cuda-framework-$size 600 $bin/backend_agreement --backend cuda --pose scipad \
-      --reference ndarray --size full --height ${size%x*} --width ${size#*x} --batch 2 $fw
+      --reference ndarray --size full --height ${size%x*} --width ${size#*x} --batch 2 --no-eval $fw
     ;;
   more)
     step scipad-192x640-b12-f32 scipad 192 640 12 f32

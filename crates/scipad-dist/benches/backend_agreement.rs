@@ -4,7 +4,8 @@
 //! ```text
 //! cargo bench -p scipad-dist --bench backend_agreement [--features cuda] -- \
 //!     [--backend cuda] [--reference ndarray] [--pose scipad|baseline] [--size full|tiny] \
-//!     [--height 96] [--width 320] [--batch 2] [--set key=value]... [--eval-only] [--json FILE]
+//!     [--height 96] [--width 320] [--batch 2] [--set key=value]... [--eval-only] [--no-eval]
+//!     [--json FILE]
 //! ```
 //! SCIPaD's multi-frame framework: `--set model.depth="manydepth" --set
 //! loss.preset="scipad_release" --set loss.matching_augmentation=false` (the augmentations
@@ -255,7 +256,14 @@ fn main() {
         )
     };
     let mut lows = Vec::new();
-    for n in if b > 1 { vec![b, 1] } else { vec![1] } {
+    // `--no-eval`: no inference rows (on a GPU their kernels take minutes to compile, which
+    // the training step's rows then lack: session 22).
+    let eval_sizes = match (std::env::args().any(|a| a == "--no-eval"), b > 1) {
+        (true, _) => vec![],
+        (false, true) => vec![b, 1],
+        (false, false) => vec![1],
+    };
+    for n in eval_sizes {
         let ((sa, da, za), (sc, dc, zc)) = (eval(&a, n), eval(&c, n));
         for (i, (x, y)) in sa.iter().zip(&sc).enumerate() {
             row(&format!("eval_b{n}.encoder_stage{i}"), compare(x, y));
@@ -464,9 +472,8 @@ fn main() {
 
     let summary = format!(
         "{{\"backend\":\"{backend}\",\"reference\":\"{reference}\",\"pose\":\"{pose}\",\"size\":\"{size}\",\
-         \"height\":{h},\"width\":{w},\"batch\":{b},{losses}{},{}}}",
-        report.join(","),
-        lows.join(",")
+         \"height\":{h},\"width\":{w},\"batch\":{b},{losses}{}}}",
+        report.into_iter().chain(lows).collect::<Vec<_>>().join(",")
     );
     println!("{summary}");
     let json = arg("--json", "");
