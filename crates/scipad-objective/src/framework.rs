@@ -241,6 +241,8 @@ pub struct FrameworkLossOutput {
     /// The teacher's full-resolution scale-0 depth, `[B, 1, H, W]`, detached (for
     /// `DepthBinTracker::update_from_teacher`).
     pub teacher_depth: Tensor<4>,
+    /// The student's, the same way (its mean is logged: where a collapsing student goes).
+    pub student_depth: Tensor<4>,
 }
 
 struct BranchLoss {
@@ -508,6 +510,7 @@ impl FrameworkLossConfig {
             automask_fraction: Tensor::cat(masked, 0).mean().detach(),
             multi_frame_fraction: masks.reprojection.mean().detach(),
             teacher_depth,
+            student_depth: student_depths[0].clone().detach(),
         })
     }
 }

@@ -564,8 +564,8 @@ fn main() {
                 // The cost volume's range follows the teacher's depth: where its scale goes.
                 let bins = multi.depth_bin_tracker();
                 format!(
-                    " (photometric {:.4}, consistency {:.4}, triplet {:.4}, smoothness {:.4}, automasked {:.3}, multi-frame share {:.3}, depth bins {:.2}-{:.1} m)",
-                    m.photometric, m.consistency, m.triplet, m.smoothness, m.automask_fraction, m.multi_frame_fraction, bins.min_depth, bins.max_depth
+                    " (photometric {:.4}, consistency {:.4}, triplet {:.4}, smoothness {:.4}, automasked {:.3}, multi-frame share {:.3}, depth bins {:.2}-{:.1} m, mean depth student {:.3} / teacher {:.3} m)",
+                    m.photometric, m.consistency, m.triplet, m.smoothness, m.automask_fraction, m.multi_frame_fraction, bins.min_depth, bins.max_depth, m.student_depth_mean, m.teacher_depth_mean
                 )
             } else {
                 format!(

@@ -50,6 +50,13 @@ pub struct StepMetrics {
     /// Multi-frame framework: fraction of pixels the student's reprojection applies to.
     #[serde(default)]
     pub multi_frame_fraction: f32,
+    /// Multi-frame framework: the mean of the student's and of the teacher's scale-0 depth
+    /// (the networks' own scale, metres between `model.min_depth` and `max_depth`): a branch
+    /// that collapses shows where it goes, near or far.
+    #[serde(default)]
+    pub student_depth_mean: f32,
+    #[serde(default)]
+    pub teacher_depth_mean: f32,
 }
 
 /// Share of samples whose lookup frame is replaced by the current frame (ManyDepth
@@ -430,6 +437,8 @@ pub fn read_metrics(out: &LossOutput) -> StepMetrics {
 /// plus the teacher's.
 pub fn read_framework_metrics(out: &FrameworkLossOutput) -> StepMetrics {
     let photometric = out.student_photometric.clone() + out.teacher_photometric.clone();
+    let student_depth = out.student_depth.clone().mean();
+    let teacher_depth = out.teacher_depth.clone().mean();
     let v = read_scalars([
         &out.total,
         &photometric,
@@ -438,6 +447,8 @@ pub fn read_framework_metrics(out: &FrameworkLossOutput) -> StepMetrics {
         &out.consistency,
         &out.triplet,
         &out.multi_frame_fraction,
+        &student_depth,
+        &teacher_depth,
     ]);
     StepMetrics {
         loss: v[0],
@@ -447,6 +458,8 @@ pub fn read_framework_metrics(out: &FrameworkLossOutput) -> StepMetrics {
         consistency: v[4],
         triplet: v[5],
         multi_frame_fraction: v[6],
+        student_depth_mean: v[7],
+        teacher_depth_mean: v[8],
     }
 }
 
@@ -688,6 +701,23 @@ mod tests {
         assert!(m.loss.is_finite() && m.loss > 0.0, "{m:?}");
         assert!(m.consistency >= 0.0 && m.triplet == 0.0, "{m:?}");
         assert!((0.0..=1.0).contains(&m.multi_frame_fraction), "{m:?}");
+        // The branches' mean depths are each its own map's mean, within the networks' range.
+        let mean = |t: &Tensor<4>| -> f32 {
+            let v: Vec<f32> = t.clone().into_data().iter::<f32>().collect();
+            v.iter().sum::<f32>() / v.len() as f32
+        };
+        let range = c.model.min_depth as f32..=c.model.max_depth as f32;
+        for (name, logged, map) in [
+            ("student", m.student_depth_mean, &out.student_depth),
+            ("teacher", m.teacher_depth_mean, &out.teacher_depth),
+        ] {
+            let direct = mean(map);
+            assert!(range.contains(&logged), "{name}: {m:?}");
+            assert!(
+                (logged - direct).abs() <= 1e-4 * direct,
+                "{name}: {logged} vs {direct}"
+            );
+        }
         let grads = out.total.backward();
         for (name, coverage) in [
             ("teacher", gradient_coverage(&model.depth, &grads)),
