@@ -1476,12 +1476,8 @@ pub async fn run_coordinator(options: CoordinatorOptions) -> Result<RunReport> {
         ));
     }
     let stripes = options.ring_stripes;
-    if !(1..=crate::ring::MAX_RING_STRIPES).contains(&stripes) {
-        return Err(DistError::Environment(format!(
-            "--ring-stripes {stripes}: between 1 and {} connections per ring link",
-            crate::ring::MAX_RING_STRIPES
-        )));
-    }
+    crate::ring::check_stripes(stripes)
+        .map_err(|e| DistError::Environment(format!("--ring-stripes {stripes}: {e}")))?;
     let batch = config.optim.batch_size;
     let per_epoch = steps_per_epoch(snippets, world, batch);
     if per_epoch == 0 {

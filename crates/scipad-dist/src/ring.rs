@@ -43,6 +43,18 @@ pub const CHUNK_ELEMENTS: usize = 1 << 18;
 /// queues, so a worker can receive any striping the coordinator picks.
 pub const MAX_RING_STRIPES: usize = 16;
 
+/// Whether a ring can have `stripes` connections per link (1 ..= [`MAX_RING_STRIPES`]);
+/// the error says the range.
+pub fn check_stripes(stripes: usize) -> std::result::Result<(), String> {
+    if (1..=MAX_RING_STRIPES).contains(&stripes) {
+        Ok(())
+    } else {
+        Err(format!(
+            "{stripes} ring stripes: between 1 and {MAX_RING_STRIPES} connections per ring link are possible"
+        ))
+    }
+}
+
 /// HTTP/2 flow-control windows. The 64 KiB default caps a stream at one window per round
 /// trip (~30 MB/s on loopback); megabytes in flight keep the link busy.
 pub const HTTP2_STREAM_WINDOW: u32 = 16 << 20;
@@ -370,11 +382,7 @@ impl RingMember {
             stripes,
         } = place;
         assert_eq!(peers.len(), world, "one collective address per rank");
-        if !(1..=MAX_RING_STRIPES).contains(&stripes) {
-            return Err(DistError::Ring(format!(
-                "{stripes} ring stripes: between 1 and {MAX_RING_STRIPES} are possible"
-            )));
-        }
+        check_stripes(stripes).map_err(DistError::Ring)?;
         let next_address = peers[(rank + 1) % world].clone();
         let mut next = Vec::new();
         // A channel per stripe is a connection per stripe: tonic's channels share none.
